@@ -1,0 +1,7 @@
+//! Ground station: the detection pipeline, the steering planner and the link server.
+
+pub mod cli;
+pub mod link;
+pub mod pipeline;
+pub mod planner;
+pub mod processor;

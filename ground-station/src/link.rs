@@ -1,0 +1,1 @@
+//! QUIC link server: pairing, mutual TLS, frame intake, command output.

@@ -1,0 +1,40 @@
+//! `ground-station`: runs the detection pipeline and serves rovers over QUIC.
+
+use clap::{Parser, Subcommand};
+use ground_station::cli;
+
+#[derive(Parser, Debug)]
+#[command(name = "ground-station", version, about = "Obstacle detection and steering for rovers, over QUIC")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the detection pipeline on a PCD file and print what it found.
+    Detect(cli::detect::Args),
+    /// Serve rovers: receive clouds, detect obstacles, send steering commands.
+    Serve(cli::serve::Args),
+    /// Create the station's CA and issue rover certificates.
+    Pair(cli::pair::Args),
+    /// Run a simulated rover through the real station over QUIC on loopback.
+    Demo(cli::demo::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Cli::parse();
+    let result = match args.command {
+        Command::Detect(a) => cli::detect::run(a),
+        Command::Serve(a) => cli::serve::run(a),
+        Command::Pair(a) => cli::pair::run(a),
+        Command::Demo(a) => cli::demo::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

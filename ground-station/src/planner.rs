@@ -1,0 +1,1 @@
+//! Steering planner: obstacles in the rover frame to a Twist command.

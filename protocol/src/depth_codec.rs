@@ -1,0 +1,1 @@
+//! Depth and point codecs for the link and recordings.

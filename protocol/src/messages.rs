@@ -1,0 +1,217 @@
+//! Link messages: Hello, CloudFrame, SteerCommand, Telemetry, Ping/Pong.
+//!
+//! Times are microseconds on the sender's monotonic clock unless named
+//! otherwise; the session's Ping/Pong exchange estimates the offset between
+//! the two clocks. Velocities follow ROS `geometry_msgs/Twist`: linear m/s
+//! along the rover's x (forward), angular rad/s about z (up, positive = left).
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{Extrinsics, Intrinsics};
+
+/// Version of the message set; a peer with another version is refused.
+pub const PROTOCOL_VERSION: u16 = 1;
+
+/// Identifies a depth/point codec on the wire and in recordings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum CodecId {
+    /// Raw little-endian u16 depth.
+    Raw16 = 0,
+    /// Lossless depth: predictor + entropy stage.
+    DepthLossless = 1,
+    /// Lossy depth with error bounded below the D435's own noise.
+    DepthSensorPrecision = 2,
+    /// Quantized points for unorganized clouds.
+    QuantizedPoints = 3,
+}
+
+/// First message of a connection, rover → station.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub protocol_version: u16,
+    pub rover_id: String,
+    pub camera_model: String,
+    pub intrinsics: Intrinsics,
+    pub extrinsics: Extrinsics,
+    /// Metres per depth unit of the frames this rover sends.
+    pub depth_unit_m: f32,
+    /// Codecs the rover can send, preferred first.
+    pub codecs: Vec<CodecId>,
+}
+
+/// The station's answer to [`Hello`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum HelloReply {
+    Accepted {
+        protocol_version: u16,
+        station_id: String,
+        /// The codec the station wants frames in.
+        codec: CodecId,
+        /// Commands older than this (µs) are void; the rover's watchdog timeout.
+        command_timeout_us: u64,
+    },
+    Rejected { reason: String },
+}
+
+/// One depth frame, rover → station.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CloudFrame {
+    pub sequence: u64,
+    /// Capture time on the rover clock (µs).
+    pub capture_us: u64,
+    /// Time the rover handed the frame to the link (µs, rover clock).
+    pub sent_us: u64,
+    pub codec: CodecId,
+    /// Image size of the encoded depth (after any decimation on the rover).
+    pub width: u32,
+    pub height: u32,
+    /// Intrinsics for this frame (decimation changes them).
+    pub intrinsics: Intrinsics,
+    /// The rover's odometry pose at capture, if it has odometry.
+    pub odometry: Option<Pose2D>,
+    pub payload: Vec<u8>,
+}
+
+/// A planar pose in the rover's odometry frame (x forward at start, y left).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Pose2D {
+    pub x_m: f32,
+    pub y_m: f32,
+    /// Heading, rad, positive counter-clockwise.
+    pub yaw_rad: f32,
+}
+
+/// Why the station issued a command; shown to the operator and logged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SteerReason {
+    /// Path ahead is clear.
+    Clear,
+    /// Steering around an obstacle.
+    Obstacle,
+    /// Boxed in: stop and turn in place.
+    Blocked,
+    /// No ground seen ahead (drop-off or blind camera): stop.
+    NoGround,
+    /// Goal reached.
+    GoalReached,
+    /// The operator asked for a stop.
+    OperatorStop,
+    /// The station has no recent frame to base a command on.
+    StaleFrame,
+}
+
+/// Velocity command in ROS Twist units.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Twist {
+    /// Forward speed, m/s.
+    pub linear_mps: f32,
+    /// Turn rate about up, rad/s (positive turns left).
+    pub angular_radps: f32,
+}
+
+impl Twist {
+    pub const STOP: Twist = Twist { linear_mps: 0.0, angular_radps: 0.0 };
+}
+
+/// A steering command, station → rover.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SteerCommand {
+    /// Strictly increasing per connection; the rover drops anything not newer.
+    pub sequence: u64,
+    /// The frame whose obstacles this command answers.
+    pub frame_sequence: u64,
+    /// Issue time on the station clock (µs).
+    pub issued_us: u64,
+    /// Expiry on the rover clock (µs): the station converts with its offset estimate.
+    pub expires_rover_us: u64,
+    pub twist: Twist,
+    pub reason: SteerReason,
+}
+
+/// The rover's drive state, as reported in telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DriveState {
+    /// Applying a fresh command.
+    Driving,
+    /// Stopped by the watchdog: no valid command within the timeout.
+    WatchdogStop,
+    /// Stopped because the camera stalled.
+    CameraStall,
+    /// Stopped on a command (reason != Clear/Obstacle).
+    CommandedStop,
+}
+
+/// Link statistics the rover reports.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct LinkStats {
+    pub frames_sent: u64,
+    pub frames_dropped: u64,
+    pub frames_reset: u64,
+    pub commands_applied: u64,
+    pub commands_rejected: u64,
+    pub rtt_us: u64,
+}
+
+/// Latency of one frame through the loop, on the rover clock (µs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct FrameLatency {
+    pub frame_sequence: u64,
+    pub capture_us: u64,
+    /// When the station received it, converted to the rover clock.
+    pub received_us: u64,
+    pub processed_us: u64,
+    pub command_issued_us: u64,
+    pub command_applied_us: u64,
+}
+
+/// Rover → station status report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Telemetry {
+    /// Rover clock (µs).
+    pub time_us: u64,
+    pub drive_state: DriveState,
+    /// What the motors are doing now.
+    pub applied: Twist,
+    pub battery_v: Option<f32>,
+    pub link: LinkStats,
+    /// Latency of the last frame whose command was applied.
+    pub last_latency: Option<FrameLatency>,
+}
+
+/// Clock-offset probe; either side may send it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ping {
+    pub nonce: u64,
+    /// Sender's clock at send (µs).
+    pub sent_us: u64,
+}
+
+/// Answer to a [`Ping`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Pong {
+    pub nonce: u64,
+    /// The ping's `sent_us`, echoed.
+    pub ping_sent_us: u64,
+    /// Responder's clock when it answered (µs).
+    pub reply_us: u64,
+}
+
+/// Everything the rover sends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum RoverMessage {
+    Hello(Hello),
+    Frame(CloudFrame),
+    Telemetry(Telemetry),
+    Ping(Ping),
+    Pong(Pong),
+}
+
+/// Everything the station sends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum StationMessage {
+    HelloReply(HelloReply),
+    Steer(SteerCommand),
+    Ping(Ping),
+    Pong(Pong),
+}

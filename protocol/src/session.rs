@@ -1,0 +1,1 @@
+//! Sans-IO link session state machines, driven by an injected clock.

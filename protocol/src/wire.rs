@@ -1,0 +1,1 @@
+//! Framing and bincode encoding with explicit size limits.

@@ -1,0 +1,6 @@
+//! Subcommands of the `rover-agent` binary, one module each.
+
+pub mod codec;
+pub mod info;
+pub mod record;
+pub mod run;

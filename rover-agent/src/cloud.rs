@@ -1,0 +1,1 @@
+//! Cloud building on the rover: depth + intrinsics to the compact wire form.

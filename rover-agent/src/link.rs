@@ -1,0 +1,1 @@
+//! QUIC link client: connects to the station, streams frames, applies commands.

@@ -1,0 +1,40 @@
+//! `rover-agent`: captures depth on the rover, streams it to the station, drives.
+
+use clap::{Parser, Subcommand};
+use rover_agent::cli;
+
+#[derive(Parser, Debug)]
+#[command(name = "rover-agent", version, about = "Depth capture, streaming and driving on the rover")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Connect to the station, stream frames and drive on its commands.
+    Run(cli::run::Args),
+    /// Record frames from a source into a crash-safe capture file.
+    Record(cli::record::Args),
+    /// Summarise a capture file.
+    Info(cli::info::Args),
+    /// Measure a depth codec on a PCD frame.
+    Codec(cli::codec::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Cli::parse();
+    let result = match args.command {
+        Command::Run(a) => cli::run::run(a),
+        Command::Record(a) => cli::record::run(a),
+        Command::Info(a) => cli::info::run(a),
+        Command::Codec(a) => cli::codec::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! Crash-safe, append-only capture files: write, read, replay.

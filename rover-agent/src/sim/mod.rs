@@ -1,0 +1,1 @@
+//! Closed-loop simulator: worlds, a virtual D435 and rover kinematics.

@@ -1,0 +1,53 @@
+//! Frame sources: live D435, librealsense recordings, our own recordings, PCD
+//! sequences and the simulator's virtual camera, all behind one trait, so the
+//! rest of the agent runs one code path whatever the input.
+
+use protocol::camera::{DepthImage, Extrinsics, Intrinsics};
+use protocol::messages::Pose2D;
+
+/// One depth frame as a source delivers it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Per-source sequence number, from 0, without gaps unless frames were lost.
+    pub sequence: u64,
+    /// Capture time on the rover's clock (µs). Replays keep the recorded times.
+    pub capture_us: u64,
+    pub intrinsics: Intrinsics,
+    pub extrinsics: Extrinsics,
+    pub depth: DepthImage,
+    /// The rover's odometry pose at capture, where the source knows it (simulator, recordings of it).
+    pub odometry: Option<Pose2D>,
+}
+
+/// What a source says about itself (goes into Hello and recording headers).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SourceInfo {
+    pub camera_model: String,
+    pub intrinsics: Intrinsics,
+    pub extrinsics: Extrinsics,
+    pub depth_unit_m: f32,
+    /// Nominal frame rate, if the source has one.
+    pub fps: Option<f32>,
+}
+
+/// Errors a source reports.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// No frame arrived within the timeout (camera stall, USB hiccup). The
+    /// caller keeps the rover stopped and may call again: the source restarts.
+    #[error("no frame within {timeout_ms} ms: {detail}")]
+    Stalled { timeout_ms: u64, detail: String },
+    /// The input is unreadable; frames already delivered stay valid.
+    #[error("{path}: {detail}")]
+    Input { path: String, detail: String },
+    #[error("camera: {0}")]
+    Device(String),
+}
+
+/// A source of depth frames. `next_frame` blocks until the next frame is due
+/// (real-time sources) or returns at once (as-fast-as-possible replays).
+pub trait FrameSource: Send {
+    fn info(&self) -> SourceInfo;
+    /// The next frame, or `Ok(None)` at the end of a finite stream.
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError>;
+}

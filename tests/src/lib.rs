@@ -1,0 +1,1 @@
+//! Test support for the end-to-end tests in `tests/tests/`.
