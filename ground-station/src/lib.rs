@@ -1,6 +1,7 @@
 //! Ground station: the detection pipeline, the steering planner and the link server.
 
 pub mod cli;
+pub mod detect_and_plan;
 pub mod link;
 pub mod pipeline;
 pub mod planner;

@@ -207,6 +207,17 @@ pub enum RoverMessage {
     Pong(Pong),
 }
 
+/// When the station received and finished processing a frame, converted to
+/// the rover clock (µs), so the rover can account latency per frame on one clock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct FrameTiming {
+    pub frame_sequence: u64,
+    pub received_us: u64,
+    pub processed_us: u64,
+    /// Obstacles the station found in the frame.
+    pub obstacles: u32,
+}
+
 /// Everything the station sends.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum StationMessage {
@@ -214,4 +225,6 @@ pub enum StationMessage {
     Steer(SteerCommand),
     Ping(Ping),
     Pong(Pong),
+    /// Sent once per processed frame, before the first command answering it.
+    FrameTiming(FrameTiming),
 }

@@ -1,1 +1,165 @@
-//! Test support for the end-to-end tests in `tests/tests/`.
+//! Test support for the end-to-end tests in `tests/tests/`: pairing in a temp
+//! dir, a frame processor that exercises the real decode path, the station
+//! child process, log-drive readers and the UDP impairment relay.
+
+pub mod relay;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ground_station::link::pairing::{pair, Paired};
+use ground_station::link::{ProcessorFactory, ServerConfig};
+use ground_station::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
+use protocol::messages::{CloudFrame, SteerReason, Twist};
+use rover_agent::drive::log::{read_log, LogLine};
+use rover_agent::link::AgentConfig;
+use rover_agent::source::synthetic::{SyntheticParams, SyntheticSource};
+use rover_agent::source::{FrameSource, Pacing};
+
+/// The speed [`DecodeProcessor`] commands for a frame: a function of the frame
+/// sequence, so a test can tell from the drive log which frame a command answers.
+pub fn speed_for_frame(sequence: u64) -> f32 {
+    0.2 + (sequence % 8) as f32 * 0.01
+}
+
+/// Decodes every frame with the real codec and commands [`speed_for_frame`].
+/// Stands in for the detection pipeline so link tests test the link, and stay
+/// fast on 2 CI cores; garbage payloads fail here exactly as in production.
+pub struct DecodeProcessor {
+    /// Extra time per frame, to emulate a slow pipeline.
+    pub delay: Duration,
+}
+
+impl FrameProcessor for DecodeProcessor {
+    fn process(&mut self, frame: &CloudFrame, ctx: &FrameContext) -> Result<Decision, ProcessError> {
+        let t = Instant::now();
+        let depth = protocol::depth_codec::decode_frame(frame, ctx.hello.depth_unit_m)
+            .map_err(|e| ProcessError::BadFrame { sequence: frame.sequence, detail: e.to_string() })?;
+        let valid = depth.data.iter().filter(|&&d| d != 0).count();
+        std::thread::sleep(self.delay);
+        Ok(Decision {
+            twist: Twist { linear_mps: speed_for_frame(frame.sequence), angular_radps: 0.0 },
+            reason: if valid > 0 { SteerReason::Clear } else { SteerReason::NoGround },
+            obstacles: 0,
+            processing_ms: t.elapsed().as_secs_f32() * 1000.0,
+        })
+    }
+}
+
+/// A factory of [`DecodeProcessor`]s.
+pub fn decode_factory(delay: Duration) -> ProcessorFactory {
+    Arc::new(move |_hello| Box::new(DecodeProcessor { delay }) as Box<dyn FrameProcessor>)
+}
+
+/// Pairs a station and `rover_id` in `dir` (CA created on first use).
+pub fn pair_in(dir: &Path, rover_id: &str) -> Paired {
+    pair(dir, "station", rover_id).expect("pairing")
+}
+
+/// A station config on an ephemeral loopback port.
+pub fn station_config(p: &Paired) -> ServerConfig {
+    let mut c = ServerConfig::new(p.station.clone());
+    c.listen = "127.0.0.1:0".parse().unwrap();
+    c
+}
+
+/// An agent config for `rover_id` pointed at `station`.
+pub fn agent_config(p: &Paired, rover_id: &str, station: std::net::SocketAddr) -> AgentConfig {
+    AgentConfig::new(rover_id, station, p.rover.clone())
+}
+
+/// The synthetic D435-like source at real-time pacing.
+pub fn synthetic(width: u32, height: u32, fps: f32, frames: Option<u64>) -> Box<dyn FrameSource> {
+    Box::new(
+        SyntheticSource::new(SyntheticParams { width, height, fps, frames, seed: 1, pacing: Pacing::RealTime })
+            .expect("synthetic params"),
+    )
+}
+
+/// Reads the log drive's file (empty if not yet written).
+pub fn log_lines(path: &Path) -> Vec<LogLine> {
+    if !path.exists() {
+        return vec![];
+    }
+    read_log(path).expect("log drive output parses")
+}
+
+/// Polls `f` until it returns Some or `timeout` passes.
+pub fn wait_for<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
+    let end = Instant::now() + timeout;
+    loop {
+        if let Some(v) = f() {
+            return Some(v);
+        }
+        if Instant::now() > end {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Microseconds since the Unix epoch (the log drive's `unix_us` clock).
+pub fn unix_us() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_micros() as u64
+}
+
+/// The station as a child process (`test-station` bin), so tests can SIGKILL,
+/// SIGSTOP and SIGCONT a real station.
+pub struct StationProcess {
+    pub child: Child,
+    pub addr: std::net::SocketAddr,
+}
+
+impl StationProcess {
+    /// Starts `bin` with `config` (TOML, `[link]` table) and waits for its "listening" line.
+    pub fn spawn(bin: &Path, config: &Path) -> StationProcess {
+        use std::io::BufRead;
+        let mut child = Command::new(bin)
+            .arg(config)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn station");
+        let stdout = child.stdout.take().unwrap();
+        let mut lines = std::io::BufReader::new(stdout).lines();
+        let addr = loop {
+            let line = lines.next().expect("station exited before listening").expect("read station stdout");
+            if let Some(a) = line.strip_prefix("listening ") {
+                break a.trim().parse().expect("address");
+            }
+        };
+        // Keep draining stdout so the child never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines {});
+        StationProcess { child, addr }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill").arg(format!("-{sig}")).arg(self.child.id().to_string()).status().unwrap().success();
+        assert!(ok, "kill -{sig} failed");
+    }
+
+    pub fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for StationProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Writes a station TOML for `p` listening on `listen`; returns its path.
+pub fn write_station_toml(dir: &Path, p: &Paired, listen: &str) -> PathBuf {
+    let path = dir.join("station.toml");
+    let text = format!(
+        "[link]\nlisten = \"{listen}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n",
+        p.station.ca_cert, p.station.cert, p.station.key
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}

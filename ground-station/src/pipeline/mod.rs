@@ -1,4 +1,246 @@
 //! The obstacle-detection pipeline: plain functions over flat point buffers,
 //! one module per stage, named as in the literature.
+//!
+//! pass-through → voxel grid → RANSAC ground plane → Euclidean clusters →
+//! obstacle summaries. Each stage matches PCL 1.13's semantics (proven by
+//! `ground-station/tests/pipeline_vs_pcl.rs` on PCL's own outputs). No I/O, no
+//! globals; [`Pipeline`] keeps the buffers between frames so a steady stream
+//! of frames allocates little.
 
+pub mod euclidean_clusters;
 pub mod obstacles;
+pub mod pass_through;
+pub mod ransac_plane;
+pub mod voxel_grid;
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use euclidean_clusters::{euclidean_clusters, ClusterParams, ClusterScratch};
+use obstacles::Obstacle;
+use pass_through::{pass_through, PassThroughParams};
+use ransac_plane::{ransac_plane, RansacParams};
+use voxel_grid::{voxel_grid, VoxelGridParams, VoxelScratch};
+
+/// Why the pipeline (or one stage) refused its input or parameters.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PipelineError {
+    #[error("parameter {name}: {problem}")]
+    Param { name: &'static str, problem: String },
+    #[error("the input cloud is empty")]
+    EmptyCloud,
+    #[error("the input cloud has {0} points and none is finite (all NaN/Inf)")]
+    NoFinitePoints(usize),
+    #[error("{0} points exceed the 2^32 a cloud may hold")]
+    TooManyPoints(usize),
+    #[error("voxel grid cannot be indexed: {0}")]
+    VoxelOverflow(String),
+    #[error("no ground plane: {0}")]
+    NoPlane(String),
+}
+
+impl PipelineError {
+    pub(crate) fn param(name: &'static str, problem: String) -> Self {
+        PipelineError::Param { name, problem }
+    }
+}
+
+/// All stage parameters; `serde` loads them from TOML/JSON with every field optional.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineParams {
+    pub pass: PassThroughParams,
+    pub voxel: VoxelGridParams,
+    pub ransac: RansacParams,
+    pub cluster: ClusterParams,
+}
+
+impl PipelineParams {
+    /// Validates every stage's parameters (see each struct's field docs).
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        self.pass.validate()?;
+        self.voxel.validate()?;
+        self.ransac.validate()?;
+        self.cluster.validate()
+    }
+}
+
+/// Wall-clock milliseconds per stage of one run (`ransac` includes removing the inliers).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StageTimes {
+    pub pass: f64,
+    pub voxel: f64,
+    pub ransac: f64,
+    pub cluster: f64,
+    pub total: f64,
+}
+
+/// What one pipeline run found.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Detection {
+    pub points_in: usize,
+    pub after_pass: usize,
+    pub after_voxel: usize,
+    pub plane_inliers: usize,
+    pub obstacle_points: usize,
+    /// Ground plane `a x + b y + c z + d = 0` (unit normal); `None` when no plane was found,
+    /// in which case every voxel is an obstacle point.
+    pub plane: Option<[f32; 4]>,
+    /// The voxel cloud minus the plane inliers, in voxel order.
+    pub obstacle_cloud: Vec<[f32; 3]>,
+    /// Clusters as indices into `obstacle_cloud`, largest first.
+    pub clusters: Vec<Vec<u32>>,
+    /// Clusters larger than `cluster.max_size` (still obstacles), largest first.
+    pub oversized: Vec<Vec<u32>>,
+    /// One summary per cluster, oversized ones first, then `clusters` in order.
+    pub obstacles: Vec<Obstacle>,
+    pub timings: StageTimes,
+}
+
+/// The pipeline with its reusable buffers; one per stream of frames.
+#[derive(Debug, Default)]
+pub struct Pipeline {
+    pass: Vec<[f32; 3]>,
+    voxel: Vec<[f32; 3]>,
+    voxel_scratch: VoxelScratch,
+    cluster_scratch: ClusterScratch,
+    is_inlier: Vec<bool>,
+}
+
+impl Pipeline {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Runs every stage on `points` (any frame; NaN points allowed).
+    ///
+    /// Errors on invalid parameters, an empty cloud or one with no finite
+    /// point. A cloud with nothing inside the pass-through range is not an
+    /// error: it yields an empty detection.
+    pub fn run(&mut self, points: &[[f32; 3]], params: &PipelineParams) -> Result<Detection, PipelineError> {
+        params.validate()?;
+        if points.is_empty() {
+            return Err(PipelineError::EmptyCloud);
+        }
+        let t0 = Instant::now();
+        let bounds = pass_through(points, &params.pass, &mut self.pass);
+        if bounds.is_none() && !points.iter().any(|p| p.iter().all(|v| v.is_finite())) {
+            return Err(PipelineError::NoFinitePoints(points.len()));
+        }
+        let t1 = Instant::now();
+        voxel_grid(&self.pass, bounds, &params.voxel, &mut self.voxel_scratch, &mut self.voxel)?;
+        let t2 = Instant::now();
+        let mut det = Detection { points_in: points.len(), after_pass: self.pass.len(), after_voxel: self.voxel.len(), ..Default::default() };
+        match ransac_plane(&self.voxel, &params.ransac) {
+            Ok(fit) => {
+                det.plane = Some(fit.coefficients);
+                det.plane_inliers = fit.inliers.len();
+                self.is_inlier.clear();
+                self.is_inlier.resize(self.voxel.len(), false);
+                for &i in &fit.inliers {
+                    self.is_inlier[i as usize] = true;
+                }
+                det.obstacle_cloud.reserve(self.voxel.len() - fit.inliers.len());
+                det.obstacle_cloud.extend(self.voxel.iter().zip(&self.is_inlier).filter(|(_, &g)| !g).map(|(p, _)| *p));
+            }
+            // Too few points or no valid plane: keep everything as obstacle points (the safe side).
+            Err(PipelineError::NoPlane(_)) => det.obstacle_cloud.extend_from_slice(&self.voxel),
+            Err(e) => return Err(e),
+        }
+        det.obstacle_points = det.obstacle_cloud.len();
+        let t3 = Instant::now();
+        let found = euclidean_clusters(&det.obstacle_cloud, &params.cluster, &mut self.cluster_scratch)?;
+        det.obstacles = found
+            .oversized
+            .iter()
+            .chain(&found.clusters)
+            .map(|c| Obstacle::from_cluster(&det.obstacle_cloud, c))
+            .collect();
+        det.clusters = found.clusters;
+        det.oversized = found.oversized;
+        let t4 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        det.timings = StageTimes { pass: ms(t0, t1), voxel: ms(t1, t2), ransac: ms(t2, t3), cluster: ms(t3, t4), total: ms(t0, t4) };
+        Ok(det)
+    }
+}
+
+/// Runs the pipeline once with fresh buffers (see [`Pipeline::run`]).
+pub fn run(points: &[[f32; 3]], params: &PipelineParams) -> Result<Detection, PipelineError> {
+    Pipeline::new().run(points, params)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_and_all_nan_clouds_are_errors() {
+        let p = PipelineParams::default();
+        assert_eq!(run(&[], &p).unwrap_err(), PipelineError::EmptyCloud);
+        let e = run(&[[f32::NAN; 3]; 10], &p).unwrap_err();
+        assert_eq!(e, PipelineError::NoFinitePoints(10));
+        assert!(e.to_string().contains("none is finite"));
+    }
+
+    #[test]
+    fn nothing_in_range_is_an_empty_detection() {
+        let d = run(&[[100.0, 0.0, 0.0]], &PipelineParams::default()).unwrap();
+        assert_eq!((d.after_pass, d.after_voxel, d.obstacles.len()), (0, 0, 0));
+    }
+
+    #[test]
+    fn every_bad_parameter_is_named() {
+        let cases: [(fn(&mut PipelineParams), &str); 5] = [
+            (|p| p.voxel.leaf = 0.0, "voxel.leaf"),
+            (|p| p.pass.min = 5.0, "pass.min/max"),
+            (|p| p.cluster.tolerance = -0.1, "cluster.tolerance"),
+            (|p| p.ransac.max_iterations = 0, "ransac.max_iterations"),
+            (|p| p.cluster.min_size = 0, "cluster.min_size"),
+        ];
+        for (edit, name) in cases {
+            let mut p = PipelineParams::default();
+            edit(&mut p);
+            let e = run(&[[1.0, 0.0, 0.0]], &p).unwrap_err();
+            assert!(matches!(&e, PipelineError::Param { name: n, .. } if *n == name), "{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn params_load_from_partial_toml() {
+        let p: PipelineParams = toml::from_str("[voxel]\nleaf = 0.02\n[ransac]\nup_axis = [0.0, -1.0, 0.0]\n").unwrap();
+        assert_eq!(p.voxel.leaf, 0.02);
+        assert_eq!(p.ransac.up_axis, Some([0.0, -1.0, 0.0]));
+        assert_eq!(p.cluster, ClusterParams::default());
+        assert!(toml::from_str::<PipelineParams>("[voxel]\nlef = 1\n").is_err());
+    }
+
+    /// A floor with two boxes on it, in the rover frame (x forward, z up).
+    #[test]
+    fn finds_boxes_on_a_floor() {
+        let mut pts = Vec::new();
+        for i in 0..150 {
+            for j in 0..100 {
+                pts.push([0.5 + i as f32 * 0.02, -1.0 + j as f32 * 0.02, -0.3]);
+            }
+        }
+        for (cx, cy) in [(1.5f32, -0.5f32), (2.5, 0.4)] {
+            for i in 0..10 {
+                for j in 0..10 {
+                    for k in 0..10 {
+                        pts.push([cx + i as f32 * 0.02, cy + j as f32 * 0.02, -0.25 + k as f32 * 0.02]);
+                    }
+                }
+            }
+        }
+        pts.push([f32::NAN, 0.0, 0.0]);
+        let d = run(&pts, &PipelineParams::default()).unwrap();
+        let plane = d.plane.unwrap();
+        assert!(plane[2].abs() > 0.999 && (plane[3] / plane[2] - 0.3).abs() < 0.01, "{plane:?}");
+        assert_eq!(d.clusters.len(), 2, "{:?}", d.obstacles);
+        let near = d.obstacles.iter().map(|o| o.nearest_m).fold(f32::INFINITY, f32::min);
+        assert!((1.5..1.7).contains(&near), "{near}");
+        assert!(d.obstacles.iter().all(|o| o.min[2] > -0.3 && o.max[2] < 0.0));
+    }
+}

@@ -1,10 +1,202 @@
-//! `rover-agent codec`.
+//! `rover-agent codec`: size and single-thread speed of a depth codec on one frame.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use protocol::camera::DepthImage;
+use protocol::depth_codec::{self, sensor_precision_bound_m};
+use protocol::messages::CodecId;
+use serde::Serialize;
 
 /// Arguments of `rover-agent codec`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Input frame: an organized PCD (z becomes 1 mm depth), or raw little-endian
+    /// u16 depth (`.u16`, or `.u16.zst`) with `--size`.
+    #[arg(required_unless_present = "synthetic", conflicts_with = "synthetic")]
+    pub file: Option<PathBuf>,
+    /// Use the deterministic synthetic D435-like frame of this size instead, e.g. 848x480.
+    #[arg(long, value_name = "WxH")]
+    pub synthetic: Option<String>,
+    /// Size of a raw `.u16` input, e.g. 640x480.
+    #[arg(long, value_name = "WxH")]
+    pub size: Option<String>,
+    /// Codec: raw16, lossless, sensor-precision, or zstd-N (zstd level N on raw16, a baseline);
+    /// `all` measures each of raw16, zstd-3, lossless, sensor-precision.
+    #[arg(long, default_value = "lossless")]
+    pub codec: String,
+    /// Timed runs (the medians are reported; at least 20).
+    #[arg(long, default_value_t = 21)]
+    pub runs: usize,
+    /// Print one JSON object per codec instead of a table row.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One measurement, as `--json` prints it.
+#[derive(Debug, Serialize)]
+pub struct Report {
+    pub codec: String,
+    pub frame: String,
+    pub pixels: usize,
+    pub valid: usize,
+    pub bytes: usize,
+    pub bits_per_valid_px: f64,
+    pub encode_ms: f64,
+    pub decode_ms: f64,
+    pub lossless: bool,
+    pub max_abs_error_mm: f64,
+    /// Whether every decoded value met the sensor-precision bound (always true for lossless codecs).
+    pub within_bound: bool,
+}
 
 /// Runs `rover-agent codec`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`codec` is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.runs < 20 {
+        bail!("--runs must be at least 20 (got {})", args.runs);
+    }
+    let (frame, img) = match (&args.synthetic, &args.file) {
+        (Some(s), _) => {
+            let (w, h) = parse_size(s).with_context(|| format!("--synthetic {s}"))?;
+            (format!("synthetic {w}x{h}"), depth_codec::synthetic_frame(w, h, 1))
+        }
+        (None, Some(path)) => (path.display().to_string(), load_frame(path, args.size.as_deref())?),
+        (None, None) => bail!("give a FILE or --synthetic WxH"),
+    };
+    let codecs: Vec<String> = if args.codec == "all" {
+        ["raw16", "zstd-3", "lossless", "sensor-precision"].iter().map(|s| s.to_string()).collect()
+    } else {
+        vec![args.codec.clone()]
+    };
+    for name in codecs {
+        let r = measure(&name, &frame, &img, args.runs)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            println!(
+                "{:<17} {:>8} B {:>6.3} bit/valid px  enc {:>7.3} ms  dec {:>7.3} ms  max err {:>5.1} mm  {}",
+                r.codec, r.bytes, r.bits_per_valid_px, r.encode_ms, r.decode_ms, r.max_abs_error_mm, r.frame
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Parses `WxH`.
+pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("size {s:?} is not WxH"))?;
+    let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
+    depth_codec::checked_pixels(w, h)?;
+    Ok((w, h))
+}
+
+/// Loads a frame for measurement: organized PCD or raw u16 (optionally zstd-compressed).
+pub fn load_frame(path: &Path, size: Option<&str>) -> anyhow::Result<DepthImage> {
+    let name = path.to_string_lossy();
+    if name.ends_with(".pcd") {
+        let src = crate::source::pcd::PcdFrame::read(path)?;
+        return Ok(src.depth);
+    }
+    let size = size
+        .map(String::from)
+        .or_else(|| size_from_name(&name))
+        .with_context(|| format!("{name}: raw depth needs --size WxH (or a name like x.640x480.u16)"))?;
+    let (w, h) = parse_size(&size)?;
+    let data = read_depth16(path, w, h)?;
+    Ok(DepthImage { width: w, height: h, depth_unit_m: 0.001, data })
+}
+
+/// `name.640x480.u16[.zst]` → `640x480`.
+fn size_from_name(name: &str) -> Option<String> {
+    let stem = name.trim_end_matches(".zst").strip_suffix(".u16")?;
+    let last = stem.rsplit('.').next()?;
+    parse_size(last).ok().map(|_| last.to_string())
+}
+
+/// Reads raw row-major little-endian u16 depth of `w`×`h`, zstd-compressed if the name ends in `.zst`.
+pub fn read_depth16(path: &Path, w: u32, h: u32) -> anyhow::Result<Vec<u16>> {
+    let n = depth_codec::checked_pixels(w, h)?;
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = if path.extension().is_some_and(|e| e == "zst") {
+        zstd::bulk::decompress(&bytes, 2 * n + 1).with_context(|| format!("{}: not a zstd stream", path.display()))?
+    } else {
+        bytes
+    };
+    if bytes.len() != 2 * n {
+        bail!("{}: {} bytes of depth, but {w}x{h} needs {}", path.display(), bytes.len(), 2 * n);
+    }
+    Ok(bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Encodes and decodes `img` `runs` times with the named codec and checks the result.
+pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow::Result<Report> {
+    let valid = img.data.iter().filter(|&&v| v != 0).count();
+    let (w, h) = (img.width, img.height);
+    let mut enc_t = Vec::with_capacity(runs);
+    let mut dec_t = Vec::with_capacity(runs);
+    let mut payload = Vec::new();
+    let mut decoded = Vec::new();
+    let lossless;
+    if let Some(level) = name.strip_prefix("zstd-") {
+        let level: i32 = level.parse().with_context(|| format!("codec {name:?}: zstd level"))?;
+        let mut raw = Vec::new();
+        depth_codec::encode(CodecId::Raw16, img, &mut raw)?;
+        let mut cx = zstd::bulk::Compressor::new(level)?;
+        let mut dx = zstd::bulk::Decompressor::new()?;
+        for _ in 0..runs {
+            let t = Instant::now();
+            payload = cx.compress(&raw)?;
+            enc_t.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            let back = dx.decompress(&payload, raw.len())?;
+            decoded = depth_codec::decode(CodecId::Raw16, &back, w, h)?;
+            dec_t.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        lossless = true;
+    } else {
+        let codec = CodecId::from_name(name).with_context(|| {
+            format!("unknown codec {name:?} (raw16, lossless, sensor-precision, zstd-N, all)")
+        })?;
+        for _ in 0..runs {
+            let t = Instant::now();
+            depth_codec::encode(codec, img, &mut payload)?;
+            enc_t.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            decoded = depth_codec::decode(codec, &payload, w, h)?;
+            dec_t.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        lossless = codec.is_lossless();
+    }
+    let unit = img.depth_unit_m as f64;
+    let mut max_err = 0u32;
+    let mut within = true;
+    for (&o, &d) in img.data.iter().zip(&decoded) {
+        let e = (o as i32 - d as i32).unsigned_abs();
+        max_err = max_err.max(e);
+        if (o == 0) != (d == 0) || e as f64 * unit > sensor_precision_bound_m(o as f64 * unit) + 1e-9 {
+            within = false;
+        }
+    }
+    if lossless && decoded != img.data {
+        bail!("codec {name} claims to be lossless but did not round-trip");
+    }
+    Ok(Report {
+        codec: name.to_string(),
+        frame: frame.to_string(),
+        pixels: img.data.len(),
+        valid,
+        bytes: payload.len(),
+        bits_per_valid_px: 8.0 * payload.len() as f64 / valid.max(1) as f64,
+        encode_ms: median(enc_t),
+        decode_ms: median(dec_t),
+        lossless,
+        max_abs_error_mm: max_err as f64 * unit * 1e3,
+        within_bound: within,
+    })
 }

@@ -1,10 +1,141 @@
-//! `rover-agent run`.
+//! `rover-agent run`: stream frames to the station and drive on its commands.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+use crate::drive::{open_backend, DriveBackend, DriveConfig};
+use crate::link::{load_config, run_agent, AgentConfig};
+use crate::source::{FrameSource, Pacing};
 
 /// Arguments of `rover-agent run`.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Rover config (TOML: `[link]`, optional `[drive]` and `[sim]`; see deploy/rover.toml).
+    #[arg(long, default_value = "rover.toml")]
+    pub config: PathBuf,
+    /// Validate the config (including that the TLS files load) and exit.
+    #[arg(long)]
+    pub check_config: bool,
+    /// Frame source: `realsense` (needs the `realsense` feature), `replay FILE`
+    /// (a capture from `rover-agent record`), `sim` (the built-in simulator) or
+    /// `synthetic` (a D435-like test pattern, 848×480 @ 30 fps).
+    #[arg(long, num_args = 1..=2, value_names = ["KIND", "FILE"], default_values = ["realsense"])]
+    pub camera: Vec<String>,
+    /// Replay pacing: real-time or as-fast-as-possible.
+    #[arg(long, default_value = "real-time")]
+    pub pacing: Pacing,
+    /// Drive backend: `log [PATH]` (JSON lines; `-` = stdout, the default),
+    /// `serial [PORT]` (baud from `[drive]` or 115200) or `sim`. Without it the
+    /// `[drive]` table of the config decides.
+    #[arg(long, num_args = 1..=2, value_names = ["KIND", "ARG"])]
+    pub drive: Option<Vec<String>>,
+    /// World for `--camera sim`: a bundled name or a world TOML file.
+    #[arg(long, default_value = "indoor_three")]
+    pub world: String,
+}
+
+/// The `[drive]` and `[sim]` tables of rover.toml (the `[link]` table is [`AgentConfig`]).
+#[derive(Debug, Clone, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Rest {
+    #[serde(default)]
+    drive: Option<DriveConfig>,
+    #[serde(default)]
+    sim: Option<crate::sim::SimConfig>,
+    #[serde(default, rename = "link")]
+    _link: Option<toml::Value>,
+}
+
+fn load(path: &Path) -> anyhow::Result<(AgentConfig, Rest)> {
+    let link = load_config(path)?;
+    let text = std::fs::read_to_string(path).with_context(|| path.display().to_string())?;
+    let rest: Rest = toml::from_str(&text).with_context(|| path.display().to_string())?;
+    link.validate().with_context(|| format!("{}: [link]", path.display()))?;
+    if let Some(d) = &rest.drive {
+        d.validate().with_context(|| format!("{}: [drive]", path.display()))?;
+    }
+    if let Some(s) = &rest.sim {
+        s.validate().with_context(|| format!("{}: [sim]", path.display()))?;
+    }
+    Ok((link, rest))
+}
+
+fn drive_config(args: &Args, rest: &Rest) -> anyhow::Result<DriveConfig> {
+    let Some(d) = &args.drive else {
+        return Ok(rest.drive.clone().unwrap_or(DriveConfig::Log { path: "-".into() }));
+    };
+    let arg = d.get(1).map(PathBuf::from);
+    Ok(match d[0].as_str() {
+        "log" => DriveConfig::Log { path: arg.unwrap_or_else(|| "-".into()) },
+        "serial" => {
+            let baud = match &rest.drive {
+                Some(DriveConfig::Serial { baud, .. }) => *baud,
+                _ => crate::drive::serial::default_baud(),
+            };
+            let port = match (arg, &rest.drive) {
+                (Some(p), _) => p,
+                (None, Some(DriveConfig::Serial { port, .. })) => port.clone(),
+                (None, _) => anyhow::bail!("--drive serial needs a PORT (or [drive] kind = \"serial\" in the config)"),
+            };
+            DriveConfig::Serial { port, baud }
+        }
+        "sim" => DriveConfig::Sim,
+        other => anyhow::bail!("--drive {other:?}: expected log, serial or sim"),
+    })
+}
 
 /// Runs `rover-agent run`.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`run` is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    let (link, rest) = load(&args.config)?;
+    let drive_cfg = drive_config(&args, &rest)?;
+    drive_cfg.validate()?;
+    let kind = args.camera[0].as_str();
+    let file = args.camera.get(1).map(PathBuf::from);
+    let (source, drive): (Box<dyn FrameSource>, Box<dyn DriveBackend>) = match kind {
+        "sim" => {
+            let world = if Path::new(&args.world).exists() {
+                crate::sim::world::World::load(Path::new(&args.world))?
+            } else {
+                crate::sim::world::World::bundled(&args.world)?
+            };
+            let mut cfg = rest.sim.unwrap_or_default();
+            // A rover agent runs against the wall clock: no lock-step with the station.
+            cfg.timing.lockstep = false;
+            cfg.timing.realtime = true;
+            let handle = crate::sim::SharedSim::new(crate::sim::Sim::new(world, cfg)?);
+            let drive: Box<dyn DriveBackend> = match drive_cfg {
+                DriveConfig::Sim => Box::new(crate::drive::sim::SimDrive::new(handle.clone())),
+                other => open_backend(&other)?,
+            };
+            (Box::new(crate::source::sim::SimCamera::new(handle)), drive)
+        }
+        other => {
+            anyhow::ensure!(drive_cfg != DriveConfig::Sim, "--drive sim needs --camera sim (the simulated rover is shared)");
+            let source: Box<dyn FrameSource> = match other {
+                "replay" => {
+                    let f = file.context("--camera replay needs a FILE")?;
+                    Box::new(crate::source::ReplaySource::open(&f, args.pacing).with_context(|| f.display().to_string())?)
+                }
+                "synthetic" => Box::new(crate::source::synthetic::SyntheticSource::new(Default::default())?),
+                "realsense" => anyhow::bail!("--camera realsense: this build has no RealSense source (build with --features realsense on the rover)"),
+                other => anyhow::bail!("--camera {other:?}: expected realsense, replay FILE, sim or synthetic"),
+            };
+            (source, open_backend(&drive_cfg)?)
+        }
+    };
+    if args.check_config {
+        println!("{}: config OK (camera {kind}, drive {})", args.config.display(), drive.name());
+        return Ok(());
+    }
+    let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
+    let summary = rt.block_on(run_agent(link, source, drive, async {
+        let _ = tokio::signal::ctrl_c().await;
+    }))?;
+    eprintln!("{}", serde_json::to_string(&summary)?);
+    Ok(())
 }

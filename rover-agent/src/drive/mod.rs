@@ -4,13 +4,30 @@
 //! the stop-when-commands-stop watchdog) is the sans-IO rover session's job in
 //! `protocol::session`, so every backend gets the same safety logic.
 
-use protocol::messages::Twist;
+pub mod log;
+pub mod serial;
+pub mod sim;
+
+use std::path::PathBuf;
+
+use protocol::messages::{DriveState, SteerReason, Twist};
+use serde::{Deserialize, Serialize};
 
 /// Errors from a drive backend.
 #[derive(Debug, thiserror::Error)]
 pub enum DriveError {
     #[error("drive {backend}: {detail}")]
     Io { backend: &'static str, detail: String },
+}
+
+/// Why the link applies a twist: which command (if any) and the drive state.
+/// Backends that record (the log drive) write it; motors ignore it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ApplyInfo {
+    pub state: Option<DriveState>,
+    pub command_sequence: Option<u64>,
+    pub frame_sequence: Option<u64>,
+    pub reason: Option<SteerReason>,
 }
 
 /// Something that turns a Twist into wheel motion.
@@ -20,4 +37,58 @@ pub trait DriveBackend: Send {
     /// Commands the motors; `now_us` is the rover clock. Called at least at
     /// the command rate, and with [`Twist::STOP`] when the watchdog trips.
     fn apply(&mut self, twist: Twist, now_us: u64) -> Result<(), DriveError>;
+    /// Like [`Self::apply`], with the link's reason for it. The default ignores `info`.
+    fn apply_with(&mut self, twist: Twist, now_us: u64, info: &ApplyInfo) -> Result<(), DriveError> {
+        let _ = info;
+        self.apply(twist, now_us)
+    }
+}
+
+/// Which drive backend `rover-agent run` uses (the `[drive]` table of rover.toml).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum DriveConfig {
+    /// JSON lines of every applied command, flushed per line.
+    Log {
+        /// File to append to; `-` writes to stdout.
+        path: PathBuf,
+    },
+    /// The `V <linear_mps> <angular_radps>` line protocol on a serial port (see [`serial`]).
+    Serial {
+        /// Serial device (e.g. /dev/ttyACM0) or any writable file.
+        port: PathBuf,
+        /// Baud rate, set with `stty` when `port` is a terminal.
+        #[serde(default = "serial::default_baud")]
+        baud: u32,
+    },
+    /// The simulator's kinematic rover (`rover_agent::drive::sim`, when built).
+    Sim,
+}
+
+impl DriveConfig {
+    pub fn validate(&self) -> Result<(), DriveError> {
+        match self {
+            DriveConfig::Log { path } if path.as_os_str().is_empty() => {
+                Err(DriveError::Io { backend: "log", detail: "path must not be empty".into() })
+            }
+            DriveConfig::Serial { baud, .. } if !serial::BAUDS.contains(baud) => {
+                Err(DriveError::Io { backend: "serial", detail: format!("unsupported baud {baud} (one of {:?})", serial::BAUDS) })
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Opens the backend a config names. `sim` is refused here: the simulator's
+/// drive shares state with the simulated camera, so its caller builds both.
+pub fn open_backend(cfg: &DriveConfig) -> Result<Box<dyn DriveBackend>, DriveError> {
+    cfg.validate()?;
+    match cfg {
+        DriveConfig::Log { path } => Ok(Box::new(log::LogDrive::open(path)?)),
+        DriveConfig::Serial { port, baud } => Ok(Box::new(serial::SerialDrive::open(port, *baud)?)),
+        DriveConfig::Sim => Err(DriveError::Io {
+            backend: "sim",
+            detail: "the sim drive comes with the sim camera; use `--camera sim --drive sim`".into(),
+        }),
+    }
 }

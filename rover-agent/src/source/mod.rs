@@ -51,3 +51,37 @@ pub trait FrameSource: Send {
     /// The next frame, or `Ok(None)` at the end of a finite stream.
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError>;
 }
+
+pub mod pcd;
+pub mod sim;
+pub mod synthetic;
+
+pub use crate::recording::ReplaySource;
+
+/// How a finite source (a recording, a PCD sequence) delivers its frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pacing {
+    /// At the recorded pace: `next_frame` waits until the frame's capture time
+    /// (relative to the first frame) has passed on the wall clock.
+    #[default]
+    RealTime,
+    /// Each call returns the next frame at once.
+    AsFastAsPossible,
+    /// One frame per [`FrameSource::next_frame`] call, with no waiting, for
+    /// stepping through a recording by hand; same as `AsFastAsPossible` for
+    /// the source, named so callers can tell the user they are stepping.
+    Stepped,
+}
+
+impl std::str::FromStr for Pacing {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "real-time" | "realtime" => Ok(Pacing::RealTime),
+            "fast" | "as-fast-as-possible" => Ok(Pacing::AsFastAsPossible),
+            "step" | "stepped" => Ok(Pacing::Stepped),
+            _ => Err(format!("pacing {s:?}: use real-time, fast or stepped")),
+        }
+    }
+}

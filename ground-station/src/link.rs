@@ -1,1 +1,0 @@
-//! QUIC link server: pairing, mutual TLS, frame intake, command output.

@@ -1,0 +1,657 @@
+//! QUIC link server: pairing, mutual TLS, frame intake, command output.
+//!
+//! One [`Server`] accepts any number of rovers. Each connection gets:
+//! - a control bi-stream the rover opens first (Hello → HelloReply, then
+//!   telemetry, pings and the command fallback), length-prefixed via `protocol::wire`;
+//! - frames on uni streams, one frame per stream; only the newest fresh frame
+//!   is kept (a capacity-1 slot) and handed to the rover's own
+//!   [`FrameProcessor`] on a blocking thread;
+//! - commands back as datagrams at ≥ 20 Hz (control-stream fallback when
+//!   datagrams are unavailable), decided by `protocol::session::StationSession`.
+//!
+//! The rover's certificate must be issued by the station CA ([`pairing`]) and
+//! name the rover id its Hello claims.
+
+pub mod pairing;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use bytes::Bytes;
+use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMessage, Telemetry};
+use protocol::session::quic::{MonotonicClock, TlsFiles, TransportParams};
+use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
+use protocol::wire;
+use serde::{Deserialize, Serialize};
+use tokio::sync::{broadcast, mpsc, watch};
+use tokio::task::JoinHandle;
+
+use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
+
+/// Errors starting or running the server.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error("tls: {0}")]
+    Tls(#[from] protocol::session::quic::QuicConfigError),
+    #[error("bind {addr}: {detail}")]
+    Bind { addr: SocketAddr, detail: String },
+}
+
+/// Station link configuration (the `[link]` part of `station.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServerConfig {
+    /// UDP address to listen on.
+    #[serde(default = "default_listen")]
+    pub listen: SocketAddr,
+    /// Name shown to rovers in the HelloReply.
+    #[serde(default = "default_station_id")]
+    pub station_id: String,
+    /// The station's certificate, key and CA (from `ground-station pair`).
+    pub tls: TlsFiles,
+    /// Most rovers served at once; further connections are refused.
+    #[serde(default = "default_max_rovers")]
+    pub max_rovers: usize,
+    /// How long a rover may take to open its control stream and send Hello (ms).
+    #[serde(default = "default_handshake_ms")]
+    pub handshake_timeout_ms: u64,
+    #[serde(default)]
+    pub transport: TransportParams,
+    #[serde(default)]
+    pub session: StationSessionConfig,
+}
+
+fn default_listen() -> SocketAddr {
+    "0.0.0.0:4433".parse().expect("literal")
+}
+fn default_station_id() -> String {
+    "station".into()
+}
+fn default_max_rovers() -> usize {
+    16
+}
+fn default_handshake_ms() -> u64 {
+    2000
+}
+
+impl ServerConfig {
+    /// A config with defaults for everything but the TLS files.
+    pub fn new(tls: TlsFiles) -> Self {
+        ServerConfig {
+            listen: default_listen(),
+            station_id: default_station_id(),
+            tls,
+            max_rovers: default_max_rovers(),
+            handshake_timeout_ms: default_handshake_ms(),
+            transport: TransportParams::default(),
+            session: StationSessionConfig::default(),
+        }
+    }
+
+    /// Checks every value, including that the TLS files load.
+    pub fn validate(&self) -> Result<(), LinkError> {
+        if self.station_id.is_empty() {
+            return Err(LinkError::Config("station_id must not be empty".into()));
+        }
+        if !(1..=1024).contains(&self.max_rovers) {
+            return Err(LinkError::Config(format!("max_rovers = {} must be in 1..=1024", self.max_rovers)));
+        }
+        if !(100..=60_000).contains(&self.handshake_timeout_ms) {
+            return Err(LinkError::Config("handshake_timeout_ms must be in 100..=60000".into()));
+        }
+        self.transport.validate()?;
+        self.session.validate().map_err(|e| LinkError::Config(format!("session: {e}")))?;
+        self.tls.validate()?;
+        Ok(())
+    }
+
+    /// Parses TOML text (`what` names the source in errors).
+    pub fn from_toml(text: &str, what: &str) -> Result<Self, LinkError> {
+        toml::from_str(text).map_err(|e| LinkError::Config(format!("{what}: {e}")))
+    }
+}
+
+/// Makes the processor for a newly accepted rover.
+pub type ProcessorFactory = Arc<dyn Fn(&Hello) -> Box<dyn FrameProcessor> + Send + Sync>;
+
+/// One processed frame, as the server saw it (all times in ms).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameRecord {
+    pub rover_id: String,
+    pub frame_sequence: u64,
+    /// Capture → received at the station (None before the clock offset is known).
+    pub capture_to_received_ms: Option<f64>,
+    /// Capture → command issued.
+    pub capture_to_command_ms: Option<f64>,
+    /// Time in the processor.
+    pub processing_ms: f64,
+    /// Received → command issued (queueing + processing).
+    pub received_to_command_ms: f64,
+    pub twist: protocol::messages::Twist,
+    pub reason: protocol::messages::SteerReason,
+    pub obstacles: usize,
+    /// Payload size of the frame (bytes) and its image size.
+    pub payload_bytes: usize,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// What happens on the server, for the demo, tests and logs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum ServerEvent {
+    RoverConnected { rover_id: String, remote: SocketAddr },
+    RoverDisconnected { rover_id: String, reason: String },
+    /// A connection was refused (TLS, Hello, capacity).
+    Refused { remote: SocketAddr, reason: String },
+    FrameProcessed(FrameRecord),
+    /// A frame was not processed: out of order, stale, superseded or broken.
+    FrameSkipped { rover_id: String, frame_sequence: u64, why: String },
+    Telemetry { rover_id: String, telemetry: Telemetry },
+    /// A malformed message from a rover (ignored).
+    Malformed { rover_id: String, detail: String },
+}
+
+/// Counters since the server started.
+#[derive(Debug, Default)]
+pub struct ServerStats {
+    pub connections: AtomicU64,
+    pub refused: AtomicU64,
+    pub frames_received: AtomicU64,
+    pub frames_processed: AtomicU64,
+    pub frames_skipped: AtomicU64,
+    pub commands_sent: AtomicU64,
+    pub malformed: AtomicU64,
+}
+
+/// A running server.
+pub struct Server {
+    local_addr: SocketAddr,
+    endpoint: quinn::Endpoint,
+    events: broadcast::Sender<ServerEvent>,
+    stats: Arc<ServerStats>,
+    stop: watch::Sender<bool>,
+    task: JoinHandle<()>,
+}
+
+struct Shared {
+    config: ServerConfig,
+    factory: ProcessorFactory,
+    events: broadcast::Sender<ServerEvent>,
+    stats: Arc<ServerStats>,
+    clock: MonotonicClock,
+    active: AtomicU64,
+}
+
+impl Server {
+    /// Validates the config, binds and starts accepting rovers.
+    pub async fn start(config: ServerConfig, factory: ProcessorFactory) -> Result<Server, LinkError> {
+        config.validate()?;
+        let qcfg = protocol::session::quic::server_config(&config.tls, &config.transport)?;
+        let endpoint = quinn::Endpoint::server(qcfg, config.listen)
+            .map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
+        let local_addr = endpoint.local_addr().map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
+        let (events, _) = broadcast::channel(1024);
+        let stats = Arc::new(ServerStats::default());
+        let (stop, stop_rx) = watch::channel(false);
+        let shared = Arc::new(Shared {
+            config,
+            factory,
+            events: events.clone(),
+            stats: stats.clone(),
+            clock: MonotonicClock::new(),
+            active: AtomicU64::new(0),
+        });
+        tracing::info!(%local_addr, "station listening");
+        let task = tokio::spawn(accept_loop(endpoint.clone(), shared, stop_rx));
+        Ok(Server { local_addr, endpoint, events, stats, stop, task })
+    }
+
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
+    /// A receiver of everything that happens from now on (lagging receivers lose the oldest).
+    pub fn subscribe(&self) -> broadcast::Receiver<ServerEvent> {
+        self.events.subscribe()
+    }
+
+    pub fn stats(&self) -> &ServerStats {
+        &self.stats
+    }
+
+    /// Closes every connection and stops accepting.
+    pub async fn shutdown(self) {
+        let _ = self.stop.send(true);
+        self.endpoint.close(0u32.into(), b"station shutting down");
+        let _ = self.task.await;
+        self.endpoint.wait_idle().await;
+    }
+}
+
+/// Runs a server until `shutdown` completes.
+pub async fn serve(config: ServerConfig, factory: ProcessorFactory, shutdown: impl Future<Output = ()>) -> Result<(), LinkError> {
+    let server = Server::start(config, factory).await?;
+    shutdown.await;
+    server.shutdown().await;
+    Ok(())
+}
+
+async fn accept_loop(endpoint: quinn::Endpoint, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
+    loop {
+        let incoming = tokio::select! {
+            i = endpoint.accept() => match i { Some(i) => i, None => break },
+            _ = stop.changed() => break,
+        };
+        let remote = incoming.remote_address();
+        if shared.active.load(Ordering::Relaxed) >= shared.config.max_rovers as u64 {
+            incoming.refuse();
+            refuse(&shared, remote, "station at max_rovers".into());
+            continue;
+        }
+        let shared = shared.clone();
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            shared.active.fetch_add(1, Ordering::Relaxed);
+            let r = handle_connection(incoming, &shared, stop).await;
+            shared.active.fetch_sub(1, Ordering::Relaxed);
+            match r {
+                Ok(()) => {}
+                Err(Refusal(reason)) => refuse(&shared, remote, reason),
+            }
+        });
+    }
+}
+
+fn refuse(shared: &Shared, remote: SocketAddr, reason: String) {
+    tracing::warn!(%remote, %reason, "connection refused");
+    shared.stats.refused.fetch_add(1, Ordering::Relaxed);
+    let _ = shared.events.send(ServerEvent::Refused { remote, reason });
+}
+
+struct Refusal(String);
+
+/// Checks the client certificate names `rover_id` (its subjectAltName). The
+/// TLS layer already checked it chains to the station CA.
+fn cert_names_rover(conn: &quinn::Connection, rover_id: &str) -> Result<(), String> {
+    let certs = conn
+        .peer_identity()
+        .and_then(|i| i.downcast::<Vec<rustls::pki_types::CertificateDer<'static>>>().ok())
+        .ok_or("no client certificate")?;
+    let leaf = certs.first().ok_or("empty client certificate chain")?;
+    let ee = webpki::EndEntityCert::try_from(leaf).map_err(|e| format!("client certificate: {e}"))?;
+    let name = rustls::pki_types::ServerName::try_from(rover_id).map_err(|_| format!("rover id {rover_id:?} is not a DNS name"))?;
+    ee.verify_is_valid_for_subject_name(&name)
+        .map_err(|_| format!("client certificate is not issued to rover {rover_id:?}"))
+}
+
+/// Messages from a connection's reader tasks to its main loop.
+enum Inbound {
+    Frame(CloudFrame, u64),
+    Control(RoverMessage),
+    Malformed(String),
+}
+
+async fn read_hello(recv: &mut quinn::RecvStream, reader: &mut wire::FrameReader) -> Result<Hello, String> {
+    let mut buf = [0u8; 4096];
+    loop {
+        if let Some(rec) = reader.next_record().map_err(|e| e.to_string())? {
+            return match wire::decode_rover(&rec).map_err(|e| e.to_string())? {
+                RoverMessage::Hello(h) => Ok(h),
+                _ => Err("first message is not Hello".into()),
+            };
+        }
+        match recv.read(&mut buf).await.map_err(|e| e.to_string())? {
+            Some(n) => reader.push(&buf[..n]),
+            None => return Err("control stream ended before Hello".into()),
+        }
+    }
+}
+
+async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut stop: watch::Receiver<bool>) -> Result<(), Refusal> {
+    let remote = incoming.remote_address();
+    let hs = Duration::from_millis(shared.config.handshake_timeout_ms);
+    let conn = match tokio::time::timeout(hs, incoming).await {
+        Ok(Ok(c)) => c,
+        Ok(Err(e)) => return Err(Refusal(format!("handshake: {e}"))),
+        Err(_) => return Err(Refusal("handshake timed out".into())),
+    };
+    let (mut send, mut recv) = match tokio::time::timeout(hs, conn.accept_bi()).await {
+        Ok(Ok(s)) => s,
+        Ok(Err(e)) => return Err(Refusal(format!("control stream: {e}"))),
+        Err(_) => {
+            conn.close(1u32.into(), b"no control stream");
+            return Err(Refusal("no control stream within the handshake timeout".into()));
+        }
+    };
+    let mut reader = wire::FrameReader::new();
+    let hello = match tokio::time::timeout(hs, read_hello(&mut recv, &mut reader)).await {
+        Ok(Ok(h)) => h,
+        Ok(Err(e)) => {
+            conn.close(2u32.into(), b"bad hello");
+            return Err(Refusal(e));
+        }
+        Err(_) => {
+            conn.close(2u32.into(), b"no hello");
+            return Err(Refusal("no Hello within the handshake timeout".into()));
+        }
+    };
+    let clock = shared.clock;
+    let mut session = StationSession::new(shared.config.session.clone(), clock.now_us()).map_err(|e| Refusal(e.to_string()))?;
+    let mut reply = match cert_names_rover(&conn, &hello.rover_id) {
+        Ok(()) => session.on_hello(hello.clone(), clock.now_us()),
+        Err(reason) => HelloReply::Rejected { reason },
+    };
+    if let HelloReply::Accepted { station_id, .. } = &mut reply {
+        station_id.clone_from(&shared.config.station_id);
+    }
+    let reply_bytes = wire::encode_station(&StationMessage::HelloReply(reply.clone())).expect("small message");
+    let _ = send.write_all(&wire::length_prefixed(&reply_bytes)).await;
+    if let HelloReply::Rejected { reason } = reply {
+        let _ = send.finish();
+        // Give the reply a moment to reach the rover before closing.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        conn.close(3u32.into(), b"rejected");
+        return Err(Refusal(format!("hello from {:?}: {reason}", hello.rover_id)));
+    }
+    let rover_id = hello.rover_id.clone();
+    shared.stats.connections.fetch_add(1, Ordering::Relaxed);
+    tracing::info!(%remote, rover = %rover_id, "rover connected");
+    let _ = shared.events.send(ServerEvent::RoverConnected { rover_id: rover_id.clone(), remote });
+    let reason = run_connection(&conn, send, recv, reader, session, hello, shared, &mut stop).await;
+    tracing::info!(rover = %rover_id, %reason, "rover disconnected");
+    let _ = shared.events.send(ServerEvent::RoverDisconnected { rover_id, reason });
+    Ok(())
+}
+
+/// Output of one processing job on the blocking pool.
+type Job = JoinHandle<(Box<dyn FrameProcessor>, CloudFrame, u64, u64, Result<Decision, ProcessError>)>;
+
+#[allow(clippy::too_many_arguments)]
+async fn run_connection(
+    conn: &quinn::Connection,
+    control_send: quinn::SendStream,
+    mut control_recv: quinn::RecvStream,
+    mut reader: wire::FrameReader,
+    mut session: StationSession,
+    hello: Hello,
+    shared: &Arc<Shared>,
+    stop: &mut watch::Receiver<bool>,
+) -> String {
+    let clock = shared.clock;
+    let rover_id = hello.rover_id.clone();
+    let (in_tx, mut in_rx) = mpsc::channel::<Inbound>(64);
+    // Control-stream writer: bounded; a rover that stops reading loses messages, not the server.
+    let (ctl_tx, mut ctl_rx) = mpsc::channel::<Vec<u8>>(64);
+    let writer = tokio::spawn(async move {
+        let mut send = control_send;
+        while let Some(b) = ctl_rx.recv().await {
+            if send.write_all(&wire::length_prefixed(&b)).await.is_err() {
+                break;
+            }
+        }
+    });
+    // Control-stream reader.
+    let ctl_reader = {
+        let tx = in_tx.clone();
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 8192];
+            loop {
+                loop {
+                    match reader.next_record() {
+                        Ok(Some(rec)) => {
+                            let m = match wire::decode_rover(&rec) {
+                                Ok(m) => Inbound::Control(m),
+                                Err(e) => Inbound::Malformed(format!("control stream: {e}")),
+                            };
+                            if tx.send(m).await.is_err() {
+                                return;
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            // Framing is lost: nothing after this can be trusted.
+                            let _ = tx.send(Inbound::Malformed(format!("control stream framing: {e}"))).await;
+                            return;
+                        }
+                    }
+                }
+                match control_recv.read(&mut buf).await {
+                    Ok(Some(n)) => reader.push(&buf[..n]),
+                    _ => return,
+                }
+            }
+        })
+    };
+    // Frame streams: one task per stream (quinn caps concurrent streams at max_frame_streams).
+    let frames = {
+        let tx = in_tx.clone();
+        let conn = conn.clone();
+        let read_timeout = Duration::from_millis(shared.config.session.max_frame_age_ms);
+        tokio::spawn(async move {
+            while let Ok(mut s) = conn.accept_uni().await {
+                let tx = tx.clone();
+                tokio::spawn(async move {
+                    let m = match tokio::time::timeout(read_timeout, s.read_to_end(wire::MAX_FRAME_MESSAGE)).await {
+                        Ok(Ok(bytes)) => match wire::decode_frame_stream(&bytes) {
+                            Ok(f) => Inbound::Frame(f, clock.now_us()),
+                            Err(e) => Inbound::Malformed(format!("frame stream: {e}")),
+                        },
+                        // A reset stream is the rover dropping a late frame: normal.
+                        Ok(Err(quinn::ReadToEndError::Read(quinn::ReadError::Reset(_)))) => return,
+                        Ok(Err(e)) => Inbound::Malformed(format!("frame stream: {e}")),
+                        Err(_) => {
+                            let _ = s.stop(0u32.into());
+                            return;
+                        }
+                    };
+                    let _ = tx.send(m).await;
+                });
+            }
+        })
+    };
+    let datagrams = {
+        let tx = in_tx.clone();
+        let conn = conn.clone();
+        tokio::spawn(async move {
+            while let Ok(d) = conn.read_datagram().await {
+                let m = match wire::decode_rover(&d) {
+                    Ok(RoverMessage::Hello(_)) | Ok(RoverMessage::Frame(_)) => Inbound::Malformed("datagram: unexpected message kind".into()),
+                    Ok(m) => Inbound::Control(m),
+                    Err(e) => Inbound::Malformed(format!("datagram: {e}")),
+                };
+                if tx.send(m).await.is_err() {
+                    return;
+                }
+            }
+        })
+    };
+    drop(in_tx);
+
+    let send_station = |msg: &StationMessage, prefer_datagram: bool| {
+        let bytes = wire::encode_station(msg).expect("station messages are small");
+        if prefer_datagram && conn.max_datagram_size().is_some_and(|m| m >= bytes.len()) {
+            if conn.send_datagram(Bytes::from(bytes.clone())).is_ok() {
+                return;
+            }
+        }
+        let _ = ctl_tx.try_send(bytes);
+    };
+
+    let mut processor: Option<Box<dyn FrameProcessor>> = Some((shared.factory)(&hello));
+    let mut slot: Option<(CloudFrame, u64)> = None;
+    let mut job: Option<Job> = None;
+    let skip = |seq: u64, why: String| {
+        shared.stats.frames_skipped.fetch_add(1, Ordering::Relaxed);
+        tracing::debug!(rover = %rover_id, seq, %why, "frame skipped");
+        let _ = shared.events.send(ServerEvent::FrameSkipped { rover_id: rover_id.clone(), frame_sequence: seq, why });
+    };
+    let reason = loop {
+        let now = clock.now_us();
+        // Start processing the newest frame if the processor is free.
+        if job.is_none() {
+            if let Some((frame, rx_us)) = slot.take() {
+                if session.still_worth_processing(frame.sequence, frame.capture_us, now) {
+                    let mut p = processor.take().expect("processor is home when no job runs");
+                    let latency_s = session.frame_age_us(frame.capture_us, now).map_or(0.0, |a| a as f32 / 1e6);
+                    let ctx = FrameContext { hello: hello.clone(), latency_s };
+                    job = Some(tokio::task::spawn_blocking(move || {
+                        let start = clock.now_us();
+                        let r = p.process(&frame, &ctx);
+                        (p, frame, rx_us, start, r)
+                    }));
+                } else {
+                    skip(frame.sequence, "stale by the time the processor was free".into());
+                }
+            }
+        }
+        if let Some(cmd) = session.poll_command(now) {
+            send_station(&StationMessage::Steer(cmd), true);
+            shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
+        }
+        if let Some(p) = session.poll_ping(now) {
+            send_station(&StationMessage::Ping(p), true);
+        }
+        let wake = session.next_command_us().min(session.clock().next_ping_us()).max(now + 1000);
+        let job_done = async {
+            match job.as_mut() {
+                Some(j) => j.await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            _ = stop.changed() => break "station shutting down".to_string(),
+            e = conn.closed() => break e.to_string(),
+            _ = tokio::time::sleep_until(tokio::time::Instant::from_std(clock.instant_at(wake))) => {}
+            r = job_done => {
+                job = None;
+                let (p, frame, rx_us, start_us, result) = match r {
+                    Ok(v) => v,
+                    Err(e) => break format!("processor panicked: {e}"),
+                };
+                processor = Some(p);
+                let now = clock.now_us();
+                match result {
+                    Ok(d) => {
+                        shared.stats.frames_processed.fetch_add(1, Ordering::Relaxed);
+                        let issued = session.on_decision(frame.sequence, rx_us, d.twist, d.reason, d.obstacles as u32, now);
+                        if let Some((timing, cmd)) = &issued {
+                            // Timing first, then the command; the rover accounts latency
+                            // whichever arrives first.
+                            send_station(&StationMessage::FrameTiming(*timing), true);
+                            send_station(&StationMessage::Steer(cmd.clone()), true);
+                            shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
+                        }
+                        let capture_local = session.clock().to_local(frame.capture_us);
+                        let ms = |us: u64| us as f64 / 1000.0;
+                        let rec = FrameRecord {
+                            rover_id: rover_id.clone(),
+                            frame_sequence: frame.sequence,
+                            capture_to_received_ms: capture_local.map(|c| ms(rx_us.saturating_sub(c))),
+                            capture_to_command_ms: capture_local.map(|c| ms(now.saturating_sub(c))),
+                            processing_ms: ms(now.saturating_sub(start_us)),
+                            received_to_command_ms: ms(now.saturating_sub(rx_us)),
+                            twist: d.twist,
+                            reason: d.reason,
+                            obstacles: d.obstacles,
+                            payload_bytes: frame.payload.len(),
+                            width: frame.width,
+                            height: frame.height,
+                        };
+                        tracing::debug!(rover = %rover_id, seq = frame.sequence, processing_ms = rec.processing_ms,
+                            capture_to_command_ms = ?rec.capture_to_command_ms, reason = ?d.reason, "frame processed");
+                        let _ = shared.events.send(ServerEvent::FrameProcessed(rec));
+                    }
+                    Err(e) => {
+                        // Unreadable frame: command a stop answering it rather than repeat an old decision.
+                        tracing::warn!(rover = %rover_id, seq = frame.sequence, error = %e, "processing failed");
+                        let _ = session.on_decision(frame.sequence, rx_us, protocol::messages::Twist::STOP,
+                            protocol::messages::SteerReason::NoGround, 0, now);
+                        skip(frame.sequence, format!("processing failed: {e}"));
+                    }
+                }
+            }
+            m = in_rx.recv() => {
+                let Some(m) = m else { break "connection tasks ended".to_string() };
+                let now = clock.now_us();
+                match m {
+                    Inbound::Frame(frame, rx_us) => {
+                        shared.stats.frames_received.fetch_add(1, Ordering::Relaxed);
+                        match session.on_frame(&frame, now) {
+                            FrameVerdict::Process => {
+                                if let Some((old, _)) = slot.replace((frame, rx_us)) {
+                                    skip(old.sequence, "superseded by a newer frame".into());
+                                }
+                            }
+                            v => skip(frame.sequence, format!("{v:?}")),
+                        }
+                    }
+                    Inbound::Control(RoverMessage::Ping(p)) => send_station(&StationMessage::Pong(answer_ping(p, now)), true),
+                    Inbound::Control(RoverMessage::Pong(p)) => {
+                        if let Err(e) = session.on_pong(p, now) {
+                            tracing::debug!(rover = %rover_id, error = %e, "pong ignored");
+                        }
+                    }
+                    Inbound::Control(RoverMessage::Telemetry(t)) => {
+                        if let Some(l) = t.last_latency {
+                            tracing::debug!(rover = %rover_id, frame = l.frame_sequence,
+                                capture_to_applied_ms = l.command_applied_us.saturating_sub(l.capture_us) as f64 / 1000.0,
+                                "rover latency");
+                        }
+                        let _ = shared.events.send(ServerEvent::Telemetry { rover_id: rover_id.clone(), telemetry: t });
+                    }
+                    Inbound::Control(other) => {
+                        let kind = match other { RoverMessage::Hello(_) => "duplicate Hello", _ => "frame on the control stream" };
+                        if malformed(&mut session, shared, &rover_id, kind.into(), now) {
+                            break "too many malformed messages".into();
+                        }
+                    }
+                    Inbound::Malformed(detail) => {
+                        if malformed(&mut session, shared, &rover_id, detail, now) {
+                            break "too many malformed messages".into();
+                        }
+                    }
+                }
+            }
+        }
+    };
+    conn.close(0u32.into(), reason.as_bytes());
+    for t in [writer, ctl_reader, frames, datagrams] {
+        t.abort();
+    }
+    if let Some(j) = job {
+        // Let the processor finish on its thread; nothing waits for it.
+        drop(j);
+    }
+    reason
+}
+
+fn malformed(session: &mut StationSession, shared: &Shared, rover_id: &str, detail: String, now: u64) -> bool {
+    shared.stats.malformed.fetch_add(1, Ordering::Relaxed);
+    tracing::debug!(rover = %rover_id, %detail, "malformed message");
+    let _ = shared.events.send(ServerEvent::Malformed { rover_id: rover_id.to_string(), detail });
+    session.on_malformed(now)
+}
+
+/// Reads the `[link]` table of a `station.toml` as a [`ServerConfig`]; other
+/// tables (pipeline, planner) belong to their own modules. Relative TLS paths
+/// are taken relative to the config file's directory.
+pub fn load_config(path: &Path) -> Result<ServerConfig, LinkError> {
+    let err = |e: String| LinkError::Config(format!("{}: {e}", path.display()));
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    let table: toml::Table = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
+    let link = table.get("link").cloned().ok_or_else(|| err("no [link] table".into()))?;
+    let mut cfg: ServerConfig = link.try_into().map_err(|e: toml::de::Error| err(format!("[link]: {e}")))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    for p in [&mut cfg.tls.ca_cert, &mut cfg.tls.cert, &mut cfg.tls.key] {
+        if p.is_relative() {
+            *p = base.join(&*p);
+        }
+    }
+    Ok(cfg)
+}

@@ -1,0 +1,350 @@
+//! RANSAC ground-plane fit (PCL `SACSegmentation` with `SACMODEL_PLANE`,
+//! `SAC_RANSAC` and `setOptimizeCoefficients(true)`), with an optional prior
+//! on the plane's normal like `SACMODEL_PERPENDICULAR_PLANE`.
+
+use nalgebra::{Matrix3, SymmetricEigen};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::PipelineError;
+
+/// Parameters of [`ransac_plane`].
+///
+/// Defaults suit a D435 on a rover in the rover frame: 2 cm inlier band (the
+/// D435's depth noise at 2 m is ~1–2 cm), ground normal within 15° of +z.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RansacParams {
+    /// Inlier band: points closer than this to the plane (m) are ground. Must be > 0 and finite.
+    pub distance: f32,
+    /// Upper bound on RANSAC trials. Must be ≥ 1.
+    pub max_iterations: u32,
+    /// Wanted probability of drawing at least one outlier-free sample; sets the
+    /// adaptive trial count `log(1-p) / log(1 - w³)` (PCL). Must be in (0, 1).
+    pub probability: f64,
+    /// Refit the plane by least squares on the inliers and reselect them (PCL `setOptimizeCoefficients`).
+    pub refine: bool,
+    /// If set, only planes whose normal is within `max_tilt_deg` of this axis
+    /// (either direction) are accepted. Need not be unit length, must not be zero.
+    pub up_axis: Option<[f32; 3]>,
+    /// Largest accepted angle between the normal and `up_axis` (degrees), in (0, 90].
+    pub max_tilt_deg: f32,
+    /// Seed of the sample generator (ChaCha8): same seed and input → same plane.
+    pub seed: u64,
+}
+
+impl Default for RansacParams {
+    fn default() -> Self {
+        RansacParams {
+            distance: 0.02,
+            max_iterations: 1000,
+            probability: 0.99,
+            refine: true,
+            up_axis: Some([0.0, 0.0, 1.0]),
+            max_tilt_deg: 15.0,
+            seed: 0,
+        }
+    }
+}
+
+impl RansacParams {
+    /// Checks every field's range (see the field docs).
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        if !(self.distance.is_finite() && self.distance > 0.0) {
+            return Err(PipelineError::param("ransac.distance", format!("must be > 0 and finite, got {}", self.distance)));
+        }
+        if self.max_iterations == 0 {
+            return Err(PipelineError::param("ransac.max_iterations", "must be at least 1, got 0".into()));
+        }
+        if !(self.probability > 0.0 && self.probability < 1.0) {
+            return Err(PipelineError::param("ransac.probability", format!("must be in (0, 1), got {}", self.probability)));
+        }
+        if let Some(a) = self.up_axis {
+            let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+            if !(n.is_finite() && n > 0.0) {
+                return Err(PipelineError::param("ransac.up_axis", format!("must be a non-zero finite vector, got {a:?}")));
+            }
+            if !(self.max_tilt_deg > 0.0 && self.max_tilt_deg <= 90.0) {
+                return Err(PipelineError::param("ransac.max_tilt_deg", format!("must be in (0, 90], got {}", self.max_tilt_deg)));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A fitted plane `a·x + b·y + c·z + d = 0` (unit normal) and its inliers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlaneFit {
+    pub coefficients: [f32; 4],
+    /// Indices of the points within `distance` of the plane, ascending.
+    pub inliers: Vec<u32>,
+    /// RANSAC trials run.
+    pub iterations: u32,
+}
+
+/// Fits the dominant plane of `points` (finite) by RANSAC.
+///
+/// Follows PCL 1.13's `RandomSampleConsensus::computeModel`: three distinct
+/// random points per trial (collinear samples redrawn), a trial counts the
+/// points with `|n·p + d| < distance`, the trial count adapts to the best
+/// inlier ratio, then (if `refine`) the normal becomes the smallest
+/// eigenvector of the inliers' covariance and the inliers are reselected.
+/// Errors when there are fewer than 3 points or no valid plane was found.
+pub fn ransac_plane(points: &[[f32; 3]], params: &RansacParams) -> Result<PlaneFit, PipelineError> {
+    params.validate()?;
+    let n = points.len();
+    if n < 3 {
+        return Err(PipelineError::NoPlane(format!("{n} points, a plane needs 3")));
+    }
+    if n > u32::MAX as usize {
+        return Err(PipelineError::TooManyPoints(n));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+    let axis = params.up_axis.map(|a| {
+        let l = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+        [a[0] / l, a[1] / l, a[2] / l]
+    });
+    let cos_tilt = params.max_tilt_deg.to_radians().cos();
+    let soa = Soa::new(points);
+    let thr = params.distance;
+
+    let log_probability = (1.0 - params.probability).ln();
+    let one_over_n = 1.0 / n as f64;
+    let max_skip = params.max_iterations.saturating_mul(10);
+    let (mut iterations, mut skipped) = (0u32, 0u32);
+    let mut k = f64::MAX;
+    let mut best: Option<([f32; 4], usize)> = None;
+    loop {
+        let Some(sample) = draw_sample(points, &mut rng) else { break };
+        let Some(model) = plane_through(sample) else {
+            skipped += 1;
+            if skipped < max_skip {
+                continue;
+            }
+            break;
+        };
+        // A plane outside the prior counts as a trial with no inliers (PCL's perpendicular-plane model).
+        let valid = axis.map_or(true, |a| (model[0] * a[0] + model[1] * a[1] + model[2] * a[2]).abs() >= cos_tilt);
+        let count = if valid { soa.count_within(&model, thr) } else { 0 };
+        if count > best.map_or(0, |b| b.1) {
+            best = Some((model, count));
+            let w = count as f64 * one_over_n;
+            let p_outliers = (1.0 - w.powi(3)).clamp(f64::EPSILON, 1.0 - f64::EPSILON);
+            k = log_probability / p_outliers.ln();
+        }
+        iterations += 1;
+        if iterations as f64 > k || iterations > params.max_iterations {
+            break;
+        }
+    }
+    let Some((mut model, _)) = best else {
+        return Err(PipelineError::NoPlane(format!("no valid plane in {iterations} trials over {n} points")));
+    };
+    let mut inliers = Vec::new();
+    soa.select_within(&model, thr, &mut inliers);
+    if params.refine && inliers.len() >= 3 {
+        if let Some(refined) = refit(points, &inliers, model) {
+            model = refined;
+            soa.select_within(&model, thr, &mut inliers);
+        }
+    }
+    Ok(PlaneFit { coefficients: model, inliers, iterations })
+}
+
+/// Three distinct random indices whose points span a triangle (PCL `isSampleGood`),
+/// retried up to 1000 times like PCL's `max_sample_checks_`.
+fn draw_sample<'a>(points: &'a [[f32; 3]], rng: &mut ChaCha8Rng) -> Option<[&'a [f32; 3]; 3]> {
+    let n = points.len();
+    for _ in 0..1000 {
+        let a = rng.gen_range(0..n);
+        let b = rng.gen_range(0..n);
+        let c = rng.gen_range(0..n);
+        if a == b || b == c || a == c {
+            continue;
+        }
+        let s = [&points[a], &points[b], &points[c]];
+        if plane_through(s).is_some() {
+            return Some(s);
+        }
+    }
+    None
+}
+
+/// The plane through three points (unit normal), `None` when they are (nearly) collinear.
+fn plane_through(s: [&[f32; 3]; 3]) -> Option<[f32; 4]> {
+    let u = [s[1][0] - s[0][0], s[1][1] - s[0][1], s[1][2] - s[0][2]];
+    let v = [s[2][0] - s[0][0], s[2][1] - s[0][1], s[2][2] - s[0][2]];
+    let c = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+    let norm = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
+    // Eigen's float dummy_precision, PCL's collinearity threshold.
+    if !(norm >= 1e-5) {
+        return None;
+    }
+    let nrm = [c[0] / norm, c[1] / norm, c[2] / norm];
+    Some([nrm[0], nrm[1], nrm[2], -(nrm[0] * s[0][0] + nrm[1] * s[0][1] + nrm[2] * s[0][2])])
+}
+
+/// Least-squares plane of the inliers: normal = eigenvector of the smallest
+/// eigenvalue of their covariance, oriented like `prev`'s normal.
+fn refit(points: &[[f32; 3]], inliers: &[u32], prev: [f32; 4]) -> Option<[f32; 4]> {
+    let m = inliers.len() as f64;
+    let mut c = [0f64; 3];
+    for &i in inliers {
+        let p = points[i as usize];
+        for k in 0..3 {
+            c[k] += p[k] as f64;
+        }
+    }
+    let c = [c[0] / m, c[1] / m, c[2] / m];
+    let mut cov = Matrix3::<f64>::zeros();
+    for &i in inliers {
+        let p = points[i as usize];
+        let d = [p[0] as f64 - c[0], p[1] as f64 - c[1], p[2] as f64 - c[2]];
+        for r in 0..3 {
+            for q in r..3 {
+                cov[(r, q)] += d[r] * d[q];
+            }
+        }
+    }
+    for r in 0..3 {
+        for q in 0..r {
+            cov[(r, q)] = cov[(q, r)];
+        }
+    }
+    let eig = SymmetricEigen::new(cov);
+    let (imin, _) = eig.eigenvalues.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    let mut nrm = [eig.eigenvectors[(0, imin)], eig.eigenvectors[(1, imin)], eig.eigenvectors[(2, imin)]];
+    let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
+    if !(len.is_finite() && len > 0.0) {
+        return None;
+    }
+    let dot = nrm[0] * prev[0] as f64 + nrm[1] * prev[1] as f64 + nrm[2] * prev[2] as f64;
+    let sign = if dot < 0.0 { -1.0 } else { 1.0 } / len;
+    nrm = [nrm[0] * sign, nrm[1] * sign, nrm[2] * sign];
+    let d = -(nrm[0] * c[0] + nrm[1] * c[1] + nrm[2] * c[2]);
+    Some([nrm[0] as f32, nrm[1] as f32, nrm[2] as f32, d as f32])
+}
+
+/// The points as three coordinate arrays, so the inlier count vectorises.
+struct Soa {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+}
+
+impl Soa {
+    fn new(points: &[[f32; 3]]) -> Soa {
+        Soa { x: points.iter().map(|p| p[0]).collect(), y: points.iter().map(|p| p[1]).collect(), z: points.iter().map(|p| p[2]).collect() }
+    }
+
+    fn count_within(&self, m: &[f32; 4], thr: f32) -> usize {
+        let mut count = 0usize;
+        // Fixed-width chunks with per-lane counters let the compiler emit SIMD
+        // compares on whatever the target has (SSE2 at least), no dispatch needed.
+        const L: usize = 16;
+        let n = self.x.len() / L * L;
+        let mut lanes = [0u32; L];
+        for ((xs, ys), zs) in self.x[..n].chunks_exact(L).zip(self.y[..n].chunks_exact(L)).zip(self.z[..n].chunks_exact(L)) {
+            for l in 0..L {
+                let d = (m[0] * xs[l] + m[1] * ys[l] + m[2] * zs[l] + m[3]).abs();
+                lanes[l] += (d < thr) as u32;
+            }
+        }
+        count += lanes.iter().map(|&c| c as usize).sum::<usize>();
+        for i in n..self.x.len() {
+            let d = (m[0] * self.x[i] + m[1] * self.y[i] + m[2] * self.z[i] + m[3]).abs();
+            count += (d < thr) as usize;
+        }
+        count
+    }
+
+    fn select_within(&self, m: &[f32; 4], thr: f32, out: &mut Vec<u32>) {
+        out.clear();
+        for i in 0..self.x.len() {
+            let d = (m[0] * self.x[i] + m[1] * self.y[i] + m[2] * self.z[i] + m[3]).abs();
+            if d < thr {
+                out.push(i as u32);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A tilted 1×1 m plane z = 0.1x + 0.5 on a 2 cm grid plus a box of clutter above it.
+    fn scene() -> Vec<[f32; 3]> {
+        let mut pts = Vec::new();
+        for i in 0..50 {
+            for j in 0..50 {
+                let (x, y) = (i as f32 * 0.02, j as f32 * 0.02);
+                pts.push([x, y, 0.1 * x + 0.5]);
+            }
+        }
+        for i in 0..10 {
+            for j in 0..10 {
+                for k in 0..10 {
+                    pts.push([0.3 + i as f32 * 0.02, 0.3 + j as f32 * 0.02, 0.8 + k as f32 * 0.02]);
+                }
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn finds_the_plane_and_its_inliers() {
+        let pts = scene();
+        let fit = ransac_plane(&pts, &RansacParams { up_axis: None, ..Default::default() }).unwrap();
+        let want = {
+            let l = (0.01f32 + 1.0).sqrt();
+            [-0.1 / l, 0.0, 1.0 / l, -0.5 / l]
+        };
+        let s = fit.coefficients[2].signum();
+        for k in 0..4 {
+            assert!((fit.coefficients[k] * s - want[k]).abs() < 1e-4, "{:?} vs {want:?}", fit.coefficients);
+        }
+        assert_eq!(fit.inliers.len(), 2500);
+        assert!(fit.inliers.iter().all(|&i| i < 2500));
+    }
+
+    #[test]
+    fn axis_prior_rejects_walls() {
+        // A big wall x = 0 and a smaller floor z = 0: without a prior RANSAC takes the wall.
+        let mut pts = Vec::new();
+        for i in 0..60 {
+            for j in 0..60 {
+                pts.push([0.0, i as f32 * 0.02, j as f32 * 0.02 + 0.1]);
+            }
+        }
+        for i in 0..40 {
+            for j in 0..40 {
+                pts.push([0.1 + i as f32 * 0.02, j as f32 * 0.02, 0.0]);
+            }
+        }
+        let free = ransac_plane(&pts, &RansacParams { up_axis: None, ..Default::default() }).unwrap();
+        assert!(free.coefficients[0].abs() > 0.99, "{:?}", free.coefficients);
+        let floor = ransac_plane(&pts, &RansacParams::default()).unwrap();
+        assert!(floor.coefficients[2].abs() > 0.99, "{:?}", floor.coefficients);
+        assert_eq!(floor.inliers.len(), 1600);
+    }
+
+    #[test]
+    fn same_seed_same_plane() {
+        let pts = scene();
+        let p = RansacParams { seed: 7, up_axis: None, refine: false, ..Default::default() };
+        assert_eq!(ransac_plane(&pts, &p).unwrap(), ransac_plane(&pts, &p).unwrap());
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        assert!(matches!(ransac_plane(&[[0.0; 3]; 2], &RansacParams::default()), Err(PipelineError::NoPlane(_))));
+        let line: Vec<[f32; 3]> = (0..100).map(|i| [i as f32, 0.0, 0.0]).collect();
+        assert!(matches!(ransac_plane(&line, &RansacParams::default()), Err(PipelineError::NoPlane(_))));
+        let e = RansacParams { max_iterations: 0, ..Default::default() }.validate().unwrap_err();
+        assert!(e.to_string().contains("max_iterations"), "{e}");
+        assert!(RansacParams { distance: -1.0, ..Default::default() }.validate().is_err());
+        assert!(RansacParams { up_axis: Some([0.0; 3]), ..Default::default() }.validate().is_err());
+    }
+}

@@ -1,1 +1,0 @@
-//! Sans-IO link session state machines, driven by an injected clock.

@@ -1,1 +1,0 @@
-//! QUIC link client: connects to the station, streams frames, applies commands.

@@ -1,0 +1,709 @@
+//! QUIC link client: connects to the station, streams frames, applies commands.
+//!
+//! [`run_agent`] wires three parts around the sans-IO
+//! [`RoverSession`](protocol::session::RoverSession), which makes every decision:
+//! - a **source thread** pulls frames from the blocking [`FrameSource`] and
+//!   publishes only the newest (a `watch` slot: latest frame wins);
+//! - a **drive thread** applies the session's [`DriveOutput`] to the
+//!   [`DriveBackend`] through a latest-value slot (a slow backend never
+//!   delays a stop behind older twists);
+//! - the **async loop** dials (backoff forever), sends one frame at a time on
+//!   its own uni stream (reset when past its deadline), receives commands as
+//!   datagrams or on the control stream, answers pings and sends telemetry.
+//!
+//! Frames are stamped with the agent's clock when the source hands them over
+//! (a replay's recorded times say nothing about staleness now).
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::Path;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
+
+use bytes::Bytes;
+use protocol::messages::{
+    CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
+};
+use protocol::session::quic::{MonotonicClock, TlsFiles, TransportParams};
+use protocol::session::{answer_ping, DriveOutput, FrameAction, RoverSession, RoverSessionConfig};
+use protocol::wire;
+use serde::{Deserialize, Serialize};
+use tokio::sync::{mpsc, oneshot, watch};
+
+use crate::drive::{ApplyInfo, DriveBackend};
+use crate::source::{Frame, FrameSource, SourceError};
+
+/// Errors that end [`run_agent`] (link failures never do: it reconnects).
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error("tls: {0}")]
+    Tls(#[from] protocol::session::quic::QuicConfigError),
+    #[error("source: {0}")]
+    Source(#[from] SourceError),
+    #[error("endpoint: {0}")]
+    Endpoint(String),
+}
+
+/// Link configuration of the agent (the `[link]` table of `rover.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    /// This rover's id; must match the name in its certificate.
+    pub rover_id: String,
+    /// The station's UDP address.
+    #[serde(default = "default_station")]
+    pub station: SocketAddr,
+    /// The name in the station's certificate (checked against the CA).
+    #[serde(default = "default_server_name")]
+    pub server_name: String,
+    /// This rover's certificate and key, and the station CA (from `ground-station pair`).
+    pub tls: TlsFiles,
+    /// Codecs offered to the station, preferred first.
+    #[serde(default = "default_codecs")]
+    pub codecs: Vec<CodecId>,
+    /// Re-apply the current twist to the drive at least this often (ms), so a
+    /// motor controller with its own timeout keeps moving.
+    #[serde(default = "default_drive_interval")]
+    pub drive_interval_ms: u64,
+    #[serde(default)]
+    pub transport: TransportParams,
+    #[serde(default)]
+    pub session: RoverSessionConfig,
+}
+
+fn default_station() -> SocketAddr {
+    "127.0.0.1:4433".parse().expect("literal")
+}
+fn default_server_name() -> String {
+    "station".into()
+}
+fn default_codecs() -> Vec<CodecId> {
+    vec![CodecId::DepthLossless, CodecId::DepthSensorPrecision, CodecId::Raw16]
+}
+fn default_drive_interval() -> u64 {
+    50
+}
+
+impl AgentConfig {
+    /// Defaults for everything but identity and files.
+    pub fn new(rover_id: &str, station: SocketAddr, tls: TlsFiles) -> Self {
+        AgentConfig {
+            rover_id: rover_id.into(),
+            station,
+            server_name: default_server_name(),
+            tls,
+            codecs: default_codecs(),
+            drive_interval_ms: default_drive_interval(),
+            transport: TransportParams::default(),
+            session: RoverSessionConfig::default(),
+        }
+    }
+
+    /// Checks every value, including that the TLS files load.
+    pub fn validate(&self) -> Result<(), AgentError> {
+        if self.rover_id.is_empty() || self.rover_id.len() > 63 {
+            return Err(AgentError::Config("rover_id must be 1..=63 characters".into()));
+        }
+        if rustls::pki_types::ServerName::try_from(self.server_name.as_str()).is_err() {
+            return Err(AgentError::Config(format!("server_name {:?} is not a DNS name", self.server_name)));
+        }
+        if self.codecs.is_empty() {
+            return Err(AgentError::Config("codecs must not be empty".into()));
+        }
+        if self.codecs.contains(&CodecId::QuantizedPoints) {
+            return Err(AgentError::Config("codecs: quantized-points is for unorganized clouds, not depth frames".into()));
+        }
+        if !(5..=100).contains(&self.drive_interval_ms) {
+            return Err(AgentError::Config("drive_interval_ms must be in 5..=100".into()));
+        }
+        self.transport.validate()?;
+        self.session.validate().map_err(|e| AgentError::Config(format!("session: {e}")))?;
+        self.tls.validate()?;
+        Ok(())
+    }
+}
+
+/// Reads the `[link]` table of a rover.toml; relative TLS paths are resolved
+/// against the file's directory. Other tables are left to their owners.
+pub fn load_config(path: &Path) -> Result<AgentConfig, AgentError> {
+    let text = std::fs::read_to_string(path).map_err(|e| AgentError::Config(format!("{}: {e}", path.display())))?;
+    let table: toml::Table = toml::from_str(&text).map_err(|e| AgentError::Config(format!("{}: {e}", path.display())))?;
+    let link = table.get("link").cloned().ok_or_else(|| AgentError::Config(format!("{}: no [link] table", path.display())))?;
+    let mut cfg: AgentConfig = link.try_into().map_err(|e| AgentError::Config(format!("{}: [link]: {e}", path.display())))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    for p in [&mut cfg.tls.ca_cert, &mut cfg.tls.cert, &mut cfg.tls.key] {
+        if p.is_relative() {
+            *p = base.join(&*p);
+        }
+    }
+    Ok(cfg)
+}
+
+/// What happened during [`run_agent`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RunSummary {
+    pub frames_captured: u64,
+    pub frames_sent: u64,
+    /// Frames replaced by a newer one before they could be sent.
+    pub frames_dropped: u64,
+    /// Frames whose stream was reset past the deadline.
+    pub frames_reset: u64,
+    pub commands_applied: u64,
+    pub commands_rejected: u64,
+    /// Successful handshakes.
+    pub connections: u64,
+    pub connect_failures: u64,
+    /// Degradation level at the end (0 = full quality) and the highest used.
+    pub final_level: usize,
+    pub max_level: usize,
+    /// True if the run ended because the source ran out of frames.
+    pub source_ended: bool,
+    pub last_latency: Option<FrameLatency>,
+}
+
+/// A frame as the source thread hands it over, stamped on the agent clock.
+struct Captured {
+    frame: Frame,
+    at_us: u64,
+}
+
+/// Latest-value slot between the async loop and the drive thread.
+struct DriveSlot {
+    value: Mutex<(Option<(DriveOutput, u64)>, bool)>,
+    ready: Condvar,
+}
+
+impl DriveSlot {
+    fn put(&self, out: DriveOutput, now_us: u64) {
+        let mut v = self.value.lock().expect("drive slot poisoned");
+        v.0 = Some((out, now_us));
+        self.ready.notify_one();
+    }
+    fn close(&self) {
+        self.value.lock().expect("drive slot poisoned").1 = true;
+        self.ready.notify_one();
+    }
+}
+
+fn spawn_drive(mut drive: Box<dyn DriveBackend>) -> (Arc<DriveSlot>, std::thread::JoinHandle<()>) {
+    let slot = Arc::new(DriveSlot { value: Mutex::new((None, false)), ready: Condvar::new() });
+    let s = slot.clone();
+    let h = std::thread::Builder::new()
+        .name("drive".into())
+        .spawn(move || loop {
+            let (item, closed) = {
+                let mut v = s.value.lock().expect("drive slot poisoned");
+                while v.0.is_none() && !v.1 {
+                    v = s.ready.wait(v).expect("drive slot poisoned");
+                }
+                (v.0.take(), v.1)
+            };
+            if let Some((out, now)) = item {
+                let info = ApplyInfo {
+                    state: Some(out.state),
+                    command_sequence: out.command_sequence,
+                    frame_sequence: out.frame_sequence,
+                    reason: out.reason,
+                };
+                if let Err(e) = drive.apply_with(out.twist, now, &info) {
+                    tracing::error!(backend = drive.name(), error = %e, "drive failed");
+                }
+            }
+            if closed {
+                return;
+            }
+        })
+        .expect("spawn drive thread");
+    (slot, h)
+}
+
+enum SourceEvent {
+    Ended,
+    Failed(SourceError),
+}
+
+fn spawn_source(
+    mut source: Box<dyn FrameSource>,
+    clock: MonotonicClock,
+    tx: watch::Sender<Option<Arc<Captured>>>,
+    events: mpsc::UnboundedSender<SourceEvent>,
+    stop: Arc<AtomicBool>,
+) {
+    std::thread::Builder::new()
+        .name("source".into())
+        .spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                match source.next_frame() {
+                    Ok(Some(frame)) => {
+                        let at_us = clock.now_us();
+                        if tx.send(Some(Arc::new(Captured { frame, at_us }))).is_err() {
+                            return;
+                        }
+                    }
+                    Ok(None) => {
+                        let _ = events.send(SourceEvent::Ended);
+                        return;
+                    }
+                    // The session's camera-stall timer stops the rover; keep asking.
+                    Err(SourceError::Stalled { timeout_ms, detail }) => {
+                        tracing::warn!(timeout_ms, %detail, "camera stalled");
+                    }
+                    Err(e) => {
+                        let _ = events.send(SourceEvent::Failed(e));
+                        return;
+                    }
+                }
+            }
+        })
+        .expect("spawn source thread");
+}
+
+/// Events from one connection's tasks, tagged with its generation.
+enum LinkEvent {
+    Station(StationMessage),
+    Malformed(String),
+    Closed(String),
+    FrameDone { seq: u64, ok: Result<(), String> },
+    /// A written frame was not acknowledged by its deadline and was reset.
+    FrameExpired { seq: u64 },
+}
+
+struct Dialed {
+    conn: quinn::Connection,
+    send: quinn::SendStream,
+    recv: quinn::RecvStream,
+    reader: wire::FrameReader,
+    reply: HelloReply,
+}
+
+async fn dial(
+    endpoint: quinn::Endpoint,
+    cfg: quinn::ClientConfig,
+    addr: SocketAddr,
+    server_name: String,
+    hello: Hello,
+) -> Result<Dialed, String> {
+    let conn = endpoint.connect_with(cfg, addr, &server_name).map_err(|e| e.to_string())?.await.map_err(|e| e.to_string())?;
+    let (mut send, mut recv) = conn.open_bi().await.map_err(|e| e.to_string())?;
+    let hello = wire::encode_rover(&RoverMessage::Hello(hello)).map_err(|e| e.to_string())?;
+    send.write_all(&wire::length_prefixed(&hello)).await.map_err(|e| e.to_string())?;
+    let mut reader = wire::FrameReader::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        if let Some(rec) = reader.next_record().map_err(|e| e.to_string())? {
+            return match wire::decode_station(&rec).map_err(|e| e.to_string())? {
+                StationMessage::HelloReply(reply) => Ok(Dialed { conn, send, recv, reader, reply }),
+                _ => Err("station's first message is not a HelloReply".into()),
+            };
+        }
+        match recv.read(&mut buf).await.map_err(|e| e.to_string())? {
+            Some(n) => reader.push(&buf[..n]),
+            None => return Err("station closed the control stream before replying".into()),
+        }
+    }
+}
+
+/// A live connection and its tasks.
+struct Live {
+    generation: u64,
+    conn: quinn::Connection,
+    ctl_tx: mpsc::Sender<Vec<u8>>,
+    codec: CodecId,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    in_flight: Option<(u64, oneshot::Sender<()>)>,
+}
+
+impl Live {
+    fn send(&self, msg: &RoverMessage, prefer_datagram: bool) {
+        let Ok(bytes) = wire::encode_rover(msg) else { return };
+        if prefer_datagram && self.conn.max_datagram_size().is_some_and(|m| m >= bytes.len()) && self.conn.send_datagram(Bytes::from(bytes.clone())).is_ok() {
+            return;
+        }
+        let _ = self.ctl_tx.try_send(bytes);
+    }
+    fn close(self, why: &str) {
+        self.conn.close(0u32.into(), why.as_bytes());
+        for t in self.tasks {
+            t.abort();
+        }
+    }
+}
+
+fn start_live(d: Dialed, generation: u64, codec: CodecId, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) -> Live {
+    let Dialed { conn, mut send, mut recv, mut reader, .. } = d;
+    let (ctl_tx, mut ctl_rx) = mpsc::channel::<Vec<u8>>(64);
+    let writer = tokio::spawn(async move {
+        while let Some(b) = ctl_rx.recv().await {
+            if send.write_all(&wire::length_prefixed(&b)).await.is_err() {
+                return;
+            }
+        }
+    });
+    let reader_task = {
+        let tx = ev_tx.clone();
+        tokio::spawn(async move {
+            let mut buf = vec![0u8; 8192];
+            loop {
+                loop {
+                    match reader.next_record() {
+                        Ok(Some(rec)) => {
+                            let ev = match wire::decode_station(&rec) {
+                                Ok(m) => LinkEvent::Station(m),
+                                Err(e) => LinkEvent::Malformed(format!("control stream: {e}")),
+                            };
+                            let _ = tx.send((generation, ev));
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            let _ = tx.send((generation, LinkEvent::Closed(format!("control stream framing: {e}"))));
+                            return;
+                        }
+                    }
+                }
+                match recv.read(&mut buf).await {
+                    Ok(Some(n)) => reader.push(&buf[..n]),
+                    Ok(None) => {
+                        let _ = tx.send((generation, LinkEvent::Closed("station ended the control stream".into())));
+                        return;
+                    }
+                    Err(e) => {
+                        let _ = tx.send((generation, LinkEvent::Closed(e.to_string())));
+                        return;
+                    }
+                }
+            }
+        })
+    };
+    let datagrams = {
+        let tx = ev_tx.clone();
+        let conn = conn.clone();
+        tokio::spawn(async move {
+            loop {
+                match conn.read_datagram().await {
+                    Ok(d) => {
+                        let ev = match wire::decode_station(&d) {
+                            Ok(m) => LinkEvent::Station(m),
+                            Err(e) => LinkEvent::Malformed(format!("datagram: {e}")),
+                        };
+                        let _ = tx.send((generation, ev));
+                    }
+                    Err(e) => {
+                        let _ = tx.send((generation, LinkEvent::Closed(e.to_string())));
+                        return;
+                    }
+                }
+            }
+        })
+    };
+    Live { generation, conn, ctl_tx, codec, tasks: vec![writer, reader_task, datagrams], in_flight: None }
+}
+
+/// Encodes and sends one frame on its own uni stream. Reports `FrameDone` once
+/// the frame is written into the transport (the next frame may start then:
+/// the send window, not an RTT, paces frames) and, if the station has not
+/// acknowledged it all by `deadline`, resets the stream and reports `FrameExpired`.
+#[allow(clippy::too_many_arguments)]
+fn start_frame_send(
+    live: &mut Live,
+    captured: Arc<Captured>,
+    codec: CodecId,
+    decimation: u32,
+    deadline_us: u64,
+    clock: MonotonicClock,
+    ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>,
+) {
+    let (cancel_tx, cancel_rx) = oneshot::channel();
+    let seq = captured.frame.sequence;
+    live.in_flight = Some((seq, cancel_tx));
+    let conn = live.conn.clone();
+    let generation = live.generation;
+    let t = tokio::spawn(async move {
+        let write = async {
+            let c = captured.clone();
+            let mut cf = tokio::task::spawn_blocking(move || crate::cloud::encode_frame(&c.frame, codec, decimation))
+                .await
+                .map_err(|e| e.to_string())?
+                .map_err(|e| e.to_string())?;
+            cf.capture_us = captured.at_us;
+            cf.sent_us = clock.now_us();
+            let bytes = wire::encode_frame_stream(&cf).map_err(|e| e.to_string())?;
+            let mut s = conn.open_uni().await.map_err(|e| e.to_string())?;
+            s.write_all(&bytes).await.map_err(|e| e.to_string())?;
+            s.finish().map_err(|e| e.to_string())?;
+            Ok::<_, String>(s)
+        };
+        let mut stream = tokio::select! {
+            r = write => match r {
+                Ok(s) => {
+                    let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: Ok(()) }));
+                    s
+                }
+                Err(e) => {
+                    let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: Err(e) }));
+                    return;
+                }
+            },
+            // The session decided the frame is past its deadline; dropping the
+            // write future drops the stream, which resets it.
+            _ = cancel_rx => return,
+        };
+        let left = deadline_us.saturating_sub(clock.now_us());
+        match tokio::time::timeout(Duration::from_micros(left), stream.stopped()).await {
+            Ok(Ok(None)) => {}
+            Ok(_) => {}
+            Err(_) => {
+                // Still not all acknowledged: the station would get it stale. Drop it.
+                let _ = stream.reset(0u32.into());
+                let _ = ev_tx.send((generation, LinkEvent::FrameExpired { seq }));
+            }
+        }
+    });
+    live.tasks.retain(|t| !t.is_finished());
+    live.tasks.push(t);
+}
+
+fn client_endpoint(station: SocketAddr) -> Result<quinn::Endpoint, AgentError> {
+    let bind: SocketAddr = match station {
+        SocketAddr::V4(a) if a.ip().is_loopback() => "127.0.0.1:0",
+        SocketAddr::V4(_) => "0.0.0.0:0",
+        SocketAddr::V6(a) if a.ip().is_loopback() => "[::1]:0",
+        SocketAddr::V6(_) => "[::]:0",
+    }
+    .parse()
+    .expect("literal");
+    quinn::Endpoint::client(bind).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
+}
+
+/// Runs the agent until `shutdown` completes, the source ends, or the source
+/// fails. Link failures are not errors: the rover stops and reconnects with
+/// backoff, forever. The drive is always left stopped.
+pub async fn run_agent(
+    config: AgentConfig,
+    source: Box<dyn FrameSource>,
+    drive: Box<dyn DriveBackend>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<RunSummary, AgentError> {
+    config.validate()?;
+    let client_cfg = protocol::session::quic::client_config(&config.tls, &config.transport)?;
+    let endpoint = client_endpoint(config.station)?;
+    let clock = MonotonicClock::new();
+    let info = source.info();
+    let mut session = RoverSession::new(config.session.clone(), info.fps.unwrap_or(30.0), clock.now_us())
+        .map_err(|e| AgentError::Config(format!("session: {e}")))?;
+    let hello = Hello {
+        protocol_version: PROTOCOL_VERSION,
+        rover_id: config.rover_id.clone(),
+        camera_model: info.camera_model.clone(),
+        intrinsics: info.intrinsics,
+        extrinsics: info.extrinsics,
+        depth_unit_m: info.depth_unit_m,
+        codecs: config.codecs.clone(),
+    };
+
+    let (drive_slot, drive_thread) = spawn_drive(drive);
+    let (frame_tx, mut frame_rx) = watch::channel::<Option<Arc<Captured>>>(None);
+    let (src_ev_tx, mut src_ev_rx) = mpsc::unbounded_channel();
+    let stop_source = Arc::new(AtomicBool::new(false));
+    spawn_source(source, clock, frame_tx, src_ev_tx, stop_source.clone());
+    // Unbounded but self-limiting: each task emits a handful of events per datagram/stream it reads.
+    let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<(u64, LinkEvent)>();
+
+    let mut summary = RunSummary::default();
+    let mut live: Option<Live> = None;
+    let mut connecting: Option<Pin<Box<dyn Future<Output = Result<Dialed, String>> + Send>>> = None;
+    let mut generation = 0u64;
+    let mut pending: Option<Arc<Captured>> = None;
+    let mut last_seq: Option<u64> = None;
+    let mut last_out: Option<DriveOutput> = None;
+    let mut last_apply_us = 0u64;
+    let drive_interval_us = config.drive_interval_ms * 1000;
+    let mut result: Result<(), AgentError> = Ok(());
+    tokio::pin!(shutdown);
+
+    loop {
+        let now = clock.now_us();
+        if live.is_none() && connecting.is_none() && session.poll_connect(now) {
+            let h = session.on_connected(hello.clone(), now);
+            tracing::debug!(station = %config.station, "dialing");
+            connecting = Some(Box::pin(dial(endpoint.clone(), client_cfg.clone(), config.station, config.server_name.clone(), h)));
+        }
+        if connecting.is_some() && session.poll_handshake_timeout(now) {
+            connecting = None;
+            summary.connect_failures += 1;
+            tracing::warn!("handshake timed out");
+        }
+        if let Some(l) = live.as_mut() {
+            if let Some(FrameAction::Reset(seq)) = session.poll_frame_deadline(now) {
+                if let Some((s, cancel)) = l.in_flight.take() {
+                    debug_assert_eq!(s, seq);
+                    let _ = cancel.send(());
+                }
+                session.on_frame_reset(seq, now);
+                tracing::debug!(seq, level = session.level_index(), "frame reset past deadline");
+            }
+            if pending.is_some() && session.can_send_frame(now) {
+                let c = pending.take().expect("checked");
+                let lvl = session.level();
+                session.on_frame_send_started(c.frame.sequence, c.at_us, now);
+                let codec = lvl.codec.unwrap_or(l.codec);
+                let deadline = c.at_us.max(now) + config.session.frame_deadline_ms * 1000;
+                start_frame_send(l, c, codec, lvl.decimation, deadline, clock, ev_tx.clone());
+            }
+            if let Some(p) = session.poll_ping(now) {
+                l.send(&RoverMessage::Ping(p), true);
+            }
+            if let Some(t) = session.poll_telemetry(now) {
+                l.send(&RoverMessage::Telemetry(t), false);
+            }
+        }
+        summary.max_level = summary.max_level.max(session.level_index());
+        let out = session.drive(now);
+        if last_out != Some(out) || now.saturating_sub(last_apply_us) >= drive_interval_us {
+            if last_out.map(|o| o.state) != Some(out.state) {
+                tracing::info!(state = ?out.state, linear = out.twist.linear_mps, angular = out.twist.angular_radps, "drive");
+            }
+            drive_slot.put(out, now);
+            last_out = Some(out);
+            last_apply_us = now;
+        }
+
+        // The watchdog needs ~ms resolution; 5 ms wakeups cost nothing next to the frames.
+        let wake = session.next_wakeup_us(now).min(now + 5_000);
+        let dialing = async {
+            match connecting.as_mut() {
+                Some(f) => f.await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            _ = &mut shutdown => break,
+            _ = tokio::time::sleep_until(tokio::time::Instant::from_std(clock.instant_at(wake))) => {}
+            r = frame_rx.changed() => {
+                if r.is_err() {
+                    // Source thread gone; its event says why.
+                    match src_ev_rx.recv().await {
+                        Some(SourceEvent::Failed(e)) => result = Err(AgentError::Source(e)),
+                        _ => summary.source_ended = true,
+                    }
+                    break;
+                }
+                let Some(c) = frame_rx.borrow_and_update().clone() else { continue };
+                summary.frames_captured += 1;
+                session.on_frame_captured(clock.now_us());
+                // Frames the watch slot overwrote before we looked, and the one we replace now.
+                let gap = last_seq.map_or(0, |l| c.frame.sequence.saturating_sub(l + 1));
+                for _ in 0..gap + pending.is_some() as u64 {
+                    session.on_frame_dropped();
+                }
+                last_seq = Some(c.frame.sequence);
+                pending = if live.is_some() { Some(c) } else { None };
+            }
+            ev = src_ev_rx.recv() => {
+                match ev {
+                    Some(SourceEvent::Failed(e)) => result = Err(AgentError::Source(e)),
+                    _ => summary.source_ended = true,
+                }
+                break;
+            }
+            r = dialing => {
+                connecting = None;
+                let now = clock.now_us();
+                match r {
+                    Ok(d) => {
+                        let reply = d.reply.clone();
+                        match session.on_hello_reply(reply, now) {
+                            Ok(codec) => {
+                                generation += 1;
+                                summary.connections += 1;
+                                tracing::info!(station = %config.station, ?codec, "connected");
+                                live = Some(start_live(d, generation, codec, ev_tx.clone()));
+                            }
+                            Err(e) => {
+                                summary.connect_failures += 1;
+                                tracing::warn!(error = %e, "station refused the session");
+                                d.conn.close(0u32.into(), b"refused");
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        summary.connect_failures += 1;
+                        session.on_link_lost(now);
+                        tracing::debug!(error = %e, "connect failed");
+                    }
+                }
+            }
+            ev = ev_rx.recv() => {
+                let Some((g, ev)) = ev else { continue };
+                let now = clock.now_us();
+                let Some(l) = live.as_mut().filter(|l| l.generation == g) else { continue };
+                match ev {
+                    LinkEvent::Station(StationMessage::Steer(cmd)) => {
+                        let seq = cmd.sequence;
+                        if let Err(why) = session.on_command(cmd, now) {
+                            tracing::debug!(seq, %why, "command rejected");
+                        }
+                    }
+                    LinkEvent::Station(StationMessage::FrameTiming(t)) => session.on_frame_timing(t),
+                    LinkEvent::Station(StationMessage::Ping(p)) => l.send(&RoverMessage::Pong(answer_ping(p, now)), true),
+                    LinkEvent::Station(StationMessage::Pong(p)) => {
+                        if let Err(e) = session.on_pong(p, now) {
+                            tracing::debug!(error = %e, "pong ignored");
+                        }
+                    }
+                    LinkEvent::Station(StationMessage::HelloReply(_)) => tracing::warn!("unexpected HelloReply ignored"),
+                    LinkEvent::Malformed(d) => tracing::warn!(detail = %d, "malformed message from station"),
+                    LinkEvent::FrameDone { seq, ok } => {
+                        if l.in_flight.as_ref().is_some_and(|(s, _)| *s == seq) {
+                            l.in_flight = None;
+                            match ok {
+                                Ok(()) => session.on_frame_sent(seq, now),
+                                Err(e) => {
+                                    tracing::debug!(seq, error = %e, "frame send failed");
+                                    session.on_frame_reset(seq, now);
+                                }
+                            }
+                        }
+                    }
+                    LinkEvent::FrameExpired { seq } => {
+                        tracing::debug!(seq, "frame not acknowledged by its deadline; reset");
+                        session.on_frame_reset(seq, now);
+                    }
+                    LinkEvent::Closed(why) => {
+                        tracing::warn!(%why, "link lost");
+                        session.on_link_lost(now);
+                        pending = None;
+                        if let Some(l) = live.take() {
+                            l.close("lost");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    // Leave the rover stopped whatever ended the run.
+    let now = clock.now_us();
+    session.on_link_lost(now);
+    drive_slot.put(session.drive(now), now);
+    drive_slot.close();
+    stop_source.store(true, Ordering::Relaxed);
+    if let Some(l) = live.take() {
+        l.close("rover shutting down");
+    }
+    endpoint.close(0u32.into(), b"bye");
+    let _ = tokio::time::timeout(Duration::from_millis(500), endpoint.wait_idle()).await;
+    let _ = tokio::task::spawn_blocking(move || drive_thread.join()).await;
+    let stats = session.stats();
+    summary.frames_sent = stats.frames_sent;
+    summary.frames_dropped = stats.frames_dropped;
+    summary.frames_reset = stats.frames_reset;
+    summary.commands_applied = stats.commands_applied;
+    summary.commands_rejected = stats.commands_rejected;
+    summary.final_level = session.level_index();
+    summary.last_latency = session.last_latency();
+    result.map(|()| summary)
+}

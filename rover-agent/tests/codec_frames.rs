@@ -1,0 +1,150 @@
+//! Depth codecs on real frames (PCL's test clouds as 1 mm depth, `tests/data/pcl-depth`)
+//! and the `rover-agent codec` / PCD source paths end to end.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use protocol::camera::{DepthImage, Intrinsics};
+use protocol::depth_codec::{decode, encode, sensor_precision_bound_m, synthetic_frame};
+use protocol::messages::CodecId;
+use rover_agent::source::pcd::PcdSequence;
+use rover_agent::source::{FrameSource, Pacing};
+
+fn data_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pcl-depth")
+}
+
+fn real_frames() -> Vec<(String, DepthImage)> {
+    let mut v = Vec::new();
+    for e in std::fs::read_dir(data_dir()).unwrap() {
+        let p = e.unwrap().path();
+        if p.to_string_lossy().ends_with(".u16.zst") {
+            let img = rover_agent::cli::codec::load_frame(&p, None).unwrap();
+            v.push((p.file_name().unwrap().to_string_lossy().into_owned(), img));
+        }
+    }
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    assert_eq!(v.len(), 3);
+    v
+}
+
+fn zstd3_bytes(img: &DepthImage) -> usize {
+    let mut raw = Vec::new();
+    encode(CodecId::Raw16, img, &mut raw).unwrap();
+    zstd::bulk::compress(&raw, 3).unwrap().len()
+}
+
+#[test]
+fn lossless_is_exact_and_at_most_three_quarters_of_zstd3_on_every_real_frame() {
+    for (name, img) in real_frames() {
+        let mut out = Vec::new();
+        encode(CodecId::DepthLossless, &img, &mut out).unwrap();
+        assert_eq!(decode(CodecId::DepthLossless, &out, img.width, img.height).unwrap(), img.data, "{name}");
+        let z = zstd3_bytes(&img);
+        assert!(out.len() * 4 <= z * 3, "{name}: lossless {} B vs zstd-3 {z} B", out.len());
+    }
+}
+
+#[test]
+fn sensor_precision_meets_its_bound_on_every_real_frame() {
+    for (name, img) in real_frames() {
+        let mut out = Vec::new();
+        encode(CodecId::DepthSensorPrecision, &img, &mut out).unwrap();
+        let back = decode(CodecId::DepthSensorPrecision, &out, img.width, img.height).unwrap();
+        for (&o, &d) in img.data.iter().zip(&back) {
+            assert_eq!(o == 0, d == 0, "{name}");
+            let err = (o as f64 - d as f64).abs() * 0.001;
+            assert!(err <= sensor_precision_bound_m(o as f64 * 0.001) + 1e-9, "{name}: {o} -> {d}");
+        }
+        let z = zstd3_bytes(&img);
+        // Measured 0.36-0.54× zstd-3 on these frames; the target (0.5×) is tracked by the bench.
+        assert!(out.len() * 100 <= z * 60, "{name}: sensor-precision {} B vs zstd-3 {z} B", out.len());
+    }
+}
+
+#[test]
+fn codec_command_prints_json_measurements() {
+    let file = data_dir().join("table_scene_mug_stereo_textured.640x480.u16.zst");
+    for codec in ["lossless", "sensor-precision", "zstd-3", "raw16"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
+            .args(["codec", "--json", "--runs", "20", "--codec", codec])
+            .arg(&file)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["codec"], codec);
+        assert_eq!(v["pixels"], 640 * 480);
+        assert_eq!(v["valid"], 209_280);
+        assert!(v["bytes"].as_u64().unwrap() > 1000);
+        assert_eq!(v["lossless"], codec != "sensor-precision");
+        assert_eq!(v["within_bound"], true);
+        if codec != "sensor-precision" {
+            assert_eq!(v["max_abs_error_mm"], 0.0);
+        }
+        for k in ["bits_per_valid_px", "encode_ms", "decode_ms"] {
+            assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
+        }
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
+        .args(["codec", "--json", "--synthetic", "96x64", "--codec", "lossless"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["pixels"], 96 * 64);
+    // Bad input: a clear error, not a panic.
+    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent")).args(["codec", "--codec", "nope"]).arg(&file).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown codec"));
+}
+
+/// Writes an organized PCD of the synthetic frame seen through `intr` (NaN where no depth).
+fn write_pcd(path: &Path, intr: &Intrinsics, seed: u64) -> DepthImage {
+    let img = synthetic_frame(intr.width, intr.height, seed);
+    let mut pts = Vec::new();
+    for (i, &d) in img.data.iter().enumerate() {
+        let (u, v) = ((i % intr.width as usize) as f32, (i / intr.width as usize) as f32);
+        if d == 0 {
+            pts.push([f32::NAN; 3]);
+        } else {
+            let z = d as f32 * 0.001;
+            pts.push([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z]);
+        }
+    }
+    let cloud = protocol::pcd::PointCloud { width: intr.width, height: intr.height, viewpoint: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], points: pts };
+    let mut bytes = Vec::new();
+    protocol::pcd::write_pcd_binary(&cloud, &mut bytes);
+    std::fs::write(path, bytes).unwrap();
+    img
+}
+
+#[test]
+fn pcd_folder_plays_as_depth_frames_with_estimated_intrinsics() {
+    let dir = tempfile::tempdir().unwrap();
+    let intr = Intrinsics { ppx: 81.0, ppy: 58.5, ..Intrinsics::from_fov(160, 120, 1.2, 0.9) };
+    let imgs: Vec<DepthImage> = (0..3).map(|i| write_pcd(&dir.path().join(format!("f{i}.pcd")), &intr, 10 + i)).collect();
+    std::fs::write(dir.path().join("notes.txt"), "ignored").unwrap();
+    let mut src = PcdSequence::open(dir.path(), Default::default(), 10.0, Pacing::AsFastAsPossible).unwrap();
+    let info = src.info();
+    assert!((info.intrinsics.fx - intr.fx).abs() < 0.05 && (info.intrinsics.ppy - intr.ppy).abs() < 0.05, "{:?}", info.intrinsics);
+    for (i, img) in imgs.iter().enumerate() {
+        let f = src.next_frame().unwrap().unwrap();
+        assert_eq!((f.sequence, f.capture_us), (i as u64, i as u64 * 100_000));
+        assert_eq!(&f.depth.data, &img.data);
+    }
+    assert!(src.next_frame().unwrap().is_none());
+    // The codec command reads PCD too.
+    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
+        .args(["codec", "--json", "--codec", "lossless"])
+        .arg(dir.path().join("f0.pcd"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["valid"], imgs[0].data.iter().filter(|&&d| d != 0).count());
+    // An unorganized or broken PCD is a clear error.
+    std::fs::write(dir.path().join("bad.pcd"), b"VERSION 0.7\nFIELDS x\n").unwrap();
+    let err = PcdSequence::open(&dir.path().join("bad.pcd"), Default::default(), 10.0, Pacing::AsFastAsPossible).err().unwrap();
+    assert!(err.to_string().contains("bad.pcd"), "{err}");
+}

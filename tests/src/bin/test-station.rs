@@ -1,0 +1,18 @@
+//! A station process for the kill/freeze tests: the real link server
+//! (`ground_station::link`) with the [`integration_tests::DecodeProcessor`].
+//! Usage: `test-station STATION.toml`; prints `listening ADDR` when ready.
+
+use std::io::Write;
+
+fn main() -> anyhow::Result<()> {
+    let path = std::env::args().nth(1).ok_or_else(|| anyhow::anyhow!("usage: test-station STATION.toml"))?;
+    let config = ground_station::link::load_config(std::path::Path::new(&path))?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async {
+        let server = ground_station::link::Server::start(config, integration_tests::decode_factory(Default::default())).await?;
+        println!("listening {}", server.local_addr());
+        std::io::stdout().flush()?;
+        std::future::pending::<()>().await;
+        anyhow::Ok(())
+    })
+}

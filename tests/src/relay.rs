@@ -1,0 +1,285 @@
+//! A UDP impairment relay on loopback: sits between one client and one
+//! server and applies loss, delay, jitter, reordering, duplication, a
+//! bandwidth cap and blackouts, per direction, from a seeded RNG.
+//!
+//! ```text
+//! client ──▶ relay.local_addr() ──[impair]──▶ upstream (server)
+//! client ◀──────────────────────[impair]──── upstream
+//! ```
+//! The first address that sends to the relay is "the client"; a new client
+//! address (a reconnect from a new port) replaces it.
+
+use std::collections::BinaryHeap;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::net::UdpSocket;
+use tokio::time::Instant;
+
+/// Impairments of one direction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Impairment {
+    /// Probability a packet is dropped.
+    pub loss: f64,
+    /// Base one-way delay.
+    pub delay: Duration,
+    /// Uniform ± jitter around `delay` (packets overtake each other when it exceeds their spacing).
+    pub jitter: Duration,
+    /// Probability a packet is held back an extra `delay` (explicit reordering).
+    pub reorder: f64,
+    /// Probability a packet is delivered twice.
+    pub duplicate: f64,
+    /// Bandwidth cap in bit/s (None = unlimited); the queue in front of it holds `queue_ms` worth.
+    pub rate_bps: Option<u64>,
+    pub queue_ms: u64,
+    /// Drop everything (a radio blackout).
+    pub blackout: bool,
+}
+
+impl Default for Impairment {
+    fn default() -> Self {
+        Impairment { loss: 0.0, delay: Duration::ZERO, jitter: Duration::ZERO, reorder: 0.0, duplicate: 0.0, rate_bps: None, queue_ms: 100, blackout: false }
+    }
+}
+
+impl Impairment {
+    /// The Wi-Fi profile of the issue: 5 % loss, 20 ± 10 ms delay.
+    pub fn lossy_wifi() -> Self {
+        Impairment { loss: 0.05, delay: Duration::from_millis(20), jitter: Duration::from_millis(10), ..Default::default() }
+    }
+}
+
+/// Counters of one direction.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct DirectionStats {
+    pub received: u64,
+    pub delivered: u64,
+    pub lost: u64,
+    pub queue_dropped: u64,
+    pub blackout_dropped: u64,
+    pub duplicated: u64,
+}
+
+struct Dir {
+    imp: Impairment,
+    stats: DirectionStats,
+    rng: ChaCha8Rng,
+    /// When the capped link finishes sending what is queued.
+    link_free_at: Option<Instant>,
+}
+
+struct Shared {
+    up: Mutex<Dir>,
+    down: Mutex<Dir>,
+    client: Mutex<Option<SocketAddr>>,
+}
+
+/// A running relay; dropped = stopped.
+pub struct Relay {
+    local_addr: SocketAddr,
+    shared: Arc<Shared>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+#[derive(PartialEq, Eq)]
+struct Scheduled {
+    at: Instant,
+    order: u64,
+    to: SocketAddr,
+    data: Vec<u8>,
+}
+impl Ord for Scheduled {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        // Min-heap on (at, order).
+        o.at.cmp(&self.at).then(o.order.cmp(&self.order))
+    }
+}
+impl PartialOrd for Scheduled {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+impl Dir {
+    /// Departure times for a packet (empty = dropped; two = duplicated).
+    fn schedule(&mut self, len: usize, now: Instant) -> Vec<Instant> {
+        self.stats.received += 1;
+        let imp = self.imp;
+        if imp.blackout {
+            self.stats.blackout_dropped += 1;
+            return vec![];
+        }
+        if self.rng.gen_bool(imp.loss.clamp(0.0, 1.0)) {
+            self.stats.lost += 1;
+            return vec![];
+        }
+        // Bandwidth cap: serialise behind what is queued; tail-drop past the queue limit.
+        let mut depart = now;
+        if let Some(rate) = imp.rate_bps {
+            let free = self.link_free_at.unwrap_or(now).max(now);
+            if free.duration_since(now) > Duration::from_millis(imp.queue_ms) {
+                self.stats.queue_dropped += 1;
+                return vec![];
+            }
+            let tx = Duration::from_secs_f64(len as f64 * 8.0 / rate as f64);
+            depart = free + tx;
+            self.link_free_at = Some(depart);
+        }
+        let rng = &mut self.rng;
+        let one = |rng: &mut ChaCha8Rng| {
+            let j = imp.jitter.as_secs_f64();
+            let jit = if j > 0.0 { rng.gen_range(-j..=j) } else { 0.0 };
+            let mut d = (imp.delay.as_secs_f64() + jit).max(0.0);
+            if rng.gen_bool(imp.reorder.clamp(0.0, 1.0)) {
+                d += imp.delay.as_secs_f64().max(0.005);
+            }
+            depart + Duration::from_secs_f64(d)
+        };
+        let mut out = vec![one(rng)];
+        if rng.gen_bool(imp.duplicate.clamp(0.0, 1.0)) {
+            self.stats.duplicated += 1;
+            out.push(one(rng));
+        }
+        self.stats.delivered += out.len() as u64;
+        out
+    }
+}
+
+impl Relay {
+    /// Starts a relay in front of `upstream` with the same impairment both ways.
+    pub async fn start(upstream: SocketAddr, imp: Impairment, seed: u64) -> std::io::Result<Relay> {
+        Self::start_asymmetric(upstream, imp, imp, seed).await
+    }
+
+    /// `up` applies client → server, `down` server → client.
+    pub async fn start_asymmetric(upstream: SocketAddr, up: Impairment, down: Impairment, seed: u64) -> std::io::Result<Relay> {
+        let front = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
+        let back = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
+        let local_addr = front.local_addr()?;
+        let shared = Arc::new(Shared {
+            up: Mutex::new(Dir { imp: up, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None }),
+            down: Mutex::new(Dir { imp: down, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed), link_free_at: None }),
+            client: Mutex::new(None),
+        });
+        let (up_tx, up_rx) = tokio::sync::mpsc::unbounded_channel::<Scheduled>();
+        let (down_tx, down_rx) = tokio::sync::mpsc::unbounded_channel::<Scheduled>();
+        let mut tasks = vec![];
+        // client → relay front → schedule → back socket → upstream
+        {
+            let (front, shared) = (front.clone(), shared.clone());
+            tasks.push(tokio::spawn(async move {
+                let mut buf = vec![0u8; 65536];
+                let mut order = 0u64;
+                while let Ok((n, from)) = front.recv_from(&mut buf).await {
+                    *shared.client.lock().unwrap() = Some(from);
+                    let times = shared.up.lock().unwrap().schedule(n, Instant::now());
+                    for at in times {
+                        order += 1;
+                        let _ = up_tx.send(Scheduled { at, order, to: upstream, data: buf[..n].to_vec() });
+                    }
+                }
+            }));
+        }
+        {
+            let (back, shared) = (back.clone(), shared.clone());
+            tasks.push(tokio::spawn(async move {
+                let mut buf = vec![0u8; 65536];
+                let mut order = 0u64;
+                while let Ok((n, from)) = back.recv_from(&mut buf).await {
+                    if from != upstream {
+                        continue;
+                    }
+                    let Some(client) = *shared.client.lock().unwrap() else { continue };
+                    let times = shared.down.lock().unwrap().schedule(n, Instant::now());
+                    for at in times {
+                        order += 1;
+                        let _ = down_tx.send(Scheduled { at, order, to: client, data: buf[..n].to_vec() });
+                    }
+                }
+            }));
+        }
+        tasks.push(tokio::spawn(deliver(back, up_rx)));
+        tasks.push(tokio::spawn(deliver(front, down_rx)));
+        Ok(Relay { local_addr, shared, tasks })
+    }
+
+    /// Where clients should send.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
+    /// Replaces both directions' impairments (keeps the RNG streams).
+    pub fn set(&self, imp: Impairment) {
+        self.shared.up.lock().unwrap().imp = imp;
+        self.shared.down.lock().unwrap().imp = imp;
+    }
+
+    /// Starts or ends a blackout in both directions.
+    pub fn set_blackout(&self, on: bool) {
+        self.shared.up.lock().unwrap().imp.blackout = on;
+        self.shared.down.lock().unwrap().imp.blackout = on;
+    }
+
+    /// (client → server, server → client) counters.
+    pub fn stats(&self) -> (DirectionStats, DirectionStats) {
+        (self.shared.up.lock().unwrap().stats, self.shared.down.lock().unwrap().stats)
+    }
+}
+
+impl Drop for Relay {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+async fn deliver(sock: Arc<UdpSocket>, mut rx: tokio::sync::mpsc::UnboundedReceiver<Scheduled>) {
+    let mut heap: BinaryHeap<Scheduled> = BinaryHeap::new();
+    loop {
+        let next_at = heap.peek().map(|s| s.at);
+        tokio::select! {
+            m = rx.recv() => match m {
+                Some(s) => heap.push(s),
+                None => return,
+            },
+            _ = async { tokio::time::sleep_until(next_at.unwrap()).await }, if next_at.is_some() => {
+                let now = Instant::now();
+                while heap.peek().is_some_and(|s| s.at <= now) {
+                    let s = heap.pop().unwrap();
+                    let _ = sock.send_to(&s.data, s.to).await;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_is_seeded_and_applies_loss_and_cap() {
+        let mk = |imp| Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(7), link_free_at: None };
+        let now = Instant::now();
+        let mut a = mk(Impairment::lossy_wifi());
+        let mut b = mk(Impairment::lossy_wifi());
+        let ta: Vec<_> = (0..1000).map(|_| a.schedule(1200, now)).collect();
+        let tb: Vec<_> = (0..1000).map(|_| b.schedule(1200, now)).collect();
+        assert_eq!(ta, tb, "same seed, different schedule");
+        assert!((30..=70).contains(&a.stats.lost), "5 % loss gave {}", a.stats.lost);
+        for t in ta.iter().flatten() {
+            let d = t.duration_since(now);
+            assert!(d >= Duration::from_millis(10) && d <= Duration::from_millis(30), "{d:?}");
+        }
+        // 1 Mbit/s cap, 100 ms queue: about 100 ms / 9.6 ms per packet fit, the rest are dropped.
+        let mut c = mk(Impairment { rate_bps: Some(1_000_000), ..Default::default() });
+        let sent = (0..100).filter(|_| !c.schedule(1200, now).is_empty()).count();
+        assert!((10..=12).contains(&sent), "{sent} packets passed the cap");
+        let mut d = mk(Impairment { blackout: true, ..Default::default() });
+        assert!(d.schedule(10, now).is_empty());
+    }
+}

@@ -1,0 +1,211 @@
+//! Pairing is enforced both ways, and hostile input changes nothing.
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use bytes::Bytes;
+use ground_station::link::{Server, ServerEvent};
+use integration_tests::*;
+use protocol::messages::{DriveState, RoverMessage};
+use rand::{Rng, SeedableRng};
+use rover_agent::drive::log::LogDrive;
+use rover_agent::link::{run_agent, RunSummary};
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
+}
+
+async fn run_for(cfg: rover_agent::link::AgentConfig, log: &std::path::Path, d: Duration) -> RunSummary {
+    let drive = Box::new(LogDrive::open(log).unwrap());
+    run_agent(cfg, synthetic(424, 240, 30.0, None), drive, tokio::time::sleep(d)).await.unwrap()
+}
+
+/// A rover whose certificate comes from another station's CA is refused in
+/// the TLS handshake: the station gets no frame, the rover no command.
+#[test]
+fn rover_from_another_ca_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ours = pair_in(&dir.path().join("ours"), "rover-1");
+    let theirs = pair_in(&dir.path().join("theirs"), "rover-1");
+    let log = dir.path().join("drive.jsonl");
+    rt().block_on(async {
+        let server = Server::start(station_config(&ours), decode_factory(Duration::ZERO)).await.unwrap();
+        let mut events = server.subscribe();
+        let mut cfg = agent_config(&theirs, "rover-1", server.local_addr());
+        // Trust our station (so only the client certificate is wrong).
+        cfg.tls.ca_cert = ours.rover.ca_cert.clone();
+        let s = run_for(cfg, &log, Duration::from_millis(1500)).await;
+        assert_eq!(s.connections, 0, "{s:?}");
+        assert!(s.connect_failures >= 1, "{s:?}");
+        assert_eq!(server.stats().frames_received.load(Ordering::Relaxed), 0);
+        assert_eq!(server.stats().connections.load(Ordering::Relaxed), 0);
+        let mut refused = 0;
+        while let Ok(e) = events.try_recv() {
+            refused += matches!(e, ServerEvent::Refused { .. }) as u32;
+        }
+        assert!(refused >= 1, "no refusal reported");
+        server.shutdown().await;
+    });
+    assert!(log_lines(&log).iter().all(|l| l.linear_mps == 0.0 && l.state != Some(DriveState::Driving)));
+}
+
+/// A station whose certificate comes from another CA is refused by the rover.
+#[test]
+fn station_from_another_ca_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ours = pair_in(&dir.path().join("ours"), "rover-1");
+    let theirs = pair_in(&dir.path().join("theirs"), "rover-1");
+    let log = dir.path().join("drive.jsonl");
+    rt().block_on(async {
+        let mut sc = station_config(&theirs);
+        // The impostor trusts our rovers' CA, so only its own certificate is wrong.
+        sc.tls.ca_cert = ours.station.ca_cert.clone();
+        let server = Server::start(sc, decode_factory(Duration::ZERO)).await.unwrap();
+        let s = run_for(agent_config(&ours, "rover-1", server.local_addr()), &log, Duration::from_millis(1500)).await;
+        assert_eq!(s.connections, 0, "{s:?}");
+        assert!(s.connect_failures >= 1);
+        assert_eq!(server.stats().frames_received.load(Ordering::Relaxed), 0, "impostor station got a frame");
+        server.shutdown().await;
+    });
+    assert!(log_lines(&log).iter().all(|l| l.linear_mps == 0.0));
+}
+
+/// A paired rover cannot claim another rover's id.
+#[test]
+fn hello_must_match_the_certificate() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = pair_in(dir.path(), "rover-a");
+    let _b = pair_in(dir.path(), "rover-b");
+    let log = dir.path().join("drive.jsonl");
+    rt().block_on(async {
+        let server = Server::start(station_config(&a), decode_factory(Duration::ZERO)).await.unwrap();
+        let s = run_for(agent_config(&a, "rover-b", server.local_addr()), &log, Duration::from_millis(1200)).await;
+        assert_eq!(s.connections, 0, "{s:?}");
+        assert_eq!(server.stats().frames_received.load(Ordering::Relaxed), 0);
+        assert!(server.stats().refused.load(Ordering::Relaxed) >= 1);
+        server.shutdown().await;
+    });
+}
+
+/// While a good rover drives, a paired-but-hostile client floods malformed
+/// datagrams, streams and control records, and a raw UDP socket sprays
+/// garbage at the port. The good rover's commands never stop; the hostile
+/// client gets no command and is disconnected.
+#[test]
+fn hostile_peers_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = pair_in(dir.path(), "rover-1");
+    let evil = pair_in(dir.path(), "evil");
+    let log = dir.path().join("drive.jsonl");
+    rt().block_on(async {
+        let server = Server::start(station_config(&good), decode_factory(Duration::ZERO)).await.unwrap();
+        let addr = server.local_addr();
+        let cfg = agent_config(&good, "rover-1", addr);
+        let drive = Box::new(LogDrive::open(&log).unwrap());
+        let agent = tokio::spawn(run_agent(cfg, synthetic(424, 240, 30.0, None), drive, tokio::time::sleep(Duration::from_secs(5))));
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let t_flood = unix_us();
+        let processed_before = server.stats().frames_processed.load(Ordering::Relaxed);
+
+        // Raw UDP garbage.
+        let spray = tokio::spawn(async move {
+            let sock = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            for i in 0..3000 {
+                let len = rng.gen_range(1..1400);
+                let mut b: Vec<u8> = (0..len).map(|_| rng.gen()).collect();
+                if i % 3 == 0 {
+                    b[0] = 0xC0; // QUIC long-header bit pattern, to reach deeper parsing
+                }
+                let _ = sock.send_to(&b, addr).await;
+                if i % 100 == 0 {
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+            }
+        });
+
+        // Paired hostile clients: one whose first record is garbage, one that says a
+        // valid Hello and then floods.
+        let bad_hello = hostile_client(addr, &evil.rover, false, 2).await;
+        assert!(!bad_hello, "hostile client (garbage hello) received a command");
+        let flooder = hostile_client(addr, &evil.rover, true, 3).await;
+        assert!(!flooder, "hostile client (flood) received a command");
+        spray.await.unwrap();
+        let t_end = unix_us();
+        let summary = agent.await.unwrap().unwrap();
+        assert_eq!(summary.connections, 1, "good rover was disconnected: {summary:?}");
+        assert!(server.stats().malformed.load(Ordering::Relaxed) > 50, "flood not seen");
+        assert!(server.stats().refused.load(Ordering::Relaxed) >= 1, "garbage hello not refused");
+        assert!(server.stats().frames_processed.load(Ordering::Relaxed) > processed_before + 30);
+        // The good rover drove through the whole flood: no stop lines in it, and fresh commands throughout.
+        let lines = log_lines(&log);
+        let during: Vec<_> = lines.iter().filter(|l| l.unix_us >= t_flood && l.unix_us <= t_end).collect();
+        assert!(during.len() > 20);
+        assert!(during.iter().all(|l| l.state == Some(DriveState::Driving)), "rover stopped during the flood");
+        server.shutdown().await;
+    });
+}
+
+/// Connects with a paired identity, floods malformed input; true if any command came back.
+async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, valid_hello: bool, seed: u64) -> bool {
+    let ccfg = protocol::session::quic::client_config(files, &Default::default()).unwrap();
+    let ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
+    let conn = ep.connect_with(ccfg, addr, "station").unwrap().await.expect("paired client connects");
+    let (mut send, mut recv) = conn.open_bi().await.unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    if valid_hello {
+        let hello = protocol::messages::Hello {
+            protocol_version: protocol::messages::PROTOCOL_VERSION,
+            rover_id: "evil".into(),
+            camera_model: "x".into(),
+            intrinsics: protocol::camera::Intrinsics::from_fov(424, 240, 1.5, 1.0),
+            extrinsics: Default::default(),
+            depth_unit_m: 0.001,
+            codecs: vec![protocol::messages::CodecId::Raw16],
+        };
+        let b = protocol::wire::encode_rover(&RoverMessage::Hello(hello)).unwrap();
+        send.write_all(&protocol::wire::length_prefixed(&b)).await.unwrap();
+    }
+    // Well-framed garbage records, then a well-formed message of the wrong kind.
+    for _ in 0..20 {
+        let rec: Vec<u8> = (0..rng.gen_range(1..200)).map(|_| rng.gen()).collect();
+        let _ = send.write_all(&protocol::wire::length_prefixed(&rec)).await;
+    }
+    let ping = protocol::wire::encode_rover(&RoverMessage::Ping(protocol::messages::Ping { nonce: 1, sent_us: 1 })).unwrap();
+    let _ = send.write_all(&protocol::wire::length_prefixed(&ping)).await;
+    for _ in 0..500 {
+        let d: Vec<u8> = (0..rng.gen_range(1..1000)).map(|_| rng.gen()).collect();
+        let _ = conn.send_datagram(Bytes::from(d));
+    }
+    for _ in 0..8 {
+        if let Ok(mut s) = conn.open_uni().await {
+            let d: Vec<u8> = (0..rng.gen_range(1..100_000)).map(|_| rng.gen()).collect();
+            let _ = s.write_all(&d).await;
+            let _ = s.finish();
+        }
+    }
+    let got = tokio::time::timeout(Duration::from_millis(1000), async {
+        let mut buf = vec![0u8; 4096];
+        let mut rd = protocol::wire::FrameReader::new();
+        let is_steer = |b: &[u8]| matches!(protocol::wire::decode_station(b), Ok(protocol::messages::StationMessage::Steer(_)));
+        loop {
+            tokio::select! {
+                d = conn.read_datagram() => match d {
+                    Ok(d) => if is_steer(&d) { return true },
+                    Err(_) => return false,
+                },
+                r = recv.read(&mut buf) => match r {
+                    Ok(Some(n)) => {
+                        rd.push(&buf[..n]);
+                        while let Ok(Some(rec)) = rd.next_record() {
+                            if is_steer(&rec) { return true }
+                        }
+                    }
+                    _ => std::future::pending::<()>().await,
+                },
+            }
+        }
+    })
+    .await;
+    got == Ok(true)
+}
