@@ -73,11 +73,11 @@ Libs: -L\${libdir} -lrealsense2
 Cflags:
 PC
 
-"$PY" "$ROOT/scripts/make-realsense-recording.py" "$OUT/test.db3.tmp" > "$OUT/test.json.tmp"
-# librealsense appends its own extension if the name lacks one; accept either.
-if [ -f "$OUT/test.db3.tmp" ]; then mv -f "$OUT/test.db3.tmp" "$OUT/test.db3"; fi
-mv -f "$OUT/test.json.tmp" "$OUT/test.json"
-sed -i "s#$OUT/test.db3.tmp#$OUT/test.db3#" "$OUT/test.json"
+# Write under a temporary name (librealsense wants the .db3 extension), then move into place.
+"$PY" "$ROOT/scripts/make-realsense-recording.py" "$OUT/test.tmp.db3" > "$OUT/test.json.tmp"
+mv -f "$OUT/test.tmp.db3" "$OUT/test.db3"
+sed "s#$OUT/test.tmp.db3#$OUT/test.db3#" "$OUT/test.json.tmp" > "$OUT/test.json"
+rm -f "$OUT/test.json.tmp"
 
 cat > "$OUT/env.sh" <<ENV
 # Written by scripts/setup-librealsense.sh; source it before building with --features realsense.

@@ -281,7 +281,7 @@ mod lossless {
     /// Residual symbols per context; the last one escapes to an Exp-Golomb value.
     const SYMBOLS: usize = 16;
     const ESC: u32 = SYMBOLS as u32 - 1;
-    const PROB_BITS: u32 = 12;
+    const PROB_BITS: u32 = 10;
     const PROB_SCALE: u32 = 1 << PROB_BITS;
     /// rANS state lower bound (byte-wise renormalisation keeps x in [L, 256·L)).
     const RANS_L: u32 = 1 << 23;

@@ -163,3 +163,34 @@ pub fn write_station_toml(dir: &Path, p: &Paired, listen: &str) -> PathBuf {
     std::fs::write(&path, text).unwrap();
     path
 }
+
+/// Wraps a source and freezes it once: after `after` frames, `next_frame`
+/// blocks for `stall` (a USB camera hiccup). The stall's start (unix µs) is
+/// published in `started_at`.
+pub struct StallingSource {
+    pub inner: Box<dyn FrameSource>,
+    pub after: u64,
+    pub stall: Duration,
+    pub started_at: Arc<std::sync::atomic::AtomicU64>,
+    delivered: u64,
+}
+
+impl StallingSource {
+    pub fn new(inner: Box<dyn FrameSource>, after: u64, stall: Duration) -> Self {
+        StallingSource { inner, after, stall, started_at: Default::default(), delivered: 0 }
+    }
+}
+
+impl FrameSource for StallingSource {
+    fn info(&self) -> rover_agent::source::SourceInfo {
+        self.inner.info()
+    }
+    fn next_frame(&mut self) -> Result<Option<rover_agent::source::Frame>, rover_agent::source::SourceError> {
+        if self.delivered == self.after {
+            self.started_at.store(unix_us(), std::sync::atomic::Ordering::SeqCst);
+            std::thread::sleep(self.stall);
+        }
+        self.delivered += 1;
+        self.inner.next_frame()
+    }
+}

@@ -26,9 +26,10 @@ pub struct Impairment {
     pub loss: f64,
     /// Base one-way delay.
     pub delay: Duration,
-    /// Uniform ± jitter around `delay` (packets overtake each other when it exceeds their spacing).
+    /// Uniform ± jitter around `delay`. Order is kept (a packet never leaves
+    /// before the one ahead of it, as in a real radio queue); reordering is `reorder`'s job.
     pub jitter: Duration,
-    /// Probability a packet is held back an extra `delay` (explicit reordering).
+    /// Probability a packet is held back an extra `delay` and overtaken (explicit reordering).
     pub reorder: f64,
     /// Probability a packet is delivered twice.
     pub duplicate: f64,
@@ -69,6 +70,8 @@ struct Dir {
     rng: ChaCha8Rng,
     /// When the capped link finishes sending what is queued.
     link_free_at: Option<Instant>,
+    /// Departure of the last in-order packet (FIFO under jitter).
+    last_departure: Option<Instant>,
 }
 
 struct Shared {
@@ -129,14 +132,18 @@ impl Dir {
             self.link_free_at = Some(depart);
         }
         let rng = &mut self.rng;
-        let one = |rng: &mut ChaCha8Rng| {
+        let last = &mut self.last_departure;
+        let mut one = |rng: &mut ChaCha8Rng| {
             let j = imp.jitter.as_secs_f64();
             let jit = if j > 0.0 { rng.gen_range(-j..=j) } else { 0.0 };
-            let mut d = (imp.delay.as_secs_f64() + jit).max(0.0);
+            let at = depart + Duration::from_secs_f64((imp.delay.as_secs_f64() + jit).max(0.0));
             if rng.gen_bool(imp.reorder.clamp(0.0, 1.0)) {
-                d += imp.delay.as_secs_f64().max(0.005);
+                // Held back: later packets overtake it.
+                return at + imp.delay.max(Duration::from_millis(5));
             }
-            depart + Duration::from_secs_f64(d)
+            let at = last.map_or(at, |l| at.max(l));
+            *last = Some(at);
+            at
         };
         let mut out = vec![one(rng)];
         if rng.gen_bool(imp.duplicate.clamp(0.0, 1.0)) {
@@ -160,8 +167,8 @@ impl Relay {
         let back = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
         let local_addr = front.local_addr()?;
         let shared = Arc::new(Shared {
-            up: Mutex::new(Dir { imp: up, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None }),
-            down: Mutex::new(Dir { imp: down, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed), link_free_at: None }),
+            up: Mutex::new(Dir { imp: up, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None, last_departure: None }),
+            down: Mutex::new(Dir { imp: down, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed), link_free_at: None, last_departure: None }),
             client: Mutex::new(None),
         });
         let (up_tx, up_rx) = tokio::sync::mpsc::unbounded_channel::<Scheduled>();
@@ -263,7 +270,7 @@ mod tests {
 
     #[test]
     fn schedule_is_seeded_and_applies_loss_and_cap() {
-        let mk = |imp| Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(7), link_free_at: None };
+        let mk = |imp| Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(7), link_free_at: None, last_departure: None };
         let now = Instant::now();
         let mut a = mk(Impairment::lossy_wifi());
         let mut b = mk(Impairment::lossy_wifi());
@@ -271,10 +278,16 @@ mod tests {
         let tb: Vec<_> = (0..1000).map(|_| b.schedule(1200, now)).collect();
         assert_eq!(ta, tb, "same seed, different schedule");
         assert!((30..=70).contains(&a.stats.lost), "5 % loss gave {}", a.stats.lost);
-        for t in ta.iter().flatten() {
+        let all: Vec<_> = ta.iter().flatten().collect();
+        for t in &all {
             let d = t.duration_since(now);
             assert!(d >= Duration::from_millis(10) && d <= Duration::from_millis(30), "{d:?}");
         }
+        assert!(all.windows(2).all(|w| w[0] <= w[1]), "jitter reordered packets");
+        // Explicit reordering does.
+        let mut r = mk(Impairment { reorder: 0.2, delay: Duration::from_millis(5), ..Default::default() });
+        let tr: Vec<_> = (0..200).flat_map(|_| r.schedule(100, now)).collect();
+        assert!(tr.windows(2).any(|w| w[0] > w[1]), "reorder had no effect");
         // 1 Mbit/s cap, 100 ms queue: about 100 ms / 9.6 ms per packet fit, the rest are dropped.
         let mut c = mk(Impairment { rate_bps: Some(1_000_000), ..Default::default() });
         let sent = (0..100).filter(|_| !c.schedule(1200, now).is_empty()).count();

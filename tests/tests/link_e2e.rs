@@ -111,5 +111,90 @@ fn station_restart_stops_then_reconnects() {
         assert!(summary.connections >= 2, "{summary:?}");
         server2.shutdown().await;
     });
-    let _ = Arc::new(());
+}
+
+/// With datagrams refused by the rover's transport, commands take the
+/// control-stream fallback and the rover still drives.
+#[test]
+fn commands_fall_back_to_the_stream_without_datagrams() {
+    let dir = tempfile::tempdir().unwrap();
+    let paired = pair_in(dir.path(), "rover-1");
+    let log = dir.path().join("drive.jsonl");
+    let summary = rt().block_on(async {
+        let server = Server::start(station_config(&paired), decode_factory(Duration::ZERO)).await.unwrap();
+        let mut cfg = agent_config(&paired, "rover-1", server.local_addr());
+        cfg.transport.datagrams = false;
+        let drive = Box::new(LogDrive::open(&log).unwrap());
+        let s = run_agent(cfg, synthetic(424, 240, 30.0, Some(45)), drive, std::future::pending()).await.unwrap();
+        server.shutdown().await;
+        s
+    });
+    let driving = log_lines(&log).iter().filter(|l| l.state == Some(DriveState::Driving)).count();
+    assert!(driving >= 20 && summary.commands_applied >= 20, "{driving} driving lines, {summary:?}");
+}
+
+/// Several rovers at once, each with its own processor: all of them drive.
+#[test]
+fn serves_several_rovers_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let ids = ["rover-a", "rover-b", "rover-c"];
+    let paired: Vec<_> = ids.iter().map(|id| pair_in(dir.path(), id)).collect();
+    let made = Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let m = made.clone();
+    let factory: ground_station::link::ProcessorFactory = Arc::new(move |hello| {
+        m.lock().unwrap().push(hello.rover_id.clone());
+        Box::new(DecodeProcessor { delay: Duration::from_millis(5) })
+    });
+    let summaries = rt().block_on(async {
+        let server = Server::start(station_config(&paired[0]), factory).await.unwrap();
+        let mut agents = vec![];
+        for (p, id) in paired.iter().zip(ids) {
+            let cfg = agent_config(p, id, server.local_addr());
+            let drive = Box::new(LogDrive::open(&dir.path().join(format!("{id}.jsonl"))).unwrap());
+            agents.push(tokio::spawn(run_agent(cfg, synthetic(424, 240, 30.0, Some(60)), drive, std::future::pending())));
+        }
+        let mut out = vec![];
+        for a in agents {
+            out.push(a.await.unwrap().unwrap());
+        }
+        server.shutdown().await;
+        out
+    });
+    let mut made = made.lock().unwrap().clone();
+    made.sort();
+    assert_eq!(made, ids, "one processor per rover");
+    for (s, id) in summaries.iter().zip(ids) {
+        assert_eq!(s.connections, 1, "{id}: {s:?}");
+        let driving = log_lines(&dir.path().join(format!("{id}.jsonl"))).iter().filter(|l| l.state == Some(DriveState::Driving)).count();
+        assert!(driving >= 15, "{id} drove only {driving} lines: {s:?}");
+    }
+}
+
+/// A camera stall stops the rover (its own camera-stall timer, or the
+/// station's StaleFrame stops, whichever first) and it drives again after.
+#[test]
+fn camera_stall_stops_then_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let paired = pair_in(dir.path(), "rover-1");
+    let log = dir.path().join("drive.jsonl");
+    let src = StallingSource::new(synthetic(424, 240, 30.0, Some(120)), 30, Duration::from_millis(1500));
+    let started = src.started_at.clone();
+    rt().block_on(async {
+        let server = Server::start(station_config(&paired), decode_factory(Duration::ZERO)).await.unwrap();
+        let cfg = agent_config(&paired, "rover-1", server.local_addr());
+        let drive = Box::new(LogDrive::open(&log).unwrap());
+        run_agent(cfg, Box::new(src), drive, std::future::pending()).await.unwrap();
+        server.shutdown().await;
+    });
+    let t = started.load(std::sync::atomic::Ordering::SeqCst);
+    assert!(t > 0, "stall never happened");
+    let lines = log_lines(&log);
+    let stop = lines.iter().find(|l| l.unix_us >= t && l.state != Some(DriveState::Driving)).expect("no stop during the stall");
+    // camera_stall_ms = 500 after the last frame (delivered just before the stall) + tolerance.
+    assert!(stop.unix_us - t <= 600_000, "stopped {} ms into the stall", (stop.unix_us - t) / 1000);
+    assert!(
+        lines.iter().filter(|l| l.unix_us > stop.unix_us && l.unix_us < t + 1_400_000).all(|l| l.linear_mps == 0.0),
+        "moved while the camera was stalled"
+    );
+    assert!(lines.iter().any(|l| l.unix_us > t + 1_500_000 && l.state == Some(DriveState::Driving)), "never resumed");
 }

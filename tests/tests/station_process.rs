@@ -36,6 +36,16 @@ fn driving_after(log: &std::path::Path, t: u64) -> usize {
 
 #[test]
 fn frozen_killed_and_restarted_station() {
+    frozen_killed_restarted(false);
+}
+
+/// The same through the impairment relay at 5 % loss and 20 ± 10 ms each way.
+#[test]
+fn frozen_killed_and_restarted_station_over_lossy_link() {
+    frozen_killed_restarted(true);
+}
+
+fn frozen_killed_restarted(with_relay: bool) {
     let bin = std::path::PathBuf::from(env!("CARGO_BIN_EXE_test-station"));
     let dir = tempfile::tempdir().unwrap();
     let paired = pair_in(dir.path(), "rover-1");
@@ -44,7 +54,10 @@ fn frozen_killed_and_restarted_station() {
     let addr = station.addr;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let cfg = agent_config(&paired, "rover-1", addr);
+    let relay = with_relay.then(|| {
+        rt.block_on(integration_tests::relay::Relay::start(addr, integration_tests::relay::Impairment::lossy_wifi(), 11)).unwrap()
+    });
+    let cfg = agent_config(&paired, "rover-1", relay.as_ref().map_or(addr, |r| r.local_addr()));
     let drive = Box::new(LogDrive::open(&log).unwrap());
     let agent = rt.spawn(run_agent(cfg, synthetic(424, 240, 30.0, None), drive, async {
         let _ = stop_rx.await;
@@ -73,7 +86,8 @@ fn frozen_killed_and_restarted_station() {
     stop_tx.send(()).unwrap();
     let summary = rt.block_on(agent).unwrap().unwrap();
     drop(station2);
-    println!("stop after SIGSTOP: {} ms, after SIGKILL: {} ms; {summary:?}", frozen / 1000, killed / 1000);
+    drop(relay);
+    println!("relay {with_relay}: stop after SIGSTOP: {} ms, after SIGKILL: {} ms; {summary:?}", frozen / 1000, killed / 1000);
     assert!(frozen <= 250_000 + TOLERANCE_US, "stop {} ms after SIGSTOP", frozen / 1000);
     assert!(killed <= 250_000 + TOLERANCE_US, "stop {} ms after SIGKILL", killed / 1000);
     assert!(summary.connections >= 2, "{summary:?}");

@@ -62,6 +62,9 @@ pub struct Args {
     /// List the bundled worlds and exit.
     #[arg(long)]
     pub list_worlds: bool,
+    /// Perfect depth: no D435 noise, holes or edge artefacts.
+    #[arg(long)]
+    pub no_noise: bool,
     /// Print the station's decision for every frame to stderr.
     #[arg(long)]
     pub trace: bool,
@@ -85,7 +88,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let (width, height) = parse_resolution(&args.resolution)?;
     if let Some(n) = args.bench_render {
-        return bench_render(&world, n.max(1), args.fps);
+        return bench_render(&world, n.max(1), args.fps, !args.no_noise);
     }
     let opts = DemoOptions {
         world,
@@ -96,6 +99,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         realtime: !(args.headless || args.fast),
         lockstep: !args.free_running,
         trace: args.trace,
+        noise: NoiseParams { enabled: !args.no_noise, ..NoiseParams::default() },
         ..DemoOptions::new(World::bundled("indoor_three")?)
     };
     let report = if args.headless {
@@ -488,16 +492,23 @@ fn print_report(r: &DemoReport) {
 }
 
 /// Renders `n` frames of `world` from the start pose at 848×480 and 424×240 and prints the median ms/frame.
-fn bench_render(world: &World, n: u32, fps: f32) -> anyhow::Result<()> {
+fn bench_render(world: &World, n: u32, fps: f32, noise: bool) -> anyhow::Result<()> {
     for (w, h) in [(848u32, 480u32), (424, 240)] {
         let cfg = SimConfig {
-            camera: SimCameraConfig { width: w, height: h, fps, ..Default::default() },
+            camera: SimCameraConfig {
+                width: w,
+                height: h,
+                fps,
+                noise: NoiseParams { enabled: noise, ..NoiseParams::default() },
+                ..Default::default()
+            },
             timing: SimTiming { lockstep: false, ..Default::default() },
             ..Default::default()
         };
         let mut sim = Sim::new(world.clone(), cfg)?;
         let (mut d, mut l) = (Vec::new(), Vec::new());
         let mut times = Vec::with_capacity(n as usize);
+        let cpu0 = thread_cpu_ns();
         for _ in 0..n {
             // Move a little each frame so every frame is a new view (and new noise).
             sim.advance(1.0 / fps as f64, Twist { linear_mps: 0.3, angular_radps: 0.2 });
@@ -505,12 +516,18 @@ fn bench_render(world: &World, n: u32, fps: f32) -> anyhow::Result<()> {
             sim.render(&mut d, &mut l);
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
+        // CPU time of this thread, so other processes on a busy host do not count.
+        let cpu_ms = match (cpu0, thread_cpu_ns()) {
+            (Some(a), Some(b)) => format!(", {:.2} ms CPU/frame", (b - a) as f64 / 1e6 / n as f64),
+            _ => String::new(),
+        };
         times.sort_by(|a, b| a.total_cmp(b));
         println!(
-            "render {}x{} world {}: median {:.2} ms/frame, p90 {:.2} ms over {} frames ({:.0} fps on one core)",
+            "render {}x{} world {}{}: median {:.2} ms/frame, p90 {:.2} ms{cpu_ms} over {} frames ({:.0} fps on one core)",
             w,
             h,
             world.name,
+            if noise { "" } else { " (no noise)" },
             percentile(&times, 0.5),
             percentile(&times, 0.9),
             n,
@@ -518,6 +535,12 @@ fn bench_render(world: &World, n: u32, fps: f32) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// CPU time this thread has run (ns), from Linux's schedstat; None elsewhere.
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
 }
 
 /// The live terminal view: a top-down map redrawn in place, or plain lines when stdout is not a terminal.

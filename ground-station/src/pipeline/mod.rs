@@ -19,9 +19,9 @@ use serde::{Deserialize, Serialize};
 
 use euclidean_clusters::{euclidean_clusters, ClusterParams, ClusterScratch};
 use obstacles::Obstacle;
-use pass_through::{pass_through, PassThroughParams};
+use pass_through::PassThroughParams;
 use ransac_plane::{ransac_plane, RansacParams};
-use voxel_grid::{voxel_grid, VoxelGridParams, VoxelScratch};
+use voxel_grid::{pass_through_voxel_grid, VoxelGridParams, VoxelScratch};
 
 /// Why the pipeline (or one stage) refused its input or parameters.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -66,7 +66,9 @@ impl PipelineParams {
     }
 }
 
-/// Wall-clock milliseconds per stage of one run (`ransac` includes removing the inliers).
+/// Wall-clock milliseconds per stage of one run. The pipeline fuses pass-through
+/// and voxel grid, so `pass` is 0 and `voxel` covers both; `ransac` includes
+/// removing the inliers.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct StageTimes {
     pub pass: f64,
@@ -101,7 +103,6 @@ pub struct Detection {
 /// The pipeline with its reusable buffers; one per stream of frames.
 #[derive(Debug, Default)]
 pub struct Pipeline {
-    pass: Vec<[f32; 3]>,
     voxel: Vec<[f32; 3]>,
     voxel_scratch: VoxelScratch,
     cluster_scratch: ClusterScratch,
@@ -124,14 +125,14 @@ impl Pipeline {
             return Err(PipelineError::EmptyCloud);
         }
         let t0 = Instant::now();
-        let bounds = pass_through(points, &params.pass, &mut self.pass);
-        if bounds.is_none() && !points.iter().any(|p| p.iter().all(|v| v.is_finite())) {
+        // Pass-through and voxel grid run fused (one read of the input); their
+        // time is reported under `voxel`.
+        let after_pass = pass_through_voxel_grid(points, &params.pass, &params.voxel, &mut self.voxel_scratch, &mut self.voxel)?;
+        if after_pass == 0 && !points.iter().any(|p| p.iter().all(|v| v.is_finite())) {
             return Err(PipelineError::NoFinitePoints(points.len()));
         }
-        let t1 = Instant::now();
-        voxel_grid(&self.pass, bounds, &params.voxel, &mut self.voxel_scratch, &mut self.voxel)?;
-        let t2 = Instant::now();
-        let mut det = Detection { points_in: points.len(), after_pass: self.pass.len(), after_voxel: self.voxel.len(), ..Default::default() };
+        let (t1, t2) = (t0, Instant::now());
+        let mut det = Detection { points_in: points.len(), after_pass, after_voxel: self.voxel.len(), ..Default::default() };
         match ransac_plane(&self.voxel, &params.ransac) {
             Ok(fit) => {
                 det.plane = Some(fit.coefficients);

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::pass_through::Bounds;
+use super::pass_through::{keep, pass_through, Bounds, PassThroughParams};
 use super::PipelineError;
 
 /// Parameters of [`voxel_grid`].
@@ -42,17 +42,18 @@ pub struct VoxelScratch {
     keys: Vec<u64>,
     tmp: Vec<u64>,
     wide: Vec<(u64, u32)>,
+    passed: Vec<[f32; 3]>,
     table: VoxelTable,
 }
 
-/// Open-addressing map voxel key → dense voxel id, with the per-voxel sums.
+/// Open-addressing map from a voxel's packed absolute cell to a dense id, with per-voxel sums.
 #[derive(Debug, Default)]
 struct VoxelTable {
-    slots: Vec<u64>,
-    ids: Vec<u32>,
-    key: Vec<u64>,
-    sum: Vec<[f32; 3]>,
-    count: Vec<u32>,
+    /// (packed cell, id) per slot; EMPTY cell = free.
+    slots: Vec<(u64, u32)>,
+    cell: Vec<u64>,
+    /// x, y, z sums and the point count.
+    acc: Vec<([f32; 3], u32)>,
 }
 
 const EMPTY: u64 = u64::MAX;
@@ -60,19 +61,17 @@ const EMPTY: u64 = u64::MAX;
 impl VoxelTable {
     fn clear(&mut self) {
         if self.slots.len() < 1 << 12 {
-            self.slots = vec![EMPTY; 1 << 12];
-            self.ids = vec![0; 1 << 12];
+            self.slots = vec![(EMPTY, 0); 1 << 12];
         } else {
-            self.slots.fill(EMPTY);
+            self.slots.fill((EMPTY, 0));
         }
-        self.key.clear();
-        self.sum.clear();
-        self.count.clear();
+        self.cell.clear();
+        self.acc.clear();
     }
 
     #[inline]
     fn slot_of(key: u64, mask: usize) -> usize {
-        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 32) as usize & mask
+        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize & mask
     }
 
     /// The id of `key`'s voxel, created (with zero sums) if new.
@@ -81,22 +80,20 @@ impl VoxelTable {
         let mask = self.slots.len() - 1;
         let mut s = Self::slot_of(key, mask);
         loop {
-            let k = self.slots[s];
+            let (k, id) = self.slots[s];
             if k == key {
-                return self.ids[s] as usize;
+                return id as usize;
             }
             if k == EMPTY {
                 break;
             }
             s = (s + 1) & mask;
         }
-        let id = self.key.len();
-        self.slots[s] = key;
-        self.ids[s] = id as u32;
-        self.key.push(key);
-        self.sum.push([0.0; 3]);
-        self.count.push(0);
-        if self.key.len() * 2 > self.slots.len() {
+        let id = self.cell.len();
+        self.slots[s] = (key, id as u32);
+        self.cell.push(key);
+        self.acc.push(([0.0; 3], 0));
+        if self.cell.len() * 2 > self.slots.len() {
             self.grow();
         }
         id
@@ -104,15 +101,13 @@ impl VoxelTable {
 
     fn grow(&mut self) {
         let cap = self.slots.len() * 2;
-        self.slots = vec![EMPTY; cap];
-        self.ids = vec![0; cap];
-        for (id, &key) in self.key.iter().enumerate() {
+        self.slots = vec![(EMPTY, 0); cap];
+        for (id, &key) in self.cell.iter().enumerate() {
             let mut s = Self::slot_of(key, cap - 1);
-            while self.slots[s] != EMPTY {
+            while self.slots[s].0 != EMPTY {
                 s = (s + 1) & (cap - 1);
             }
-            self.slots[s] = key;
-            self.ids[s] = id as u32;
+            self.slots[s] = (key, id as u32);
         }
     }
 }
@@ -124,13 +119,17 @@ fn ffloor(v: f32) -> i32 {
     t - ((v < t as f32) as i32)
 }
 
-/// Largest cell coordinate magnitude of the fast path: below it, integer cell
-/// arithmetic equals PCL's float `floor(p * inv) - min_b` exactly.
-const FAST_LIMIT: i32 = 1 << 24;
+/// Cells per axis on each side of the origin that the packed 21-bit cell
+/// coordinates of the fast path cover (10 km at 1 cm); beyond, [`generic`] runs.
+const HALF_RANGE: i32 = 1 << 20;
+
+#[inline(always)]
+fn finite(p: &[f32; 3]) -> bool {
+    (p[0] - p[0] == 0.0) & (p[1] - p[1] == 0.0) & (p[2] - p[2] == 0.0)
+}
 
 /// Down-samples `points` (finite; `bounds` their bounding box, as returned by
-/// [`super::pass_through::pass_through`], or `None` to compute it) into `out`
-/// (cleared first).
+/// [`super::pass_through::pass_through`], or `None`) into `out` (cleared first).
 ///
 /// Same result as PCL 1.13 `VoxelGrid<PointXYZ>` with `downsample_all_data`:
 /// float sums per voxel divided by the count, in increasing linear voxel
@@ -146,62 +145,148 @@ pub fn voxel_grid(
 ) -> Result<(), PipelineError> {
     params.validate()?;
     out.clear();
-    let Some(b) = bounds.or_else(|| Bounds::of(points)) else { return Ok(()) };
-    if !fast(points, b, params, scratch, out) {
-        generic(points, b, params, scratch, out)?;
+    if let Some((_, b)) = accumulate_cells(points, finite, params, scratch) {
+        b.map(|b| emit_in_pcl_order(b, params, scratch, out));
+        return Ok(());
     }
-    Ok(())
+    match bounds.or_else(|| Bounds::of(points)) {
+        Some(b) => generic(points, b, params, scratch, out),
+        None => Ok(()),
+    }
 }
 
-/// Hash-accumulated voxels for grids under [`FAST_LIMIT`] cells per axis and
-/// 2^64 in all; `false` (nothing written) otherwise.
-fn fast(points: &[[f32; 3]], b: Bounds, params: &VoxelGridParams, s: &mut VoxelScratch, out: &mut Vec<[f32; 3]>) -> bool {
-    let inv = 1.0f32 / params.leaf;
-    let lim = FAST_LIMIT as f32;
-    let scaled = [b.min[0] * inv, b.min[1] * inv, b.min[2] * inv, b.max[0] * inv, b.max[1] * inv, b.max[2] * inv];
-    if points.len() > u32::MAX as usize || scaled.iter().any(|v| !(v.abs() < lim)) {
-        return false;
+/// Pass-through and voxel grid in one read of the input, without building the
+/// pass-through cloud: `out` is [`voxel_grid`] of
+/// [`super::pass_through::pass_through`]`(points)`. Returns how many points passed.
+pub fn pass_through_voxel_grid(
+    points: &[[f32; 3]],
+    pass: &PassThroughParams,
+    params: &VoxelGridParams,
+    scratch: &mut VoxelScratch,
+    out: &mut Vec<[f32; 3]>,
+) -> Result<usize, PipelineError> {
+    params.validate()?;
+    pass.validate()?;
+    out.clear();
+    let (axis, lo, hi) = (pass.axis.index(), pass.min, pass.max);
+    if let Some((n, b)) = accumulate_cells(points, |p| keep(p, axis, lo, hi), params, scratch) {
+        b.map(|b| emit_in_pcl_order(b, params, scratch, out));
+        return Ok(n);
     }
-    // floor is monotonic, so these are PCL's min_b / max_b.
-    let lo = [ffloor(scaled[0]), ffloor(scaled[1]), ffloor(scaled[2])];
-    let hi = [ffloor(scaled[3]), ffloor(scaled[4]), ffloor(scaled[5])];
-    let div = [(hi[0] - lo[0] + 1) as u64, (hi[1] - lo[1] + 1) as u64, (hi[2] - lo[2] + 1) as u64];
-    let Some(cells) = div[0].checked_mul(div[1]).and_then(|v| v.checked_mul(div[2])) else { return false };
-    let (m1, m2) = (div[0], div[0] * div[1]);
-    // Sum per voxel in point order; consecutive points of an organized cloud
-    // mostly share a voxel, so the last lookup is cached.
+    // Points too far from the origin for packed cells: the two stages apart.
+    let mut passed = std::mem::take(&mut scratch.passed);
+    let bounds = pass_through(points, pass, &mut passed);
+    let r = match bounds {
+        Some(b) => generic(&passed, b, params, scratch, out),
+        None => Ok(()),
+    };
+    let n = passed.len();
+    scratch.passed = passed;
+    r.map(|()| n)
+}
+
+/// Sums the points accepted by `take` per voxel, keyed by absolute cell, in
+/// point order (PCL sums in its sort's order: the same to float rounding).
+/// Returns the count taken and the lowest and highest occupied cell per axis
+/// (`None` if none), or `None` when a cell is beyond ±[`HALF_RANGE`].
+#[inline(always)]
+fn accumulate_cells(
+    points: &[[f32; 3]],
+    take: impl Fn(&[f32; 3]) -> bool,
+    params: &VoxelGridParams,
+    s: &mut VoxelScratch,
+) -> Option<(usize, Option<CellBounds>)> {
+    let inv = 1.0f32 / params.leaf;
+    const M: u64 = (1 << 21) - 1;
     let t = &mut s.table;
     t.clear();
-    let mut last = (EMPTY, 0usize);
+    let mut n = 0usize;
+    let mut out_of_range = false;
+    // Nearby points (the previous column and row of an organized cloud) mostly
+    // share voxels: a small direct-mapped cache of recent voxels stays in L1,
+    // where the table itself would miss the cache on every lookup.
+    const CACHE_BITS: u32 = 11;
+    let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
+    // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
+    // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).
+    let mut cur_lo = [f32::NAN; 3];
+    let mut cur_id = 0usize;
     for p in points {
-        let key = (ffloor(p[0] * inv) - lo[0]) as u64
-            + (ffloor(p[1] * inv) - lo[1]) as u64 * m1
-            + (ffloor(p[2] * inv) - lo[2]) as u64 * m2;
-        if key != last.0 {
-            last = (key, t.id(key));
+        if !take(p) {
+            continue;
         }
-        let sum = &mut t.sum[last.1];
-        sum[0] += p[0];
-        sum[1] += p[1];
-        sum[2] += p[2];
-        t.count[last.1] += 1;
+        n += 1;
+        let sc = [p[0] * inv, p[1] * inv, p[2] * inv];
+        let inside = (sc[0] >= cur_lo[0]) & (sc[0] < cur_lo[0] + 1.0)
+            & (sc[1] >= cur_lo[1]) & (sc[1] < cur_lo[1] + 1.0)
+            & (sc[2] >= cur_lo[2]) & (sc[2] < cur_lo[2] + 1.0);
+        if !inside {
+            let c = [ffloor(sc[0]), ffloor(sc[1]), ffloor(sc[2])];
+            out_of_range |= c.iter().any(|&v| !(-HALF_RANGE..HALF_RANGE).contains(&v));
+            // Out-of-range cells alias here; the flag discards the result.
+            let key = ((c[0] + HALF_RANGE) as u64 & M)
+                | (((c[1] + HALF_RANGE) as u64 & M) << 21)
+                | (((c[2] + HALF_RANGE) as u64 & M) << 42);
+            let slot = &mut cache[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
+            if slot.0 != key {
+                *slot = (key, t.id(key) as u32);
+            }
+            cur_id = slot.1 as usize;
+            cur_lo = [c[0] as f32, c[1] as f32, c[2] as f32];
+        }
+        let a = &mut t.acc[cur_id];
+        a.0[0] += p[0];
+        a.0[1] += p[1];
+        a.0[2] += p[2];
+        a.1 += 1;
     }
-    // Voxels in key order.
-    let nvox = t.key.len();
+    if out_of_range || n > u32::MAX as usize {
+        return None;
+    }
+    if n == 0 {
+        return Some((0, None));
+    }
+    let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
+    for &c in &t.cell {
+        for k in 0..3 {
+            let v = ((c >> (21 * k)) & M) as i32 - HALF_RANGE;
+            lo[k] = lo[k].min(v);
+            hi[k] = hi[k].max(v);
+        }
+    }
+    Some((n, Some((lo, hi))))
+}
+
+/// Lowest and highest occupied cell per axis.
+type CellBounds = ([i32; 3], [i32; 3]);
+
+/// Writes the centroids of the accumulated voxels in PCL's order: by linear
+/// index over the cell bounding box `(lo, hi)` (floor is monotonic, so PCL's
+/// `min_b = floor(min_p / leaf)` is the lowest occupied cell).
+fn emit_in_pcl_order((lo, hi): CellBounds, params: &VoxelGridParams, s: &mut VoxelScratch, out: &mut Vec<[f32; 3]>) {
+    let div = [(hi[0] - lo[0] + 1) as u64, (hi[1] - lo[1] + 1) as u64, (hi[2] - lo[2] + 1) as u64];
+    // ≤ 2^21 per axis, so ≤ 2^63 cells: no overflow.
+    let cells = div[0] * div[1] * div[2];
+    let (m1, m2) = (div[0], div[0] * div[1]);
+    const M: u64 = (1 << 21) - 1;
+    let off = |c: u64, k: usize| (c & M) as i64 - HALF_RANGE as i64 - lo[k] as i64;
+    let t = &s.table;
+    let linear = |c: u64| off(c, 0) as u64 + off(c >> 21, 1) as u64 * m1 + off(c >> 42, 2) as u64 * m2;
+    let nvox = t.cell.len();
     let key_bits = 64 - (cells.max(2) - 1).leading_zeros();
     let id_bits = 64 - (nvox.max(2) as u64 - 1).leading_zeros();
     let min_pts = params.min_points_per_voxel.max(1);
     out.reserve(nvox);
     let mut emit = |id: usize| {
-        let c = t.count[id];
+        let (sum, c) = t.acc[id];
         if c >= min_pts {
-            let (sum, c) = (t.sum[id], c as f32);
+            let c = c as f32;
             out.push([sum[0] / c, sum[1] / c, sum[2] / c]);
         }
     };
     if key_bits + id_bits <= 64 {
         s.keys.clear();
-        s.keys.extend(t.key.iter().enumerate().map(|(id, &k)| (k << id_bits) | id as u64));
+        s.keys.extend(t.cell.iter().enumerate().map(|(id, &c)| (linear(c) << id_bits) | id as u64));
         radix_sort_bits(&mut s.keys, &mut s.tmp, id_bits, key_bits);
         let mask = (1u64 << id_bits) - 1;
         for &k in &s.keys {
@@ -209,13 +294,12 @@ fn fast(points: &[[f32; 3]], b: Bounds, params: &VoxelGridParams, s: &mut VoxelS
         }
     } else {
         s.wide.clear();
-        s.wide.extend(t.key.iter().enumerate().map(|(id, &k)| (k, id as u32)));
+        s.wide.extend(t.cell.iter().enumerate().map(|(id, &c)| (linear(c), id as u32)));
         s.wide.sort_unstable();
         for &(_, id) in &s.wide {
             emit(id as usize);
         }
     }
-    true
 }
 
 /// Any grid that fits 64-bit keys: i64 cells from `floor` in float, a sort of (key, index) pairs.
@@ -371,7 +455,7 @@ mod tests {
 
     #[test]
     fn far_coordinates_take_the_exact_path() {
-        // 200 km from the origin at 1 cm: 2e7 cells, beyond the fast path's 2^24.
+        // 200 km from the origin at 1 cm: 2e7 cells, beyond the fast path's 2^20.
         let pts = [[2e5, 0.0, 0.0], [2e5, 0.0, 0.5], [2e5 + 1.0, 0.0, 0.0]];
         let mut out = Vec::new();
         voxel_grid(&pts, None, &VoxelGridParams { leaf: 0.01, min_points_per_voxel: 0 }, &mut VoxelScratch::default(), &mut out).unwrap();
@@ -394,6 +478,35 @@ mod tests {
         generic(&pts, Bounds::of(&pts).unwrap(), &vp, &mut VoxelScratch::default(), &mut exact).unwrap();
         assert!(fast.len() > 200, "{}", fast.len());
         assert_eq!(fast, exact);
+    }
+
+    #[test]
+    fn fused_equals_pass_through_then_voxel_grid() {
+        use crate::pipeline::pass_through::Axis;
+        let mut x: u32 = 777;
+        let mut rnd = move || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x % 10_000) as f32 / 2500.0 - 2.0
+        };
+        let pts: Vec<[f32; 3]> = (0..20_000).map(|i| if i % 7 == 0 { [f32::NAN; 3] } else { [rnd(), rnd(), rnd()] }).collect();
+        let pass = PassThroughParams { axis: Axis::Z, min: -0.5, max: 1.5 };
+        let vp = VoxelGridParams { leaf: 0.1, min_points_per_voxel: 2 };
+        let (mut a, mut va, mut vb) = (Vec::new(), Vec::new(), Vec::new());
+        let bounds = pass_through(&pts, &pass, &mut a);
+        voxel_grid(&a, bounds, &vp, &mut VoxelScratch::default(), &mut va).unwrap();
+        let n = pass_through_voxel_grid(&pts, &pass, &vp, &mut VoxelScratch::default(), &mut vb).unwrap();
+        assert_eq!(n, a.len());
+        assert!(va.len() > 200, "{}", va.len());
+        assert_eq!(va, vb);
+        // Far away (the unfused fallback) gives the same as well.
+        let far: Vec<[f32; 3]> = pts.iter().map(|p| [p[0] + 2e5, p[1], p[2]]).collect();
+        let (mut fa, mut fva, mut fvb) = (Vec::new(), Vec::new(), Vec::new());
+        let fb = pass_through(&far, &pass, &mut fa);
+        voxel_grid(&fa, fb, &vp, &mut VoxelScratch::default(), &mut fva).unwrap();
+        assert_eq!(pass_through_voxel_grid(&far, &pass, &vp, &mut VoxelScratch::default(), &mut fvb).unwrap(), fa.len());
+        assert_eq!(fva, fvb);
     }
 
     #[test]

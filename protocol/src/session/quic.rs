@@ -60,6 +60,9 @@ pub struct TransportParams {
     pub send_window_kib: u64,
     /// Initial RTT estimate (ms) before the first measurement.
     pub initial_rtt_ms: u64,
+    /// Accept QUIC datagrams (commands, pings). Off makes the peer fall back to
+    /// the control stream, e.g. through middleboxes that break datagrams.
+    pub datagrams: bool,
 }
 
 impl Default for TransportParams {
@@ -72,6 +75,7 @@ impl Default for TransportParams {
             stream_window_kib: 8 * 1024,
             send_window_kib: 1024,
             initial_rtt_ms: 20,
+            datagrams: true,
         }
     }
 }
@@ -113,7 +117,7 @@ impl TransportParams {
         t.receive_window(quinn::VarInt::from_u64(self.stream_window_kib * 1024 * 2).expect("validated range"));
         t.send_window(self.send_window_kib * 1024);
         t.initial_rtt(Duration::from_millis(self.initial_rtt_ms));
-        t.datagram_receive_buffer_size(Some(256 * 1024));
+        t.datagram_receive_buffer_size(self.datagrams.then_some(256 * 1024));
         t.datagram_send_buffer_size(64 * 1024);
         match self.congestion {
             Congestion::Cubic => t.congestion_controller_factory(Arc::new(quinn::congestion::CubicConfig::default())),

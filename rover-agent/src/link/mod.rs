@@ -18,7 +18,7 @@ use std::future::Future;
 use std::net::SocketAddr;
 use std::path::Path;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
@@ -232,6 +232,7 @@ fn spawn_source(
     tx: watch::Sender<Option<Arc<Captured>>>,
     events: mpsc::UnboundedSender<SourceEvent>,
     stop: Arc<AtomicBool>,
+    captured: Arc<AtomicU64>,
 ) {
     std::thread::Builder::new()
         .name("source".into())
@@ -240,6 +241,7 @@ fn spawn_source(
                 match source.next_frame() {
                     Ok(Some(frame)) => {
                         let at_us = clock.now_us();
+                        captured.fetch_add(1, Ordering::Relaxed);
                         if tx.send(Some(Arc::new(Captured { frame, at_us }))).is_err() {
                             return;
                         }
@@ -508,7 +510,8 @@ pub async fn run_agent(
     let (frame_tx, mut frame_rx) = watch::channel::<Option<Arc<Captured>>>(None);
     let (src_ev_tx, mut src_ev_rx) = mpsc::unbounded_channel();
     let stop_source = Arc::new(AtomicBool::new(false));
-    spawn_source(source, clock, frame_tx, src_ev_tx, stop_source.clone());
+    let captured = Arc::new(AtomicU64::new(0));
+    spawn_source(source, clock, frame_tx, src_ev_tx, stop_source.clone(), captured.clone());
     // Unbounded but self-limiting: each task emits a handful of events per datagram/stream it reads.
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<(u64, LinkEvent)>();
 
@@ -592,7 +595,6 @@ pub async fn run_agent(
                     break;
                 }
                 let Some(c) = frame_rx.borrow_and_update().clone() else { continue };
-                summary.frames_captured += 1;
                 session.on_frame_captured(clock.now_us());
                 // Frames the watch slot overwrote before we looked, and the one we replace now.
                 let gap = last_seq.map_or(0, |l| c.frame.sequence.saturating_sub(l + 1));
@@ -698,6 +700,7 @@ pub async fn run_agent(
     let _ = tokio::time::timeout(Duration::from_millis(500), endpoint.wait_idle()).await;
     let _ = tokio::task::spawn_blocking(move || drive_thread.join()).await;
     let stats = session.stats();
+    summary.frames_captured = captured.load(Ordering::Relaxed);
     summary.frames_sent = stats.frames_sent;
     summary.frames_dropped = stats.frames_dropped;
     summary.frames_reset = stats.frames_reset;

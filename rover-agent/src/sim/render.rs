@@ -104,6 +104,28 @@ pub struct Renderer {
     col: Vec<[f32; 3]>,
     row: Vec<[f32; 3]>,
     t: Vec<f32>,
+    pieces: Vec<(Prim, u16)>,
+}
+
+/// Longest box piece the renderer tests as one (m).
+const SEGMENT_M: f32 = 0.6;
+
+fn split_long(prim: Prim, label: u16, out: &mut Vec<(Prim, u16)>) {
+    let PrimKind::Box { hx, hy } = prim.kind else {
+        out.push((prim, label));
+        return;
+    };
+    let n = (2.0 * hx / SEGMENT_M).ceil().max(1.0) as usize;
+    if n == 1 {
+        out.push((prim, label));
+        return;
+    }
+    let (s, c) = prim.yaw.sin_cos();
+    let piece = hx / n as f32;
+    for i in 0..n {
+        let off = -hx + piece * (2 * i + 1) as f32;
+        out.push((Prim { kind: PrimKind::Box { hx: piece, hy }, cx: prim.cx + c * off, cy: prim.cy + s * off, ..prim }, label));
+    }
 }
 
 /// What one render produced (borrowed from the caller's buffers).
@@ -129,6 +151,7 @@ impl Renderer {
             col: vec![[0.0; 3]; intr.width as usize],
             row: vec![[0.0; 3]; intr.height as usize],
             t: vec![0.0; intr.pixels()],
+            pieces: Vec::new(),
         }
     }
 
@@ -212,7 +235,15 @@ impl Renderer {
             (prim, LABEL_GROUND)
         });
         let obstacles = prims.iter().enumerate().map(|(i, p)| (*p, LABEL_OBSTACLE0 + i as u16));
-        for (prim, label) in steps.collect::<Vec<_>>().into_iter().chain(obstacles) {
+        // Long boxes (walls) are cut into pieces of at most SEGMENT_M: each
+        // piece's bounding sphere is small, so most of a wall is culled or
+        // tested only where it is on screen.
+        self.pieces.clear();
+        for (prim, label) in steps.chain(obstacles) {
+            split_long(prim, label, &mut self.pieces);
+        }
+        for k in 0..self.pieces.len() {
+            let (prim, label) = self.pieces[k];
             let Some((u0, u1, v0, v1)) = self.screen_rect(&prim, o, &r) else { continue };
             for v in v0..v1 {
                 let rw = self.row[v];

@@ -53,6 +53,8 @@ pub trait FrameSource: Send {
 }
 
 pub mod pcd;
+#[cfg(feature = "realsense")]
+pub mod realsense;
 pub mod sim;
 pub mod synthetic;
 

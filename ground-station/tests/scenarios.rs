@@ -1,0 +1,92 @@
+//! Closed-loop scenarios: the station and a simulated rover over real QUIC on
+//! loopback (pairing, mutual TLS, the agent library with the sim camera and
+//! sim drive), in every bundled course. 424×240 keeps CI light; the sim runs
+//! lock-step, so each outcome is the same on every run and machine.
+
+use ground_station::cli::demo::{run_demo, DemoOptions, DemoReport};
+use rover_agent::sim::world::World;
+
+fn run(name: &str) -> DemoReport {
+    let world = World::bundled(name).unwrap();
+    let opts = DemoOptions { width: 424, height: 240, duration_s: 90.0, ..DemoOptions::new(world) };
+    let r = run_demo(&opts, None).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+    eprintln!(
+        "scenario {:13} end {:8} goal {:5} time_to_goal_s {:>6} min_clearance_m {:.3} collisions {} fell {} frames {} holds {} latency p50 {:.1} ms p99 {:.1} ms",
+        r.world,
+        r.end,
+        r.reached_goal,
+        r.time_to_goal_s.map(|t| format!("{t:.2}")).unwrap_or("-".into()),
+        r.min_clearance_m,
+        r.collisions,
+        r.fell,
+        r.frames,
+        r.lockstep_holds,
+        r.latency_ms.p50,
+        r.latency_ms.p99
+    );
+    r
+}
+
+/// Checks a run against what its world promises: reach the goal, or stop safely short of it.
+fn check(name: &str) -> DemoReport {
+    let reachable = World::bundled(name).unwrap().reachable;
+    let r = run(name);
+    assert_eq!(r.collisions, 0, "{name}: collided: {r:?}");
+    assert!(!r.fell, "{name}: fell: {r:?}");
+    assert!(r.frames > 20, "{name}: the loop barely ran: {r:?}");
+    if reachable {
+        assert!(r.reached_goal, "{name}: goal not reached: {r:?}");
+        assert_eq!(r.end, "goal");
+    } else {
+        assert!(!r.reached_goal, "{name}: reached an unreachable goal?! {r:?}");
+        assert_eq!(r.end, "stopped", "{name}: expected a safe stop: {r:?}");
+    }
+    r
+}
+
+#[test]
+fn indoor_three_obstacles() {
+    check("indoor_three");
+}
+
+#[test]
+fn clutter() {
+    check("clutter");
+}
+
+#[test]
+fn narrow_gap() {
+    let r = check("narrow_gap");
+    // The gap leaves 0.1 m each side: passing it at all means clearance stayed under that.
+    assert!(r.min_clearance_m <= 0.1 + 1e-3, "{r:?}");
+}
+
+#[test]
+fn dead_end_stops_safely() {
+    let r = check("dead_end");
+    assert_eq!(r.last_reason.as_deref(), Some("Blocked"), "{r:?}");
+}
+
+#[test]
+fn moving_obstacle_crossing() {
+    check("crossing");
+}
+
+#[test]
+fn drop_off_stops_before_the_edge() {
+    let r = check("drop_off");
+    assert_eq!(r.last_reason.as_deref(), Some("NoGround"), "{r:?}");
+    assert!(r.final_pose[0] < 3.0 - 0.2, "front of the footprint is short of the ledge at x = 3: {r:?}");
+}
+
+#[test]
+fn same_seed_same_outcome() {
+    let a = run("crossing");
+    let b = run("crossing");
+    // Everything the simulation decides must match; only wall-clock measures may differ.
+    assert_eq!(
+        (a.frames - a.lockstep_holds, a.collisions, a.reached_goal, a.time_to_goal_s, a.min_clearance_m, a.final_pose, &a.end),
+        (b.frames - b.lockstep_holds, b.collisions, b.reached_goal, b.time_to_goal_s, b.min_clearance_m, b.final_pose, &b.end),
+    );
+    assert_eq!(a.distance_m, b.distance_m);
+}
