@@ -255,7 +255,7 @@ mod tests {
         assert!(plane[2].abs() > 0.99 && plane[3].abs() < 0.02, "ground is z = 0 in the rover frame: {plane:?}");
         // A wall 0.35 m from the front: slow down to be able to stop short of it.
         let mut p = DetectAndPlan::new(DetectAndPlanConfig::default()).unwrap();
-        let d = p.process(&frame(&scene(&intr, Some(0.55)), intr, CodecId::Raw16), &ctx).unwrap();
+        let d = p.process(&frame(&scene(&intr, Some(0.55)), intr, CodecId::DepthLossless), &ctx).unwrap();
         assert_eq!(d.reason, SteerReason::Obstacle, "{d:?}");
         assert!(d.twist.linear_mps > 0.0 && d.twist.linear_mps < 0.48, "{d:?}");
         // 0.18 m from the front: blocked, turn in place.
@@ -282,8 +282,7 @@ mod tests {
 
     #[test]
     fn bad_config_is_rejected() {
-        let mut c = DetectAndPlanConfig::default();
-        c.decimation = 0;
+        let c = DetectAndPlanConfig { decimation: 0, ..Default::default() };
         assert!(DetectAndPlan::new(c).is_err());
         let mut c = DetectAndPlanConfig::default();
         c.planner.decel_mps2 = -1.0;

@@ -126,6 +126,11 @@ pub struct PlannerParams {
     /// lower is ground noise, higher passes over the rover.
     pub min_obstacle_height_m: f32,
     pub max_obstacle_height_m: f32,
+    /// Obstacle points that leave the camera's view are remembered until the
+    /// rover has driven this far (m); 0 turns the memory off.
+    pub memory_m: f32,
+    /// ...and for at most this many frames, so a moving obstacle's trail fades.
+    pub memory_frames: u32,
     /// A heading is blocked at the distance of the n-th nearest point in its
     /// corridor (n > 1 ignores single speckle points).
     pub hit_points: usize,
@@ -161,6 +166,8 @@ impl Default for PlannerParams {
             min_obstacle_height_m: 0.05,
             max_obstacle_height_m: 1.2,
             hit_points: 2,
+            memory_m: 1.0,
+            memory_frames: 20,
             ground: GroundCheckParams::default(),
         }
     }
@@ -205,6 +212,7 @@ impl PlannerParams {
             ("switch_cost_per_rad", self.switch_cost_per_rad),
             ("clearance_cost", self.clearance_cost),
             ("min_obstacle_height_m", self.min_obstacle_height_m),
+            ("memory_m", self.memory_m),
             ("ground.near_m", self.ground.near_m),
         ];
         for (name, v) in non_negative {
@@ -224,7 +232,7 @@ impl PlannerParams {
         if self.hit_points == 0 {
             return err("hit_points", "must be at least 1".into());
         }
-        if !(self.ground.far_m > self.ground.near_m) || !self.ground.far_m.is_finite() {
+        if !self.ground.far_m.is_finite() || self.ground.far_m <= self.ground.near_m {
             return err("ground.far_m", format!("must be finite and > ground.near_m ({}), got {}", self.ground.near_m, self.ground.far_m));
         }
         if let Some(g) = self.goal {
@@ -291,6 +299,15 @@ pub struct Planner {
     clear: Vec<f32>,
     grid: Vec<u32>,
     hits: Vec<f32>,
+    /// Obstacle points planned with this frame (rover frame x, y).
+    merged: Vec<[f32; 2]>,
+    /// Remembered obstacle points: odometry x, y, the distance travelled and the frame count when seen.
+    memory: Vec<[f32; 4]>,
+    frame_age: u64,
+    last_cloud_len: usize,
+    cells: std::collections::HashSet<(i32, i32)>,
+    last_pose: Option<Pose2D>,
+    travelled: f32,
 }
 
 /// Ground-check grid geometry.
@@ -323,7 +340,22 @@ fn wrap(a: f32) -> f32 {
 impl Planner {
     pub fn new(params: PlannerParams) -> Result<Planner, PlannerParamError> {
         params.validate()?;
-        Ok(Planner { params, prev_heading: None, boxed: None, gave_up: false, clear: Vec::new(), grid: Vec::new(), hits: Vec::new() })
+        Ok(Planner {
+            params,
+            prev_heading: None,
+            boxed: None,
+            gave_up: false,
+            clear: Vec::new(),
+            grid: Vec::new(),
+            hits: Vec::new(),
+            merged: Vec::new(),
+            memory: Vec::new(),
+            cells: Default::default(),
+            last_pose: None,
+            travelled: 0.0,
+            frame_age: 0,
+            last_cloud_len: 0,
+        })
     }
 
     pub fn params(&self) -> &PlannerParams {
@@ -380,7 +412,8 @@ impl Planner {
             return stop(SteerReason::NoGround, 0.0);
         }
         let sectors = self.sectors();
-        self.obstacle_clearance(&sectors, input);
+        self.merge_obstacles(input);
+        self.obstacle_clearance(&sectors);
         let ground_clear = self.ground_clearance(&sectors, input);
         let zero = sectors.len() / 2;
         // No ground right ahead that an obstacle does not explain (an obstacle occludes the ground behind it).
@@ -419,7 +452,7 @@ impl Planner {
                 best = Some((pi, pc));
             }
         }
-        let cramped = self.cramped(input);
+        let cramped = self.cramped();
         if cramped {
             // Something is inside the turning circle: the corners would swing into
             // it, so only straight ahead is allowed.
@@ -495,20 +528,84 @@ impl Planner {
         plan(Twist { linear_mps: 0.0, angular_radps: b.dir * p.turn_in_place_radps.min(p.max_angular_radps) }, SteerReason::Blocked)
     }
 
+    /// Whether an obstacle point lies inside the circle the footprint sweeps when turning in place.
+    fn cramped(&self) -> bool {
+        let p = &self.params;
+        let r = (p.footprint_length_m.powi(2) + p.footprint_width_m.powi(2)).sqrt() / 2.0 + p.turn_margin_m;
+        self.merged.iter().any(|q| q[0] * q[0] + q[1] * q[1] < r * r)
+    }
+
+    /// Builds the obstacle points this frame plans with (rover frame, x/y):
+    /// the frame's points within the height band, plus remembered points now
+    /// out of the camera's view (the side of an obstacle being passed), kept
+    /// until the rover has driven `memory_m` past them. Remembered points that
+    /// are back in view are dropped: the frame shows whether they are still there.
+    fn merge_obstacles(&mut self, input: &PlanInput<'_>) {
+        let p = self.params;
+        self.merged.clear();
+        for q in input.obstacle_points {
+            let h = self.height(q, input.plane);
+            if h >= p.min_obstacle_height_m && h <= p.max_obstacle_height_m {
+                self.merged.push([q[0], q[1]]);
+            }
+        }
+        let Some(pose) = input.pose.filter(|_| p.memory_m > 0.0) else {
+            self.memory.clear();
+            return;
+        };
+        if let Some(lp) = self.last_pose {
+            self.travelled += (pose.x_m - lp.x_m).hypot(pose.y_m - lp.y_m);
+        }
+        // Age counts distinct frames: a repeat of the same frame (same pose and
+        // cloud size, as when a simulator re-sends an instant) does not age the memory.
+        let repeat = self.last_pose == Some(pose) && self.last_cloud_len == input.cloud.len();
+        if !repeat {
+            self.frame_age += 1;
+        }
+        self.last_pose = Some(pose);
+        self.last_cloud_len = input.cloud.len();
+        let now = self.frame_age as f32;
+        let current = self.merged.len();
+        let (s, c) = pose.yaw_rad.sin_cos();
+        let cam = p.ground.camera_xy_m;
+        let fov = p.ground.fov_half_deg.to_radians();
+        let travelled = self.travelled;
+        let mut memory = std::mem::take(&mut self.memory);
+        memory.retain(|m| {
+            if travelled - m[2] > p.memory_m || now - m[3] > p.memory_frames as f32 {
+                return false;
+            }
+            let (dx, dy) = (m[0] - pose.x_m, m[1] - pose.y_m);
+            let (x, y) = (c * dx + s * dy, -s * dx + c * dy);
+            if x.hypot(y) > p.lookahead_m {
+                return false;
+            }
+            let (cx, cy) = (x - cam[0], y - cam[1]);
+            if cy.atan2(cx).abs() < fov && cx.hypot(cy) > 0.3 {
+                return false;
+            }
+            self.merged.push([x, y]);
+            true
+        });
+        // Remember this frame's points in the odometry frame, one per 5 cm cell
+        // (a repeated frame adds nothing: its points are already remembered).
+        self.cells.clear();
+        for q in self.merged[..current].iter().filter(|_| !repeat) {
+            let (ox, oy) = (pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]);
+            if self.cells.insert(((ox / 0.05).floor() as i32, (oy / 0.05).floor() as i32)) {
+                memory.push([ox, oy, travelled, now]);
+            }
+        }
+        if memory.len() > 20_000 {
+            memory.drain(..memory.len() - 20_000);
+        }
+        self.memory = memory;
+    }
+
     /// Height of a point above the ground. The fitted plane is used only if it
     /// is plausibly the ground under the rover (level and within
     /// `ground.max_plane_offset_m` of z = 0, where the mount puts it): RANSAC
     /// can prefer a larger surface, such as the floor below a drop-off.
-    /// Whether an obstacle point lies inside the circle the footprint sweeps when turning in place.
-    fn cramped(&self, input: &PlanInput<'_>) -> bool {
-        let p = &self.params;
-        let r = (p.footprint_length_m.powi(2) + p.footprint_width_m.powi(2)).sqrt() / 2.0 + p.turn_margin_m;
-        input.obstacle_points.iter().any(|q| {
-            let h = self.height(q, input.plane);
-            h > p.min_obstacle_height_m && h < p.max_obstacle_height_m && q[0] * q[0] + q[1] * q[1] < r * r
-        })
-    }
-
     fn height(&self, q: &[f32; 3], plane: Option<[f32; 4]>) -> f32 {
         let off = self.params.ground.max_plane_offset_m;
         match plane.filter(|pl| pl[2].abs() > 0.95 && pl[3].abs() < off) {
@@ -519,7 +616,7 @@ impl Planner {
     }
 
     /// Per sector: distance the footprint's front travels before its corridor meets obstacle points.
-    fn obstacle_clearance(&mut self, sectors: &[f32], input: &PlanInput<'_>) {
+    fn obstacle_clearance(&mut self, sectors: &[f32]) {
         let p = self.params;
         let hw = p.half_width();
         let front = p.footprint_length_m / 2.0;
@@ -527,11 +624,7 @@ impl Planner {
         for &th in sectors {
             let (s, c) = th.sin_cos();
             self.hits.clear();
-            for q in input.obstacle_points {
-                let h = self.height(q, input.plane);
-                if h < p.min_obstacle_height_m || h > p.max_obstacle_height_m {
-                    continue;
-                }
+            for q in &self.merged {
                 let along = q[0] * c + q[1] * s;
                 let lateral = -q[0] * s + q[1] * c;
                 if along > 0.0 && lateral.abs() <= hw {
@@ -695,7 +788,8 @@ mod tests {
 
     #[test]
     fn boxed_in_turns_in_place_then_gives_up() {
-        let mut pl = planner();
+        // The same view at every heading (not a real room): no memory, or it would remember a ring of walls.
+        let mut pl = Planner::new(PlannerParams { memory_m: 0.0, ..Default::default() }).unwrap();
         let g = ground(3.0);
         // 0.15 m from the front (< stop distance), but outside the turning circle.
         let wall = block(0.35, 0.4, -2.0, 2.0);
@@ -763,6 +857,47 @@ mod tests {
     }
 
     #[test]
+    fn obstacles_out_of_view_are_remembered_until_passed() {
+        let mut pl = planner();
+        let g = ground(3.0);
+        // A post ahead-left: seen, it stays in the planner's memory as the rover draws level with it.
+        let post = block(0.8, 0.85, 0.3, 0.35);
+        let at = |x: f32| Some(Pose2D { x_m: x, y_m: 0.0, yaw_rad: 0.0 });
+        plan(&mut pl, &post, &g, at(0.0));
+        // 0.7 m later the post is beside the front corner, outside the view: a hard left would hit it.
+        let out = plan(&mut pl, &[], &g, at(0.7));
+        assert!(pl.merged.iter().any(|q| (q[0] - 0.1).abs() < 0.1 && (q[1] - 0.3).abs() < 0.1), "{:?}", pl.merged);
+        assert!(out.twist.angular_radps.abs() < 1e-6, "no turning into the remembered post: {out:?}");
+        // Driven past it: forgotten.
+        plan(&mut pl, &[], &g, at(1.5));
+        plan(&mut pl, &[], &g, at(2.0));
+        assert!(pl.merged.is_empty(), "{:?}", pl.merged);
+        // A remembered point back in view but not seen any more is dropped at once.
+        let mut pl = planner();
+        plan(&mut pl, &post, &g, at(0.0));
+        plan(&mut pl, &[], &g, at(0.0));
+        assert!(pl.merged.is_empty(), "the camera sees the post is gone");
+    }
+
+    #[test]
+    fn a_repeated_frame_does_not_change_what_comes_next() {
+        // A simulator that holds an instant re-sends the same frame: the planner must end up where it would have.
+        let g = ground(3.0);
+        let a = block(1.0, 1.1, -0.3, 0.0);
+        let b = block(0.9, 1.0, -0.3, 0.0);
+        let pa = Some(Pose2D { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 });
+        let pb = Some(Pose2D { x_m: 0.1, y_m: 0.0, yaw_rad: 0.05 });
+        let mut once = planner();
+        plan(&mut once, &a, &g, pa);
+        let want = plan(&mut once, &b, &g, pb);
+        let mut twice = planner();
+        plan(&mut twice, &a, &g, pa);
+        plan(&mut twice, &a, &g, pa);
+        assert_eq!(plan(&mut twice, &b, &g, pb), want);
+        assert_eq!(once.memory.len(), twice.memory.len());
+    }
+
+    #[test]
     fn blind_camera_stops() {
         let mut pl = planner();
         let out = plan(&mut pl, &[], &[], None);
@@ -816,9 +951,11 @@ mod tests {
         }
     }
 
+    type Case = (fn(&mut PlannerParams), &'static str);
+
     #[test]
     fn bad_parameters_are_named() {
-        let cases: [(fn(&mut PlannerParams), &str); 6] = [
+        let cases: [Case; 6] = [
             (|p| p.decel_mps2 = 0.0, "decel_mps2"),
             (|p| p.resume_distance_m = 0.0, "resume_distance_m"),
             (|p| p.sector_deg = f32::NAN, "sector_deg"),

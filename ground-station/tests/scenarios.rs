@@ -83,10 +83,10 @@ fn drop_off_stops_before_the_edge() {
 fn same_seed_same_outcome() {
     let a = run("crossing");
     let b = run("crossing");
-    // Everything the simulation decides must match; only wall-clock measures may differ.
+    // Everything the simulation decides must match; wall-clock measures (fps,
+    // latency, how many frames flowed before the run was seen to end) may differ.
     assert_eq!(
-        (a.frames - a.lockstep_holds, a.collisions, a.reached_goal, a.time_to_goal_s, a.min_clearance_m, a.final_pose, &a.end),
-        (b.frames - b.lockstep_holds, b.collisions, b.reached_goal, b.time_to_goal_s, b.min_clearance_m, b.final_pose, &b.end),
+        (a.collisions, a.reached_goal, a.time_to_goal_s, a.min_clearance_m, a.final_pose, &a.end, a.distance_m),
+        (b.collisions, b.reached_goal, b.time_to_goal_s, b.min_clearance_m, b.final_pose, &b.end, b.distance_m),
     );
-    assert_eq!(a.distance_m, b.distance_m);
 }

@@ -10,8 +10,9 @@
 //!   the D435's own noise: every decoded depth satisfies
 //!   `|decoded − original| ≤ max(1 mm, 0.1 % · z² / m)` (see
 //!   [`sensor_precision_bound_m`]). Depth is quantized in a companded domain
-//!   (the step grows with z², like the sensor's error) and the level indices
-//!   go through the lossless coder. Holes stay holes, valid stays valid.
+//!   (the step grows with z², like the sensor's error; levels adapted to the
+//!   values present) and goes through the lossless coder, whose histogram
+//!   packing codes level indices. Holes stay holes, valid stays valid.
 //! - Quantized points ([`encode_points`]/[`decode_points`]) for unorganized
 //!   clouds: a grid of `step` metres, deltas between consecutive points,
 //!   zig-zag varints, zstd.
@@ -102,17 +103,19 @@ pub fn encode(codec: CodecId, img: &DepthImage, out: &mut Vec<u8>) -> Result<(),
         }
         CodecId::DepthLossless => {
             out.push(LOSSLESS_VERSION);
-            lossless::encode(&img.data, img.width as usize, out);
+            lossless::encode_packed(&img.data, img.width as usize, out);
         }
         CodecId::DepthSensorPrecision => {
             if !(img.depth_unit_m.is_finite() && img.depth_unit_m > 0.0) {
                 return Err(CodecError::Invalid("depth unit must be a positive number of metres"));
             }
-            let table = LevelTable::new(img.depth_unit_m);
-            let idx: Vec<u16> = img.data.iter().map(|&v| table.index[v as usize]).collect();
+            let q = quantizer(&img.data, img.depth_unit_m);
+            let recon: Vec<u16> = img.data.iter().map(|&v| q[v as usize]).collect();
             out.push(SENSOR_VERSION);
             out.extend_from_slice(&img.depth_unit_m.to_le_bytes());
-            lossless::encode(&idx, img.width as usize, out);
+            // The reconstructed image uses few distinct values: histogram packing in
+            // the lossless coder sends them as its value table and codes level indices.
+            lossless::encode_packed(&recon, img.width as usize, out);
         }
         CodecId::QuantizedPoints => return Err(CodecError::NotADepthCodec(codec)),
     }
@@ -137,7 +140,7 @@ pub fn decode(codec: CodecId, payload: &[u8], width: u32, height: u32) -> Result
             if ver != LOSSLESS_VERSION {
                 return Err(CodecError::Version { what: "lossless depth", version: ver });
             }
-            lossless::decode(body, width as usize, n, u16::MAX as u32)
+            lossless::decode_packed(body, width as usize, n, u16::MAX as u32)
         }
         CodecId::DepthSensorPrecision => {
             let (&ver, body) = payload.split_first().ok_or(CodecError::Truncated("empty sensor-precision payload"))?;
@@ -151,20 +154,14 @@ pub fn decode(codec: CodecId, payload: &[u8], width: u32, height: u32) -> Result
             if !(unit.is_finite() && unit > 0.0) {
                 return Err(CodecError::Corrupt("sensor-precision depth unit is not a positive number"));
             }
-            let table = LevelTable::new(unit);
-            let max_index = (table.levels.len() - 1) as u32;
-            let mut idx = lossless::decode(&body[4..], width as usize, n, max_index)?;
-            for v in idx.iter_mut() {
-                *v = table.levels[*v as usize];
-            }
-            Ok(idx)
+            lossless::decode_packed(&body[4..], width as usize, n, u16::MAX as u32)
         }
         CodecId::QuantizedPoints => Err(CodecError::NotADepthCodec(codec)),
     }
 }
 
 const LOSSLESS_VERSION: u8 = 1;
-const SENSOR_VERSION: u8 = 1;
+const SENSOR_VERSION: u8 = 2;
 const POINTS_VERSION: u8 = 1;
 
 /// The sensor-precision error bound at depth `z_m` (metres): `max(1 mm, 0.001 · z²)`.
@@ -175,39 +172,42 @@ pub fn sensor_precision_bound_m(z_m: f64) -> f64 {
     (0.001 * z_m * z_m).max(0.001)
 }
 
-/// Reconstruction levels of the sensor-precision quantizer for one depth unit.
+/// The sensor-precision quantizer for one image: raw depth → reconstructed depth.
 ///
-/// Level 0 is "no depth". Each further level `r` covers `[r − b, r + b]`
-/// where `b` is the bound (in depth units, rounded down) at the interval's
-/// lower end; the bound grows with depth, so it holds for every value inside.
-struct LevelTable {
-    /// Raw depth → level index.
-    index: Vec<u16>,
-    /// Level index → reconstructed raw depth.
-    levels: Vec<u16>,
-}
-
-impl LevelTable {
-    fn new(unit_m: f32) -> LevelTable {
-        let unit = unit_m as f64;
-        let mut index = vec![0u16; 65536];
-        let mut levels = vec![0u16];
-        let mut lo: u32 = 1;
-        while lo <= u16::MAX as u32 {
-            // The tiny slack keeps a bound of exactly n units (1 mm at 1 mm units)
-            // from flooring to n − 1 through floating-point error.
-            let b = ((sensor_precision_bound_m(lo as f64 * unit) / unit + 1e-9).floor()).min(65535.0) as u32;
-            let r = (lo + b).min(u16::MAX as u32);
-            let hi = (r + b).min(u16::MAX as u32);
-            let li = levels.len() as u16;
-            levels.push(r as u16);
-            for v in lo..=hi {
-                index[v as usize] = li;
-            }
-            lo = hi + 1;
-        }
-        LevelTable { index, levels }
+/// Greedy interval cover of the values present in `data` (smallest first):
+/// the lowest uncovered value `x0` gets the level `r`, the largest present
+/// value ≤ `x0 + b(x0)`, which then serves every value up to `r + b(x0)`, where
+/// `b` is the bound in depth units (rounded down). The bound grows with depth, so
+/// every value served is within its own bound; levels are values the camera
+/// produced, so depth lattices (stereo disparity steps) survive.
+fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
+    let unit = unit_m as f64;
+    let mut present = vec![false; 65536];
+    for &v in data {
+        present[v as usize] = true;
     }
+    let mut q = vec![0u16; 65536];
+    let bound = |x: u32| -> u32 {
+        // The tiny slack keeps a bound of exactly n units (1 mm at 1 mm units) from
+        // flooring to n − 1 through floating-point error.
+        ((sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor()).min(65535.0) as u32
+    };
+    let mut x = 1u32;
+    while x <= u16::MAX as u32 {
+        if !present[x as usize] {
+            x += 1;
+            continue;
+        }
+        let b = bound(x);
+        let top = (x + b).min(u16::MAX as u32);
+        let r = (x..=top).rev().find(|&v| present[v as usize]).unwrap_or(x);
+        let end = (r + b).min(u16::MAX as u32);
+        for v in x..=end {
+            q[v as usize] = r as u16;
+        }
+        x = end + 1;
+    }
+    q
 }
 
 /// Rebuilds the depth image a [`CloudFrame`] carries, checking it against its intrinsics.
@@ -256,19 +256,22 @@ pub fn decimate(img: &DepthImage, intr: &Intrinsics, n: u32) -> (DepthImage, Int
 
 /// Lossless coder of 16-bit images where 0 means "no value".
 ///
-/// Payload: `bits_len:u32 | bits | tables | rans`.
+/// Payload ([`encode_packed`]): `packed:u8 | [value table] | bits_len:u32 | bits | tables | rans`.
+/// - value table (when packed): the sorted distinct values, as varint deltas;
+///   the image is then coded as indices into it (histogram packing).
 /// - `bits`: MSB-first bit stream: the hole mask as alternating
 ///   valid/hole run lengths (adaptive Golomb-Rice), then, per valid pixel in
 ///   raster order, the escape and low bits of its residual.
 /// - `tables`: per context, the low-bit shift and the rANS frequencies (varints).
-/// - `rans`: one byte-wise rANS stream (12-bit probabilities) of the residual
+/// - `rans`: byte-wise rANS (10-bit probabilities, two interleaved states) of the residual
 ///   symbols, each coded with its context's static, per-frame distribution.
 ///
 /// Prediction: MED (`median(a, b, a + b − c)`) from the left, up and up-left
 /// neighbours when all are valid (no LOCO-I bias correction: it shifts
 /// predictions off the discrete depth levels stereo and structured-light
-/// cameras produce, which costs far more than it gains); next to holes, the nearest valid neighbour. Context: the bucketed local
-/// gradient activity. Two passes on encode (statistics, then coding), one on decode.
+/// cameras produce, which costs far more than it gains); next to holes, the
+/// nearest valid neighbour. Context: the bucketed gradient activity of the row
+/// above. Encode makes a statistics pass then codes; decode is one pass.
 mod lossless {
     use super::CodecError;
 
@@ -276,8 +279,9 @@ mod lossless {
     const LIMIT: u32 = 24;
     /// Bits of an escaped run length (runs are ≤ MAX_PIXELS = 2^24).
     const RUN_RAW_BITS: u32 = 25;
-    /// Activity buckets 0..=9, then two "next to a hole" contexts.
-    const CONTEXTS: usize = 12;
+    /// Activity buckets 0..HOLE_CTX, then two "next to a hole" contexts.
+    const HOLE_CTX: usize = 16;
+    const CONTEXTS: usize = HOLE_CTX + 2;
     /// Residual symbols per context; the last one escapes to an Exp-Golomb value.
     const SYMBOLS: usize = 16;
     const ESC: u32 = SYMBOLS as u32 - 1;
@@ -416,8 +420,12 @@ mod lossless {
 
     #[inline(always)]
     fn bucket(act: u32) -> usize {
-        // 0, 1, 2-3, 4-7, ..., ≥256
-        (32 - act.leading_zeros()).min(9) as usize
+        // 0, 1, 2, 3, then half-octaves: 4-5, 6-7, 8-11, 12-15, ..., capped.
+        if act < 4 {
+            return act as usize;
+        }
+        let l = 31 - act.leading_zeros();
+        ((2 * l + ((act >> (l - 1)) & 1)) as usize).min(HOLE_CTX - 1)
     }
 
     /// Prediction and context of the valid pixel at `i` from already coded pixels.
@@ -457,7 +465,7 @@ mod lossless {
             } else {
                 last
             };
-            (pred, 10 + (a == 0 && b == 0) as usize)
+            (pred, HOLE_CTX + (a == 0 && b == 0) as usize)
         }
     }
 
@@ -558,8 +566,77 @@ mod lossless {
             while freq > (1u32 << shift) {
                 shift += 1;
             }
-            let rcp = (((1u64 << (shift + 31)) + freq as u64 - 1) / freq as u64) as u32;
+            let rcp = (1u64 << (shift + 31)).div_ceil(freq as u64) as u32;
             EncSym { x_max, rcp, rcp_shift: shift - 1, bias: start, cmpl }
+        }
+    }
+
+    /// Codes `img` with histogram packing when it pays: stereo and structured-light
+    /// depth (and quantized depth) often uses only a fraction of the values in its
+    /// range; coding indices into the sorted list of values present, sent up front,
+    /// shrinks the residuals. Layout: `packed:u8`, then for packed images
+    /// `count` and the value deltas (varints), then the coded image.
+    pub(super) fn encode_packed(img: &[u16], w: usize, out: &mut Vec<u8>) {
+        let mut present = vec![0u64; 1024];
+        for &v in img {
+            present[v as usize >> 6] |= 1 << (v & 63);
+        }
+        present[0] &= !1; // 0 is "no data", never a value
+        let distinct: u32 = present.iter().map(|b| b.count_ones()).sum();
+        let lo = present.iter().position(|&b| b != 0).map(|i| i * 64 + present[i].trailing_zeros() as usize);
+        let hi = present.iter().rposition(|&b| b != 0).map(|i| i * 64 + 63 - present[i].leading_zeros() as usize);
+        let span = match (lo, hi) {
+            (Some(lo), Some(hi)) => (hi - lo + 1) as u32,
+            _ => 0,
+        };
+        // Pack when at most half the range is used and the table is small next to the image.
+        if distinct == 0 || distinct * 2 > span || distinct as usize * 8 > img.len() {
+            out.push(0);
+            encode(img, w, out);
+            return;
+        }
+        out.push(1);
+        put_varint(out, distinct);
+        let mut map = vec![0u16; 65536];
+        let (mut prev, mut k) = (0u32, 0u16);
+        for v in 1..65536u32 {
+            if present[v as usize >> 6] >> (v & 63) & 1 == 1 {
+                put_varint(out, v - prev);
+                prev = v;
+                k += 1;
+                map[v as usize] = k;
+            }
+        }
+        let idx: Vec<u16> = img.iter().map(|&v| map[v as usize]).collect();
+        encode(&idx, w, out);
+    }
+
+    /// Decodes what [`encode_packed`] wrote; valid values are in `1..=max`.
+    pub(super) fn decode_packed(data: &[u8], w: usize, n: usize, max: u32) -> Result<Vec<u16>, CodecError> {
+        let (&packed, rest) = data.split_first().ok_or(CodecError::Truncated("packing flag"))?;
+        match packed {
+            0 => decode(rest, w, n, max),
+            1 => {
+                let mut pos = 0;
+                let count = get_varint(rest, &mut pos)?;
+                if count == 0 || count > max {
+                    return Err(CodecError::Corrupt("value table size out of range"));
+                }
+                let mut table = Vec::with_capacity(count as usize + 1);
+                table.push(0u16);
+                let mut v = 0u32;
+                for _ in 0..count {
+                    let d = get_varint(rest, &mut pos)?;
+                    v = v.checked_add(d).filter(|&x| d > 0 && x <= max).ok_or(CodecError::Corrupt("value table out of order or range"))?;
+                    table.push(v as u16);
+                }
+                let mut img = decode(&rest[pos..], w, n, count)?;
+                for p in img.iter_mut() {
+                    *p = table[*p as usize];
+                }
+                Ok(img)
+            }
+            _ => Err(CodecError::Corrupt("unknown packing flag")),
         }
     }
 
@@ -585,9 +662,10 @@ mod lossless {
             runs[kind].update(r);
             kind ^= 1;
         }
-        // Pass 1: residuals and contexts.
+        // Pass 1: residuals, contexts and per-context histograms.
         let mut ms: Vec<u32> = Vec::with_capacity(img.len());
         let mut cs: Vec<u8> = Vec::with_capacity(img.len());
+        let mut hist = vec![[0u32; HIST]; CONTEXTS];
         let mut sum_m = [0u64; CONTEXTS];
         let mut cnt = [0u64; CONTEXTS];
         let mut last = 0i32;
@@ -601,23 +679,18 @@ mod lossless {
                     continue;
                 }
                 let (pred, ci) = predict(img, i, x, y, w, last);
-                let e = v - pred;
-                let m = zigzag(e);
+                let m = zigzag(v - pred);
                 ms.push(m);
                 cs.push(ci as u8);
+                hist[ci][(m as usize).min(HIST - 1)] += 1;
                 sum_m[ci] += m as u64;
                 cnt[ci] += 1;
                 last = v;
             }
         }
         // Per-context low-bit shift: the cheapest of a few candidates around the
-        // one that brings the mean residual under 4, costed from a histogram.
-        let mut hist = vec![[0u32; HIST]; CONTEXTS];
-        for (&m, &c) in ms.iter().zip(&cs) {
-            hist[c as usize][(m as usize).min(HIST - 1)] += 1;
-        }
+        // one that brings the mean residual under 4, costed from the histogram.
         let mut shift = [0u32; CONTEXTS];
-        let mut counts = [[0u32; SYMBOLS]; CONTEXTS];
         for c in 0..CONTEXTS {
             if cnt[c] == 0 {
                 continue;
@@ -636,10 +709,24 @@ mod lossless {
             }
             shift[c] = best.1;
         }
-        // Exact counts at the chosen shifts (the histogram clips large residuals).
-        for (&m, &c) in ms.iter().zip(&cs) {
-            let c = c as usize;
-            counts[c][(m >> shift[c]).min(ESC) as usize] += 1;
+        // Symbol counts. The histogram's last bin holds every m ≥ HIST − 1, which is
+        // an escape for shifts ≤ MAX_HIST_SHIFT; larger shifts need a pass over the data.
+        const MAX_HIST_SHIFT: u32 = (HIST as u32 - 1).ilog2() - ESC.ilog2() - 1;
+        let mut counts = [[0u32; SYMBOLS]; CONTEXTS];
+        for c in 0..CONTEXTS {
+            if shift[c] <= MAX_HIST_SHIFT {
+                for (m, &k) in hist[c].iter().enumerate() {
+                    counts[c][((m as u32) >> shift[c]).min(ESC) as usize] += k;
+                }
+            }
+        }
+        if shift.iter().any(|&s| s > MAX_HIST_SHIFT) {
+            for (&m, &c) in ms.iter().zip(&cs) {
+                let c = c as usize;
+                if shift[c] > MAX_HIST_SHIFT {
+                    counts[c][(m >> shift[c]).min(ESC) as usize] += 1;
+                }
+            }
         }
         let mut freq = [[0u32; SYMBOLS]; CONTEXTS];
         let mut start = [[0u32; SYMBOLS]; CONTEXTS];
@@ -651,8 +738,10 @@ mod lossless {
                 acc += freq[c][s];
             }
         }
-        // Pass 2: escapes and low bits, in decoding order.
-        for (&m, &c) in ms.iter().zip(&cs) {
+        // Pass 2: escapes and low bits, in decoding order (nothing to write when
+        // no context shifts and none escapes, the common case for real depth).
+        let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || counts[c][ESC as usize] > 0);
+        for (&m, &c) in ms.iter().zip(&cs).filter(|_| any_bits) {
             let sh = shift[c as usize];
             let q = m >> sh;
             if q >= ESC {
@@ -671,8 +760,8 @@ mod lossless {
                 continue;
             }
             out.push(shift[c] as u8);
-            for s in 0..SYMBOLS {
-                put_varint(out, freq[c][s]);
+            for &f in &freq[c] {
+                put_varint(out, f);
             }
         }
         // Pass 3: rANS, backwards, so the decoder reads forwards. Two states take
@@ -1084,6 +1173,35 @@ mod tests {
             assert!(matches!(decode(codec, &longer, 96, 64), Err(CodecError::Trailing { extra: 1 })), "{codec:?}");
             // The wrong size is an error too (or at least never a panic).
             let _ = decode(codec, &out, 64, 96);
+        }
+    }
+
+    #[test]
+    fn lattice_depth_is_histogram_packed_and_checked() {
+        // Structured-light/stereo depth sits on a lattice of values: packing kicks in.
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let data: Vec<u16> = (0..64 * 48)
+            .map(|i| if rng.gen_bool(0.05) { 0 } else { 1000 + 7 * ((i % 64) / 3 + (i / 64) / 4) as u16 + 7 * rng.gen_range(0..2) })
+            .collect();
+        let img = DepthImage { width: 64, height: 48, depth_unit_m: 0.001, data };
+        for codec in [CodecId::DepthLossless, CodecId::DepthSensorPrecision] {
+            let mut out = Vec::new();
+            encode(codec, &img, &mut out).unwrap();
+            let flag = if codec == CodecId::DepthLossless { out[1] } else { out[5] };
+            assert_eq!(flag, 1, "{codec:?} packed");
+            let back = decode(codec, &out, 64, 48).unwrap();
+            if codec == CodecId::DepthLossless {
+                assert_eq!(back, img.data);
+            }
+            for cut in 0..out.len() {
+                assert!(decode(codec, &out[..cut], 64, 48).is_err(), "{codec:?} cut {cut}");
+            }
+            for _ in 0..500 {
+                let mut b = out.clone();
+                let i = rng.gen_range(0..b.len());
+                b[i] ^= 1 << rng.gen_range(0..8);
+                let _ = decode(codec, &b, 64, 48);
+            }
         }
     }
 

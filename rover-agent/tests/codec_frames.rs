@@ -46,7 +46,7 @@ fn lossless_is_exact_and_at_most_three_quarters_of_zstd3_on_every_real_frame() {
 }
 
 #[test]
-fn sensor_precision_meets_its_bound_on_every_real_frame() {
+fn sensor_precision_meets_its_bound_and_halves_zstd3_on_every_real_frame() {
     for (name, img) in real_frames() {
         let mut out = Vec::new();
         encode(CodecId::DepthSensorPrecision, &img, &mut out).unwrap();
@@ -57,8 +57,7 @@ fn sensor_precision_meets_its_bound_on_every_real_frame() {
             assert!(err <= sensor_precision_bound_m(o as f64 * 0.001) + 1e-9, "{name}: {o} -> {d}");
         }
         let z = zstd3_bytes(&img);
-        // Measured 0.36-0.54× zstd-3 on these frames; the target (0.5×) is tracked by the bench.
-        assert!(out.len() * 100 <= z * 60, "{name}: sensor-precision {} B vs zstd-3 {z} B", out.len());
+        assert!(out.len() * 2 <= z, "{name}: sensor-precision {} B vs zstd-3 {z} B", out.len());
     }
 }
 

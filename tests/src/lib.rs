@@ -194,3 +194,19 @@ impl FrameSource for StallingSource {
         self.inner.next_frame()
     }
 }
+
+/// Records `frames` synthetic frames (width×height, 30 fps timestamps) into a
+/// capture file with the rover's own recorder, and returns it opened as a
+/// real-time [`rover_agent::source::ReplaySource`]: "a captured stream".
+pub fn recorded_stream(dir: &Path, width: u32, height: u32, frames: u64) -> Box<dyn FrameSource> {
+    use rover_agent::recording::{RecordingWriter, SyncPolicy};
+    let path = dir.join("capture.rcap");
+    let mut src = SyntheticSource::new(SyntheticParams { width, height, fps: 30.0, frames: Some(frames), seed: 3, pacing: Pacing::AsFastAsPossible })
+        .expect("synthetic params");
+    let mut w = RecordingWriter::create(&path, &src.info(), protocol::messages::CodecId::DepthLossless, SyncPolicy { every_frames: 90 }).expect("create capture");
+    while let Some(f) = src.next_frame().expect("synthetic frame") {
+        w.append(&f).expect("append frame");
+    }
+    w.finish().expect("finish capture");
+    Box::new(rover_agent::source::ReplaySource::open(&path, Pacing::RealTime).expect("open capture"))
+}

@@ -28,8 +28,9 @@ fn frames_stream_and_commands_apply_in_order() {
         let mut events = server.subscribe();
         let cfg = agent_config(&paired, "rover-1", server.local_addr());
         let drive = Box::new(LogDrive::open(&log).unwrap());
-        // 3 s of 424×240 at 30 fps; the run ends when the source does.
-        let summary = run_agent(cfg, synthetic(424, 240, 30.0, Some(90)), drive, std::future::pending()).await.unwrap();
+        // A captured stream (3 s of 424×240 at 30 fps) replayed in real time; the run ends with it.
+        let source = recorded_stream(dir.path(), 424, 240, 90);
+        let summary = run_agent(cfg, source, drive, std::future::pending()).await.unwrap();
         let mut processed = vec![];
         while let Ok(e) = events.try_recv() {
             if let ServerEvent::FrameProcessed(r) = e {

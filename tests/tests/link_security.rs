@@ -148,7 +148,7 @@ fn hostile_peers_change_nothing() {
 
 /// Connects with a paired identity, floods malformed input; true if any command came back.
 async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, valid_hello: bool, seed: u64) -> bool {
-    let ccfg = protocol::session::quic::client_config(files, &Default::default()).unwrap();
+    let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(files).unwrap(), &Default::default()).unwrap();
     let ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
     let conn = ep.connect_with(ccfg, addr, "station").unwrap().await.expect("paired client connects");
     let (mut send, mut recv) = conn.open_bi().await.unwrap();

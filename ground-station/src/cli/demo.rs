@@ -334,6 +334,7 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
     // Validate once here, so the factory below cannot fail.
     DetectAndPlan::new(station_cfg).context("station processor config")?;
     let handle = SharedSim::new(sim);
+    let (camera, drive) = (SimCamera::new(handle.clone()), SimDrive::new(handle.clone()));
     let dir = tempfile::tempdir().context("temp dir for pairing")?;
     let paired = pair(dir.path(), "station", "sim-rover").context("pairing")?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("tokio runtime")?;
@@ -379,8 +380,8 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let agent = tokio::spawn(run_agent(
             agent_cfg,
-            Box::new(SimCamera::new(handle.clone())),
-            Box::new(SimDrive::new(handle.clone())),
+            Box::new(camera),
+            Box::new(drive),
             async move {
                 let _ = stop_rx.await;
             },
@@ -632,7 +633,7 @@ fn draw_map(s: &Snapshot, cols: usize, rows: usize) -> Vec<String> {
     let to_cell = |x: f32, y: f32| -> Option<(usize, usize)> {
         let c = ((x - lo[0]) / cell).floor();
         let r = ((hi[1] - y) / (2.0 * cell)).floor();
-        (c >= 0.0 && r >= 0.0 && (c as usize) < cols && (r as usize) < rows).then(|| (r as usize, c as usize))
+        (c >= 0.0 && r >= 0.0 && (c as usize) < cols && (r as usize) < rows).then_some((r as usize, c as usize))
     };
     let mut grid = vec![vec![' '; cols]; rows];
     for (r, row) in grid.iter_mut().enumerate() {

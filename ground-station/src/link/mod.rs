@@ -23,7 +23,9 @@ use std::time::Duration;
 
 use bytes::Bytes;
 use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMessage, Telemetry};
-use protocol::session::quic::{MonotonicClock, TlsFiles, TransportParams};
+use protocol::session::quic::{TlsFiles, TransportParams};
+// The link I/O edge both ends share (PEM file reading, the clock).
+use rover_agent::link::edge::{read_pem_files, MonotonicClock};
 use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
 use protocol::wire;
 use serde::{Deserialize, Serialize};
@@ -107,7 +109,7 @@ impl ServerConfig {
         }
         self.transport.validate()?;
         self.session.validate().map_err(|e| LinkError::Config(format!("session: {e}")))?;
-        self.tls.validate()?;
+        read_pem_files(&self.tls)?;
         Ok(())
     }
 
@@ -192,7 +194,7 @@ impl Server {
     /// Validates the config, binds and starts accepting rovers.
     pub async fn start(config: ServerConfig, factory: ProcessorFactory) -> Result<Server, LinkError> {
         config.validate()?;
-        let qcfg = protocol::session::quic::server_config(&config.tls, &config.transport)?;
+        let qcfg = protocol::session::quic::server_config(read_pem_files(&config.tls)?, &config.transport)?;
         let endpoint = quinn::Endpoint::server(qcfg, config.listen)
             .map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
         let local_addr = endpoint.local_addr().map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
@@ -475,10 +477,12 @@ async fn run_connection(
 
     let send_station = |msg: &StationMessage, prefer_datagram: bool| {
         let bytes = wire::encode_station(msg).expect("station messages are small");
-        if prefer_datagram && conn.max_datagram_size().is_some_and(|m| m >= bytes.len()) {
-            if conn.send_datagram(Bytes::from(bytes.clone())).is_ok() {
-                return;
-            }
+        // Datagram when the peer takes them and it fits; else the control stream.
+        if prefer_datagram
+            && conn.max_datagram_size().is_some_and(|m| m >= bytes.len())
+            && conn.send_datagram(Bytes::from(bytes.clone())).is_ok()
+        {
+            return;
         }
         let _ = ctl_tx.try_send(bytes);
     };

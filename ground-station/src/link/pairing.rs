@@ -187,7 +187,7 @@ mod tests {
         let b = pair(dir.path(), "station", "rover-2").unwrap();
         assert_eq!(ca1, std::fs::read_to_string(&b.station.ca_cert).unwrap(), "CA re-created");
         for f in [&a.rover, &b.rover, &a.station] {
-            protocol::session::quic::load_identity(f).unwrap();
+            rover_agent::link::edge::read_pem_files(f).unwrap();
         }
         assert!(b.rover.cert.ends_with("rovers/rover-2/rover.pem"));
     }

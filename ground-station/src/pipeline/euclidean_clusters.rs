@@ -164,22 +164,30 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
     s.parent.clear();
     s.parent.extend(0..n as u32); // over sorted positions
     let parent = &mut s.parent;
-    // The 13 neighbour cells with a larger linear key, plus the cell itself.
-    let mut forward: Vec<(i64, i64, i64)> = Vec::with_capacity(13);
-    for dk in -1i64..=1 {
-        for dj in -1i64..=1 {
-            for di in -1i64..=1 {
-                if (dk, dj, di) > (0, 0, 0) {
-                    forward.push((di, dj, dk));
+    // Each cell is paired with itself and its 13 neighbours of larger key: the
+    // next cell of its x-row, and the three cells (i-1..i+1) of four rows
+    // (dj, dk) ahead. Those rows' keys grow with the cell's key, so one cursor
+    // per row walks the sorted cells once instead of a search per neighbour.
+    const ROWS: [(i64, i64); 4] = [(1, 0), (-1, 1), (0, 1), (1, 1)];
+    let mut cursor = [0usize; 4];
+    let ncell = s.cell_keys.len();
+    let keys = &s.cell_keys;
+    let start = &s.cell_start;
+    let pair = |parent: &mut Vec<u32>, a: usize, b: usize| {
+        let rb = start[b] as usize..start[b + 1] as usize;
+        for p in start[a] as usize..start[a + 1] as usize {
+            let pp = sorted[p];
+            for q in rb.clone() {
+                if d2(&pp, &sorted[q]) < r2 {
+                    union(parent, p as u32, q as u32);
                 }
             }
         }
-    }
-    let ncell = s.cell_keys.len();
+    };
     for a in 0..ncell {
-        let key = s.cell_keys[a];
+        let key = keys[a];
         let (ci, cj, ck) = ((key % dx) as i64, ((key / dx) % dims[1]) as i64, (key / dxy) as i64);
-        let ra = s.cell_start[a] as usize..s.cell_start[a + 1] as usize;
+        let ra = start[a] as usize..start[a + 1] as usize;
         for p in ra.clone() {
             for q in p + 1..ra.end {
                 if d2(&sorted[p], &sorted[q]) < r2 {
@@ -187,23 +195,24 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
                 }
             }
         }
-        for &(di, dj, dk) in &forward {
-            let (ni, nj, nk) = (ci + di, cj + dj, ck + dk);
-            if ni < 0 || nj < 0 || ni >= dims[0] as i64 || nj >= dims[1] as i64 || nk >= dims[2] as i64 {
+        if a + 1 < ncell && keys[a + 1] == key + 1 && ci + 1 < dims[0] as i64 {
+            pair(parent, a, a + 1);
+        }
+        for (r, &(dj, dk)) in ROWS.iter().enumerate() {
+            let (nj, nk) = (cj + dj, ck + dk);
+            if nj < 0 || nj >= dims[1] as i64 || nk >= dims[2] as i64 {
                 continue;
             }
-            let nkey = ni as u64 + nj as u64 * dx + nk as u64 * dxy;
-            // Forward cells have larger keys: search only after `a`.
-            let Ok(off) = s.cell_keys[a + 1..].binary_search(&nkey) else { continue };
-            let b = a + 1 + off;
-            let rb = s.cell_start[b] as usize..s.cell_start[b + 1] as usize;
-            for p in ra.clone() {
-                let pp = sorted[p];
-                for q in rb.clone() {
-                    if d2(&pp, &sorted[q]) < r2 {
-                        union(parent, p as u32, q as u32);
-                    }
-                }
+            let base = key as i64 + dj * dx as i64 + dk * dxy as i64;
+            let lo = (base - (ci > 0) as i64) as u64;
+            let hi = (base + (ci + 1 < dims[0] as i64) as i64) as u64;
+            while cursor[r] < ncell && keys[cursor[r]] < lo {
+                cursor[r] += 1;
+            }
+            let mut b = cursor[r];
+            while b < ncell && keys[b] <= hi {
+                pair(parent, a, b);
+                b += 1;
             }
         }
     }

@@ -185,8 +185,7 @@ pub fn pass_through_voxel_grid(
     r.map(|()| n)
 }
 
-/// Sums the points accepted by `take` per voxel, keyed by absolute cell, in
-/// point order (PCL sums in its sort's order: the same to float rounding).
+/// Sums the points accepted by `take` per voxel, keyed by absolute cell.
 /// Returns the count taken and the lowest and highest occupied cell per axis
 /// (`None` if none), or `None` when a cell is beyond ±[`HALF_RANGE`].
 #[inline(always)]
@@ -210,7 +209,10 @@ fn accumulate_cells(
     // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
     // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).
     let mut cur_lo = [f32::NAN; 3];
-    let mut cur_id = 0usize;
+    // The run of points in the current voxel is summed in registers and added
+    // to the voxel's sums when the run ends (a different float summation order
+    // than PCL's sort, which is unspecified too: both agree to ~1e-7).
+    let mut cur = (usize::MAX, [0f32; 3], 0u32);
     for p in points {
         if !take(p) {
             continue;
@@ -221,6 +223,9 @@ fn accumulate_cells(
             & (sc[1] >= cur_lo[1]) & (sc[1] < cur_lo[1] + 1.0)
             & (sc[2] >= cur_lo[2]) & (sc[2] < cur_lo[2] + 1.0);
         if !inside {
+            if cur.2 > 0 {
+                flush(&mut t.acc[cur.0], cur.1, cur.2);
+            }
             let c = [ffloor(sc[0]), ffloor(sc[1]), ffloor(sc[2])];
             out_of_range |= c.iter().any(|&v| !(-HALF_RANGE..HALF_RANGE).contains(&v));
             // Out-of-range cells alias here; the flag discards the result.
@@ -231,14 +236,16 @@ fn accumulate_cells(
             if slot.0 != key {
                 *slot = (key, t.id(key) as u32);
             }
-            cur_id = slot.1 as usize;
+            cur = (slot.1 as usize, [0.0; 3], 0);
             cur_lo = [c[0] as f32, c[1] as f32, c[2] as f32];
         }
-        let a = &mut t.acc[cur_id];
-        a.0[0] += p[0];
-        a.0[1] += p[1];
-        a.0[2] += p[2];
-        a.1 += 1;
+        cur.1[0] += p[0];
+        cur.1[1] += p[1];
+        cur.1[2] += p[2];
+        cur.2 += 1;
+    }
+    if cur.2 > 0 {
+        flush(&mut t.acc[cur.0], cur.1, cur.2);
     }
     if out_of_range || n > u32::MAX as usize {
         return None;
@@ -255,6 +262,14 @@ fn accumulate_cells(
         }
     }
     Some((n, Some((lo, hi))))
+}
+
+#[inline(always)]
+fn flush(acc: &mut ([f32; 3], u32), sum: [f32; 3], count: u32) {
+    acc.0[0] += sum[0];
+    acc.0[1] += sum[1];
+    acc.0[2] += sum[2];
+    acc.1 += count;
 }
 
 /// Lowest and highest occupied cell per axis.

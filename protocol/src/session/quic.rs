@@ -1,14 +1,17 @@
 //! QUIC/TLS configuration shared by both ends (feature `quic`): transport
-//! tuning for a rover link, mutual-TLS configs from the pairing PEM files, and
-//! the monotonic clock the sessions are driven by.
+//! tuning for a rover link and mutual-TLS configs from the pairing PEMs.
 //!
-//! This builds configuration values only; the sockets live in
-//! `ground_station::link` and `rover_agent::link`. It is here so both ends use
-//! one copy of the ALPN, the PEM loading and the transport settings.
+//! Sans-IO like the rest of the crate: it builds `quinn-proto` configuration
+//! values from bytes; reading the PEM files, the clock and the sockets live at
+//! the edges (`rover_agent::link::edge`, `ground_station::link`). `quinn`
+//! re-exports these same `quinn-proto` types, so the configs go straight into
+//! a `quinn::Endpoint`. It is here so both ends use one copy of the ALPN, the
+//! PEM parsing and the transport settings.
 
+use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use rustls::pki_types::pem::PemObject;
 use rustls::pki_types::{CertificateDer, PrivateKeyDer};
@@ -20,6 +23,11 @@ pub const ALPN: &[u8] = b"rover-link/1";
 /// Errors building QUIC/TLS configuration.
 #[derive(Debug, thiserror::Error)]
 pub enum QuicConfigError {
+    /// A PEM input that does not parse (from [`Identity::from_pem`]).
+    #[error("{part}: {detail}")]
+    Pem { part: PemPart, detail: String },
+    /// A PEM file that cannot be read or parsed; the I/O edge that reads
+    /// [`TlsFiles`] reports [`QuicConfigError::Pem`] this way, naming the file.
     #[error("{path}: {detail}")]
     File { path: String, detail: String },
     #[error("tls: {0}")]
@@ -28,7 +36,7 @@ pub enum QuicConfigError {
     Invalid(String),
 }
 
-/// QUIC congestion controller (quinn::congestion).
+/// QUIC congestion controller (quinn_proto::congestion).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Congestion {
@@ -102,33 +110,34 @@ impl TransportParams {
     }
 
     /// The quinn transport config these settings describe.
-    pub fn to_quinn(&self) -> Result<quinn::TransportConfig, QuicConfigError> {
+    pub fn to_quinn(&self) -> Result<quinn_proto::TransportConfig, QuicConfigError> {
         self.validate()?;
-        let mut t = quinn::TransportConfig::default();
-        let idle = quinn::IdleTimeout::try_from(Duration::from_millis(self.idle_timeout_ms))
+        let mut t = quinn_proto::TransportConfig::default();
+        let idle = quinn_proto::IdleTimeout::try_from(Duration::from_millis(self.idle_timeout_ms))
             .map_err(|e| QuicConfigError::Invalid(format!("idle_timeout_ms: {e}")))?;
         t.max_idle_timeout(Some(idle));
         t.keep_alive_interval(Some(Duration::from_millis(self.keep_alive_ms)));
         t.max_concurrent_uni_streams(self.max_frame_streams.into());
         // One control stream per connection.
         t.max_concurrent_bidi_streams(1u32.into());
-        let window = quinn::VarInt::from_u64(self.stream_window_kib * 1024).expect("validated range");
+        let window = quinn_proto::VarInt::from_u64(self.stream_window_kib * 1024).expect("validated range");
         t.stream_receive_window(window);
-        t.receive_window(quinn::VarInt::from_u64(self.stream_window_kib * 1024 * 2).expect("validated range"));
+        t.receive_window(quinn_proto::VarInt::from_u64(self.stream_window_kib * 1024 * 2).expect("validated range"));
         t.send_window(self.send_window_kib * 1024);
         t.initial_rtt(Duration::from_millis(self.initial_rtt_ms));
         t.datagram_receive_buffer_size(self.datagrams.then_some(256 * 1024));
         t.datagram_send_buffer_size(64 * 1024);
         match self.congestion {
-            Congestion::Cubic => t.congestion_controller_factory(Arc::new(quinn::congestion::CubicConfig::default())),
-            Congestion::NewReno => t.congestion_controller_factory(Arc::new(quinn::congestion::NewRenoConfig::default())),
-            Congestion::Bbr => t.congestion_controller_factory(Arc::new(quinn::congestion::BbrConfig::default())),
+            Congestion::Cubic => t.congestion_controller_factory(Arc::new(quinn_proto::congestion::CubicConfig::default())),
+            Congestion::NewReno => t.congestion_controller_factory(Arc::new(quinn_proto::congestion::NewRenoConfig::default())),
+            Congestion::Bbr => t.congestion_controller_factory(Arc::new(quinn_proto::congestion::BbrConfig::default())),
         };
         Ok(t)
     }
 }
 
-/// PEM files of one end's identity, as `ground-station pair` writes them.
+/// PEM files of one end's identity, as `ground-station pair` writes them
+/// (plain paths: `rover_agent::link::edge::read_pem_files` reads them).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TlsFiles {
@@ -141,18 +150,35 @@ pub struct TlsFiles {
 }
 
 impl TlsFiles {
-    /// Checks the files exist and parse.
-    pub fn validate(&self) -> Result<(), QuicConfigError> {
-        load_identity(self).map(|_| ())
+    /// The file that holds `part`.
+    pub fn path_of(&self, part: PemPart) -> &Path {
+        match part {
+            PemPart::CertChain => &self.cert,
+            PemPart::Key => &self.key,
+            PemPart::Ca => &self.ca_cert,
+        }
     }
 }
 
-fn read(path: &Path) -> Result<Vec<u8>, QuicConfigError> {
-    std::fs::read(path).map_err(|e| QuicConfigError::File { path: path.display().to_string(), detail: e.to_string() })
+/// Which PEM input of an [`Identity`] an error is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PemPart {
+    /// This end's certificate chain.
+    CertChain,
+    /// This end's private key.
+    Key,
+    /// The CA certificate(s) trusted as roots.
+    Ca,
 }
 
-fn file_err(path: &Path, detail: impl ToString) -> QuicConfigError {
-    QuicConfigError::File { path: path.display().to_string(), detail: detail.to_string() }
+impl fmt::Display for PemPart {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            PemPart::CertChain => "certificate chain",
+            PemPart::Key => "private key",
+            PemPart::Ca => "CA certificate",
+        })
+    }
 }
 
 /// This end's certificate chain and key, and the CA as the only trust root.
@@ -162,27 +188,29 @@ pub struct Identity {
     pub roots: rustls::RootCertStore,
 }
 
-/// Loads and parses the PEM files.
-pub fn load_identity(files: &TlsFiles) -> Result<Identity, QuicConfigError> {
-    let certs = |path: &Path| -> Result<Vec<CertificateDer<'static>>, QuicConfigError> {
-        let bytes = read(path)?;
-        let v: Vec<_> = CertificateDer::pem_slice_iter(&bytes)
-            .collect::<Result<_, _>>()
-            .map_err(|e| file_err(path, format!("not a PEM certificate: {e}")))?;
-        if v.is_empty() {
-            return Err(file_err(path, "contains no certificate"));
+impl Identity {
+    /// Parses this end's certificate chain and private key and the CA
+    /// certificate(s) from PEM text; errors name the [`PemPart`] at fault.
+    pub fn from_pem(cert_chain_pem: &[u8], key_pem: &[u8], ca_pem: &[u8]) -> Result<Identity, QuicConfigError> {
+        let err = |part, detail: String| QuicConfigError::Pem { part, detail };
+        let certs = |part, pem: &[u8]| -> Result<Vec<CertificateDer<'static>>, QuicConfigError> {
+            let v: Vec<_> = CertificateDer::pem_slice_iter(pem)
+                .collect::<Result<_, _>>()
+                .map_err(|e| err(part, format!("not a PEM certificate: {e}")))?;
+            if v.is_empty() {
+                return Err(err(part, "contains no certificate".into()));
+            }
+            Ok(v)
+        };
+        let chain = certs(PemPart::CertChain, cert_chain_pem)?;
+        let ca = certs(PemPart::Ca, ca_pem)?;
+        let key = PrivateKeyDer::from_pem_slice(key_pem).map_err(|e| err(PemPart::Key, format!("not a PEM private key: {e}")))?;
+        let mut roots = rustls::RootCertStore::empty();
+        for c in ca {
+            roots.add(c).map_err(|e| err(PemPart::Ca, format!("unusable CA certificate: {e}")))?;
         }
-        Ok(v)
-    };
-    let chain = certs(&files.cert)?;
-    let ca = certs(&files.ca_cert)?;
-    let key_bytes = read(&files.key)?;
-    let key = PrivateKeyDer::from_pem_slice(&key_bytes).map_err(|e| file_err(&files.key, format!("not a PEM private key: {e}")))?;
-    let mut roots = rustls::RootCertStore::empty();
-    for c in ca {
-        roots.add(c).map_err(|e| file_err(&files.ca_cert, format!("unusable CA certificate: {e}")))?;
+        Ok(Identity { chain, key, roots })
     }
-    Ok(Identity { chain, key, roots })
 }
 
 // The workspace builds rustls with ring only (no aws-lc toolchain on the rover);
@@ -194,8 +222,7 @@ fn provider() -> Arc<rustls::crypto::CryptoProvider> {
 
 /// Server (station) config: presents its CA-issued certificate, and demands a
 /// client certificate issued by the same CA (any other peer fails the handshake).
-pub fn server_config(files: &TlsFiles, transport: &TransportParams) -> Result<quinn::ServerConfig, QuicConfigError> {
-    let id = load_identity(files)?;
+pub fn server_config(id: Identity, transport: &TransportParams) -> Result<quinn_proto::ServerConfig, QuicConfigError> {
     let verifier = rustls::server::WebPkiClientVerifier::builder_with_provider(Arc::new(id.roots), provider())
         .build()
         .map_err(|e| QuicConfigError::Tls(format!("client verifier: {e}")))?;
@@ -206,16 +233,15 @@ pub fn server_config(files: &TlsFiles, transport: &TransportParams) -> Result<qu
         .with_single_cert(id.chain, id.key)
         .map_err(|e| QuicConfigError::Tls(format!("station certificate/key: {e}")))?;
     tls.alpn_protocols = vec![ALPN.to_vec()];
-    let q = quinn::crypto::rustls::QuicServerConfig::try_from(tls).map_err(|e| QuicConfigError::Tls(e.to_string()))?;
-    let mut cfg = quinn::ServerConfig::with_crypto(Arc::new(q));
+    let q = quinn_proto::crypto::rustls::QuicServerConfig::try_from(tls).map_err(|e| QuicConfigError::Tls(e.to_string()))?;
+    let mut cfg = quinn_proto::ServerConfig::with_crypto(Arc::new(q));
     cfg.transport_config(Arc::new(transport.to_quinn()?));
     Ok(cfg)
 }
 
 /// Client (rover) config: verifies the station against the CA only, and
 /// authenticates with the rover's CA-issued certificate.
-pub fn client_config(files: &TlsFiles, transport: &TransportParams) -> Result<quinn::ClientConfig, QuicConfigError> {
-    let id = load_identity(files)?;
+pub fn client_config(id: Identity, transport: &TransportParams) -> Result<quinn_proto::ClientConfig, QuicConfigError> {
     let mut tls = rustls::ClientConfig::builder_with_provider(provider())
         .with_protocol_versions(&[&rustls::version::TLS13])
         .map_err(|e| QuicConfigError::Tls(e.to_string()))?
@@ -223,37 +249,10 @@ pub fn client_config(files: &TlsFiles, transport: &TransportParams) -> Result<qu
         .with_client_auth_cert(id.chain, id.key)
         .map_err(|e| QuicConfigError::Tls(format!("rover certificate/key: {e}")))?;
     tls.alpn_protocols = vec![ALPN.to_vec()];
-    let q = quinn::crypto::rustls::QuicClientConfig::try_from(tls).map_err(|e| QuicConfigError::Tls(e.to_string()))?;
-    let mut cfg = quinn::ClientConfig::new(Arc::new(q));
+    let q = quinn_proto::crypto::rustls::QuicClientConfig::try_from(tls).map_err(|e| QuicConfigError::Tls(e.to_string()))?;
+    let mut cfg = quinn_proto::ClientConfig::new(Arc::new(q));
     cfg.transport_config(Arc::new(transport.to_quinn()?));
     Ok(cfg)
-}
-
-/// A monotonic microsecond clock from an arbitrary origin: the `now_us` the
-/// sessions are driven by. Each process has its own; Ping/Pong relates them.
-#[derive(Debug, Clone, Copy)]
-pub struct MonotonicClock {
-    origin: Instant,
-}
-
-impl Default for MonotonicClock {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl MonotonicClock {
-    pub fn new() -> Self {
-        // Start at 1 s so that "time zero" never coincides with a real event.
-        MonotonicClock { origin: Instant::now() - Duration::from_secs(1) }
-    }
-    pub fn now_us(&self) -> u64 {
-        self.origin.elapsed().as_micros() as u64
-    }
-    /// The Instant of a clock reading (for timers).
-    pub fn instant_at(&self, us: u64) -> Instant {
-        self.origin + Duration::from_micros(us)
-    }
 }
 
 #[cfg(test)]
@@ -268,10 +267,40 @@ mod tests {
         assert!(matches!(t.validate(), Err(QuicConfigError::Invalid(m)) if m.contains("keep_alive_ms")));
     }
 
+    /// A CA and one leaf it issued for `name`: (leaf cert PEM, leaf key PEM, CA PEM).
+    fn issued(name: &str) -> (String, String, String) {
+        let ca_key = rcgen::KeyPair::generate().unwrap();
+        let mut p = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+        p.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+        let ca = p.self_signed(&ca_key).unwrap();
+        let key = rcgen::KeyPair::generate().unwrap();
+        let leaf = rcgen::CertificateParams::new(vec![name.to_string()]).unwrap().signed_by(&key, &ca, &ca_key).unwrap();
+        (leaf.pem(), key.serialize_pem(), ca.pem())
+    }
+
     #[test]
-    fn missing_files_are_named() {
-        let f = TlsFiles { ca_cert: "/nonexistent/ca.pem".into(), cert: "/nonexistent/c.pem".into(), key: "/nonexistent/k.pem".into() };
-        let e = load_identity(&f).err().unwrap().to_string();
-        assert!(e.contains("/nonexistent/c.pem"), "{e}");
+    fn configs_build_from_pem_bytes() {
+        let (cert, key, ca) = issued("station");
+        let id = Identity::from_pem(cert.as_bytes(), key.as_bytes(), ca.as_bytes()).unwrap();
+        assert_eq!((id.chain.len(), id.roots.len()), (1, 1));
+        server_config(id, &TransportParams::default()).unwrap();
+        let id = Identity::from_pem(cert.as_bytes(), key.as_bytes(), ca.as_bytes()).unwrap();
+        client_config(id, &TransportParams::default()).unwrap();
+    }
+
+    #[test]
+    fn bad_pem_names_the_part() {
+        let (cert, key, ca) = issued("station");
+        let part = |r: Result<Identity, QuicConfigError>| match r {
+            Err(QuicConfigError::Pem { part, .. }) => part,
+            Err(e) => panic!("unexpected error {e}"),
+            Ok(_) => panic!("bad PEM accepted"),
+        };
+        assert_eq!(part(Identity::from_pem(b"", key.as_bytes(), ca.as_bytes())), PemPart::CertChain);
+        // A certificate where the key should be.
+        assert_eq!(part(Identity::from_pem(cert.as_bytes(), cert.as_bytes(), ca.as_bytes())), PemPart::Key);
+        assert_eq!(part(Identity::from_pem(cert.as_bytes(), key.as_bytes(), b"garbage")), PemPart::Ca);
+        let msg = Identity::from_pem(b"", key.as_bytes(), ca.as_bytes()).err().unwrap().to_string();
+        assert!(msg.starts_with("certificate chain: contains no certificate"), "{msg}");
     }
 }

@@ -43,8 +43,12 @@ pub struct Report {
     pub valid: usize,
     pub bytes: usize,
     pub bits_per_valid_px: f64,
+    /// Medians over the runs (what the targets are stated in).
     pub encode_ms: f64,
     pub decode_ms: f64,
+    /// Fastest run: on a shared machine, the best estimate of the undisturbed time.
+    pub encode_ms_min: f64,
+    pub decode_ms_min: f64,
     pub lossless: bool,
     pub max_abs_error_mm: f64,
     /// Whether every decoded value met the sensor-precision bound (always true for lossless codecs).
@@ -75,8 +79,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&r)?);
         } else {
             println!(
-                "{:<17} {:>8} B {:>6.3} bit/valid px  enc {:>7.3} ms  dec {:>7.3} ms  max err {:>5.1} mm  {}",
-                r.codec, r.bytes, r.bits_per_valid_px, r.encode_ms, r.decode_ms, r.max_abs_error_mm, r.frame
+                "{:<17} {:>8} B {:>6.3} bit/valid px  enc {:>7.3} ms (min {:.3})  dec {:>7.3} ms (min {:.3})  max err {:>5.1} mm  {}",
+                r.codec,
+                r.bytes,
+                r.bits_per_valid_px,
+                r.encode_ms,
+                r.encode_ms_min,
+                r.decode_ms,
+                r.decode_ms_min,
+                r.max_abs_error_mm,
+                r.frame
             );
         }
     }
@@ -193,10 +205,13 @@ pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow
         valid,
         bytes: payload.len(),
         bits_per_valid_px: 8.0 * payload.len() as f64 / valid.max(1) as f64,
+        encode_ms_min: enc_t.iter().copied().fold(f64::INFINITY, f64::min),
+        decode_ms_min: dec_t.iter().copied().fold(f64::INFINITY, f64::min),
         encode_ms: median(enc_t),
         decode_ms: median(dec_t),
         lossless,
-        max_abs_error_mm: max_err as f64 * unit * 1e3,
+        // Rounded to µm: the unit is an f32 (0.001 is not exact in binary).
+        max_abs_error_mm: (max_err as f64 * unit * 1e6).round() / 1e3,
         within_bound: within,
     })
 }

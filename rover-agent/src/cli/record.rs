@@ -82,7 +82,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     eprintln!("recording {} → {} ({}, {}x{})", args.source, args.out.display(), codec.name(), info.intrinsics.width, info.intrinsics.height);
     let t0 = Instant::now();
     let mut stalls = 0u32;
-    while args.frames.map_or(true, |n| w.frames() < n) {
+    while !matches!(args.frames, Some(n) if w.frames() >= n) {
         match src.next_frame() {
             Ok(Some(f)) => {
                 stalls = 0;

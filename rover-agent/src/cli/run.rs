@@ -122,7 +122,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     Box::new(crate::source::ReplaySource::open(&f, args.pacing).with_context(|| f.display().to_string())?)
                 }
                 "synthetic" => Box::new(crate::source::synthetic::SyntheticSource::new(Default::default())?),
-                "realsense" => anyhow::bail!("--camera realsense: this build has no RealSense source (build with --features realsense on the rover)"),
+                #[cfg(feature = "realsense")]
+                "realsense" => {
+                    // `--camera realsense FILE` plays a librealsense .bag instead of the live camera.
+                    let mut p = crate::source::realsense::RealsenseParams::default();
+                    if let Some(f) = file {
+                        p.playback_file = Some(f);
+                        p.real_time = args.pacing == Pacing::RealTime;
+                    }
+                    Box::new(crate::source::realsense::RealsenseSource::open(p)?)
+                }
+                #[cfg(not(feature = "realsense"))]
+                "realsense" => anyhow::bail!("--camera realsense: this build has no RealSense support (build with --features realsense)"),
                 other => anyhow::bail!("--camera {other:?}: expected realsense, replay FILE, sim or synthetic"),
             };
             (source, open_backend(&drive_cfg)?)

@@ -26,14 +26,17 @@ use bytes::Bytes;
 use protocol::messages::{
     CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
 };
-use protocol::session::quic::{MonotonicClock, TlsFiles, TransportParams};
+use protocol::session::quic::{TlsFiles, TransportParams};
 use protocol::session::{answer_ping, DriveOutput, FrameAction, RoverSession, RoverSessionConfig};
 use protocol::wire;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::drive::{ApplyInfo, DriveBackend};
+use edge::MonotonicClock;
 use crate::source::{Frame, FrameSource, SourceError};
+
+pub mod edge;
 
 /// Errors that end [`run_agent`] (link failures never do: it reconnects).
 #[derive(Debug, thiserror::Error)]
@@ -122,7 +125,7 @@ impl AgentConfig {
         }
         self.transport.validate()?;
         self.session.validate().map_err(|e| AgentError::Config(format!("session: {e}")))?;
-        self.tls.validate()?;
+        edge::read_pem_files(&self.tls)?;
         Ok(())
     }
 }
@@ -309,6 +312,8 @@ async fn dial(
     }
 }
 
+type DialFuture = Pin<Box<dyn Future<Output = Result<Dialed, String>> + Send>>;
+
 /// A live connection and its tasks.
 struct Live {
     generation: u64,
@@ -490,7 +495,7 @@ pub async fn run_agent(
     shutdown: impl Future<Output = ()>,
 ) -> Result<RunSummary, AgentError> {
     config.validate()?;
-    let client_cfg = protocol::session::quic::client_config(&config.tls, &config.transport)?;
+    let client_cfg = protocol::session::quic::client_config(edge::read_pem_files(&config.tls)?, &config.transport)?;
     let endpoint = client_endpoint(config.station)?;
     let clock = MonotonicClock::new();
     let info = source.info();
@@ -517,7 +522,7 @@ pub async fn run_agent(
 
     let mut summary = RunSummary::default();
     let mut live: Option<Live> = None;
-    let mut connecting: Option<Pin<Box<dyn Future<Output = Result<Dialed, String>> + Send>>> = None;
+    let mut connecting: Option<DialFuture> = None;
     let mut generation = 0u64;
     let mut pending: Option<Arc<Captured>> = None;
     let mut last_seq: Option<u64> = None;

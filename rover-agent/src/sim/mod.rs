@@ -100,19 +100,25 @@ impl Default for SimTiming {
 }
 
 /// Everything a simulation needs besides the world.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
     pub rover: RoverSpec,
     pub camera: SimCameraConfig,
     pub timing: SimTiming,
     /// Physics sub-step (s).
-    #[serde(default = "default_physics_dt")]
     pub physics_dt_s: f32,
 }
 
-fn default_physics_dt() -> f32 {
-    0.005
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            rover: RoverSpec::default(),
+            camera: SimCameraConfig::default(),
+            timing: SimTiming::default(),
+            physics_dt_s: 0.005,
+        }
+    }
 }
 
 impl SimConfig {
@@ -123,7 +129,7 @@ impl SimConfig {
         if !(self.camera.fps.is_finite() && self.camera.fps > 0.0 && self.camera.fps <= 120.0) {
             return Err(SimError::Config(format!("camera.fps must be in (0, 120] (got {})", self.camera.fps)));
         }
-        let dt = if self.physics_dt_s == 0.0 { default_physics_dt() } else { self.physics_dt_s };
+        let dt = self.physics_dt_s;
         if !(dt.is_finite() && dt > 0.0 && dt <= 0.1) {
             return Err(SimError::Config(format!("physics_dt_s must be in (0, 0.1] (got {dt})")));
         }
@@ -179,10 +185,6 @@ impl Sim {
     pub fn new(world: World, cfg: SimConfig) -> Result<Sim, SimError> {
         cfg.validate()?;
         world.validate().map_err(|detail| SimError::World { origin: world.name.clone(), detail })?;
-        let mut cfg = cfg;
-        if cfg.physics_dt_s == 0.0 {
-            cfg.physics_dt_s = default_physics_dt();
-        }
         let intr = cfg.camera.intrinsics();
         let renderer = Renderer::new(intr, cfg.camera.extrinsics, cfg.camera.noise, world.seed);
         let drive = DiffDrive {
@@ -401,6 +403,16 @@ impl Sim {
 
 }
 
+/// A simulation with its camera and drive, sharing one state: what a caller
+/// hands to `link::run_agent` (the handle is for watching or ending the run).
+pub fn open(
+    world: World,
+    cfg: SimConfig,
+) -> Result<(SimHandle, crate::source::sim::SimCamera, crate::drive::sim::SimDrive), SimError> {
+    let h = SharedSim::new(Sim::new(world, cfg)?);
+    Ok((h.clone(), crate::source::sim::SimCamera::new(h.clone()), crate::drive::sim::SimDrive::new(h)))
+}
+
 /// A [`Sim`] shared by the sim camera, the sim drive and whoever watches the run.
 pub struct SharedSim {
     sim: Mutex<Sim>,
@@ -509,6 +521,21 @@ mod tests {
         assert!((back[0] - w.goal.x).abs() < 1e-4 && (back[1] - w.goal.y).abs() < 1e-4);
         s.advance(1.0, Twist { linear_mps: 0.3, angular_radps: 0.0 });
         assert!(s.odometry().x_m > 0.1, "moving forward increases odometry x");
+    }
+
+    #[test]
+    fn config_parses_with_defaults_and_rejects_bad_values() {
+        let c: SimConfig = toml::from_str("[camera]\nwidth = 424\nheight = 240\n[timing]\nlockstep = false\n").unwrap();
+        assert_eq!((c.camera.width, c.camera.fps, c.timing.lockstep, c.physics_dt_s), (424, 15.0, false, 0.005));
+        c.validate().unwrap();
+        let bad = SimConfig { physics_dt_s: 0.0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().to_string().contains("physics_dt_s"));
+        let mut bad = SimConfig::default();
+        bad.camera.fps = -1.0;
+        assert!(bad.validate().unwrap_err().to_string().contains("fps"));
+        let mut bad = SimConfig::default();
+        bad.rover.width_m = 0.0;
+        assert!(Sim::new(World::bundled("clutter").unwrap(), bad).is_err());
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! one plane test per pixel plus each obstacle's screen area.
 
 use protocol::camera::{Extrinsics, Intrinsics};
-use rand::{Rng, SeedableRng};
+use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -74,7 +74,7 @@ impl NoiseParams {
                 return Err(format!("noise.{w} must be > 0 (got {v})"));
             }
         }
-        if !(self.subpixel.is_finite() && self.subpixel >= 0.0) || !(self.min_range_m >= 0.0) {
+        if !(self.subpixel.is_finite() && self.subpixel >= 0.0 && self.min_range_m.is_finite() && self.min_range_m >= 0.0) {
             return Err("noise.subpixel and noise.min_range_m must be >= 0".into());
         }
         Ok(())
@@ -105,6 +105,7 @@ pub struct Renderer {
     row: Vec<[f32; 3]>,
     t: Vec<f32>,
     pieces: Vec<(Prim, u16)>,
+    col_l: Vec<[f32; 3]>,
 }
 
 /// Longest box piece the renderer tests as one (m).
@@ -152,6 +153,7 @@ impl Renderer {
             row: vec![[0.0; 3]; intr.height as usize],
             t: vec![0.0; intr.pixels()],
             pieces: Vec::new(),
+            col_l: Vec::new(),
         }
     }
 
@@ -245,16 +247,41 @@ impl Renderer {
         for k in 0..self.pieces.len() {
             let (prim, label) = self.pieces[k];
             let Some((u0, u1, v0, v1)) = self.screen_rect(&prim, o, &r) else { continue };
-            for v in v0..v1 {
-                let rw = self.row[v];
-                for u in u0..u1 {
-                    let c = self.col[u];
-                    let d = [c[0] + rw[0], c[1] + rw[1], c[2] + rw[2]];
-                    let i = v * w + u;
-                    if let Some(t) = intersect(&prim, o, d) {
-                        if t < self.t[i] {
-                            self.t[i] = t;
-                            labels[i] = label;
+            match prim.kind {
+                PrimKind::Box { hx, hy } => {
+                    // In the box's frame (rotated by -yaw): the per-column and per-row
+                    // directions rotate once here, not once per pixel.
+                    let (s, c) = prim.yaw.sin_cos();
+                    let rot = |a: [f32; 3]| [c * a[0] + s * a[1], -s * a[0] + c * a[1], a[2]];
+                    let ol = rot([o[0] - prim.cx, o[1] - prim.cy, 0.0]);
+                    let ol = [ol[0], ol[1], o[2] - prim.z0];
+                    self.col_l.clear();
+                    self.col_l.extend(self.col[u0..u1].iter().map(|&a| rot(a)));
+                    for v in v0..v1 {
+                        let rw = rot(self.row[v]);
+                        for (j, cl) in self.col_l.iter().enumerate() {
+                            let d = [cl[0] + rw[0], cl[1] + rw[1], cl[2] + rw[2]];
+                            let i = v * w + u0 + j;
+                            if let Some(t) = box_hit(ol, d, hx, hy, prim.height, self.t[i]) {
+                                self.t[i] = t;
+                                labels[i] = label;
+                            }
+                        }
+                    }
+                }
+                PrimKind::Cylinder { .. } => {
+                    for v in v0..v1 {
+                        let rw = self.row[v];
+                        for u in u0..u1 {
+                            let c = self.col[u];
+                            let d = [c[0] + rw[0], c[1] + rw[1], c[2] + rw[2]];
+                            let i = v * w + u;
+                            if let Some(t) = intersect(&prim, o, d) {
+                                if t < self.t[i] {
+                                    self.t[i] = t;
+                                    labels[i] = label;
+                                }
+                            }
                         }
                     }
                 }
@@ -322,7 +349,7 @@ impl Renderer {
             return;
         }
         let k = nz.subpixel / (self.intr.fx * nz.baseline_m);
-        let mut spare: Option<f32> = None;
+        let dropout = (nz.dropout * 65536.0) as u64;
         for v in 0..h {
             for u in 0..w {
                 let i = v * w + u;
@@ -339,18 +366,16 @@ impl Renderer {
                     };
                     continue;
                 }
-                if self.rng.gen::<f32>() < nz.dropout {
+                // One 64-bit draw per pixel: the lowest 16 bits decide a dropout, and
+                // the four 16-bit parts summed (Irwin-Hall, scaled to unit variance)
+                // give the Gaussian-like depth error without transcendental functions.
+                let r = self.rng.next_u64();
+                if r & 0xFFFF < dropout {
                     depth[i] = 0;
                     continue;
                 }
-                let g = match spare.take() {
-                    Some(g) => g,
-                    None => {
-                        let (a, b) = gaussian_pair(&mut self.rng);
-                        spare = Some(b);
-                        a
-                    }
-                };
+                let sum = (r & 0xFFFF) + ((r >> 16) & 0xFFFF) + ((r >> 32) & 0xFFFF) + (r >> 48);
+                let g = (sum as f32 / 65536.0 - 2.0) * 3f32.sqrt();
                 let mut z = t + k * t * t * g;
                 // Edge artefacts: the background side of a depth jump is either
                 // invalid or a "flying pixel" between the two surfaces.
@@ -378,15 +403,6 @@ impl Renderer {
             }
         }
     }
-}
-
-fn gaussian_pair(rng: &mut ChaCha8Rng) -> (f32, f32) {
-    // Box-Muller; u1 in (0, 1] so ln is finite.
-    let u1: f32 = 1.0 - rng.gen::<f32>();
-    let u2: f32 = rng.gen::<f32>();
-    let m = (-2.0 * u1.ln()).sqrt();
-    let (s, c) = (std::f32::consts::TAU * u2).sin_cos();
-    (m * c, m * s)
 }
 
 /// Ray vs the flat ground with its holes: (t, label), t = ∞ for no hit.
@@ -448,6 +464,48 @@ fn ground_march(world: &World, o: [f32; 3], d: [f32; 3], t_max: f32) -> (f32, u1
     }
     let _ = f0;
     (f32::INFINITY, LABEL_NONE)
+}
+
+/// Ray (box frame: origin `o`, direction `d`) vs the box `[-hx, hx]×[-hy, hy]×[0, h]`:
+/// the entry distance if it is nearer than `best`. Side faces from the x/y
+/// slabs, then the top face for rays coming from above.
+#[inline]
+fn box_hit(o: [f32; 3], d: [f32; 3], hx: f32, hy: f32, h: f32, best: f32) -> Option<f32> {
+    let slab = |oa: f32, da: f32, ha: f32| -> (f32, f32) {
+        if da.abs() < 1e-12 {
+            if oa.abs() <= ha {
+                (f32::NEG_INFINITY, f32::INFINITY)
+            } else {
+                (f32::INFINITY, f32::NEG_INFINITY)
+            }
+        } else {
+            let inv = 1.0 / da;
+            let (a, b) = ((-ha - oa) * inv, (ha - oa) * inv);
+            if a < b {
+                (a, b)
+            } else {
+                (b, a)
+            }
+        }
+    };
+    let (x0, x1) = slab(o[0], d[0], hx);
+    let (y0, y1) = slab(o[1], d[1], hy);
+    let tn = x0.max(y0);
+    let tf = x1.min(y1);
+    if tn > tf || tf <= 0.0 || tn >= best {
+        return None;
+    }
+    let z = o[2] + tn * d[2];
+    if tn > 0.0 && (0.0..=h).contains(&z) {
+        return Some(tn);
+    }
+    if o[2] > h && d[2] < 0.0 {
+        let tt = (h - o[2]) / d[2];
+        if tt >= tn && tt <= tf && tt > 0.0 && tt < best {
+            return Some(tt);
+        }
+    }
+    None
 }
 
 /// Ray vs an upright box or cylinder: the entry distance, if the ray enters it.
@@ -565,8 +623,8 @@ mod tests {
             "[[obstacles]]\nkind='cylinder'\nx=1.5\ny=0.5\nradius=0.2\nheight=0.5\n[[ground.holes]]\nmin=[1.0,-2.0]\nmax=[3.0,-0.2]\ndepth=1.0\n",
         );
         let (_, _, _, l) = render(&w, false);
-        assert!(l.iter().any(|&x| x == LABEL_OBSTACLE0));
-        assert!(l.iter().any(|&x| x == LABEL_DROP));
+        assert!(l.contains(&LABEL_OBSTACLE0));
+        assert!(l.contains(&LABEL_DROP));
     }
 
     #[test]
@@ -589,6 +647,6 @@ mod tests {
         let (_, _, d, _) = render(&w, true);
         // The wall is ~5 cm in front of the camera: nothing may read as a plausible near depth.
         assert!(d.iter().all(|&x| x == 0 || x >= 3000), "near pixels must be invalid");
-        assert!(d.iter().any(|&x| x == 0));
+        assert!(d.contains(&0));
     }
 }

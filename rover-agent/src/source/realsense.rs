@@ -453,17 +453,32 @@ impl FrameSource for RealsenseSource {
         }
         let timeout = self.params.timeout_ms;
         let pipe = self.pipeline.as_mut().expect("started above");
-        let set = match pipe.wait(timeout) {
-            Ok(Some(set)) => set,
-            Ok(None) if pipe.playback_finished() || (pipe.playback && self.next_seq > 0) => return Ok(None),
-            Ok(None) => {
-                let detail = if pipe.playback { "recording delivered no frame" } else { "Frame didn't arrive (camera stalled or unplugged)" };
-                self.pipeline = None;
-                return Err(SourceError::Stalled { timeout_ms: timeout, detail: detail.into() });
-            }
-            Err(e) => {
-                self.pipeline = None;
-                return Err(e);
+        let mut idle = 0;
+        let set = loop {
+            match pipe.wait(timeout) {
+                Ok(Some(set)) => break set,
+                // A recording: the end, or a gap in it (real-time playback waits out gaps).
+                Ok(None) if pipe.playback => {
+                    if pipe.playback_finished() {
+                        return Ok(None);
+                    }
+                    idle += 1;
+                    if idle >= 10 {
+                        tracing::warn!("recording delivered nothing for {} ms; treating it as ended", 10 * timeout);
+                        return Ok(None);
+                    }
+                }
+                Ok(None) => {
+                    self.pipeline = None;
+                    return Err(SourceError::Stalled {
+                        timeout_ms: timeout,
+                        detail: "Frame didn't arrive (camera stalled or unplugged); restarting the pipeline".into(),
+                    });
+                }
+                Err(e) => {
+                    self.pipeline = None;
+                    return Err(e);
+                }
             }
         };
         let Some(depth) = set.frames_of_type::<DepthFrame>().into_iter().next() else {

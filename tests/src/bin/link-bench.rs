@@ -59,6 +59,7 @@ struct Row {
     name: &'static str,
     captured: u64,
     processed: usize,
+    skipped: usize,
     fps: f64,
     dropped: u64,
     reset: u64,
@@ -92,7 +93,7 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
     if !degrade {
         cfg.session.degrade.levels.truncate(1);
     }
-    let records = Arc::new(Mutex::new((vec![], vec![])));
+    let records = Arc::new(Mutex::new((vec![], vec![], 0usize)));
     let mut events = server.subscribe();
     let rec = records.clone();
     let collector = tokio::spawn(async move {
@@ -100,6 +101,7 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
         loop {
             match events.recv().await {
                 Ok(ServerEvent::FrameProcessed(r)) => rec.lock().unwrap().0.push(r),
+                Ok(ServerEvent::FrameSkipped { .. }) => rec.lock().unwrap().2 += 1,
                 Ok(ServerEvent::Telemetry { telemetry, .. }) => {
                     if let Some(l) = telemetry.last_latency {
                         if seen.insert(l.frame_sequence) {
@@ -118,7 +120,7 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
     let summary = run_agent(cfg, synthetic(o.width, o.height, 30.0, Some(frames)), drive, std::future::pending()).await?;
     server.shutdown().await;
     collector.abort();
-    let (recs, mut applied) = std::mem::take(&mut *records.lock().unwrap());
+    let (recs, mut applied, skipped) = std::mem::take(&mut *records.lock().unwrap());
     let mut cmd: Vec<f64> = recs.iter().filter_map(|r| r.capture_to_command_ms).collect();
     let max_age = cmd.iter().cloned().fold(0.0, f64::max);
     let mean_kib = recs.iter().map(|r| r.payload_bytes as f64).sum::<f64>() / recs.len().max(1) as f64 / 1024.0;
@@ -126,6 +128,7 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
         name,
         captured: summary.frames_captured,
         processed: recs.len(),
+        skipped,
         fps: recs.len() as f64 / o.seconds,
         dropped: summary.frames_dropped,
         reset: summary.frames_reset,
@@ -153,13 +156,13 @@ fn main() -> anyhow::Result<()> {
         "{}×{} @ 30 fps, {} s per scenario, processor: {}",
         o.width, o.height, o.seconds, if o.detect { "detect-and-plan" } else { "decode only" }
     );
-    println!("| scenario | captured | processed | fps | dropped | reset | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age processed ms | mean KiB/frame | level end/max |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scenario | captured | processed | skipped at station | fps | dropped | reset | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age processed ms | mean KiB/frame | level end/max |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, imp, degrade) in runs {
         let r = rt.block_on(scenario(name, &o, imp, degrade))?;
         println!(
-            "| {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} | {:.0} | {}/{} |",
-            r.name, r.captured, r.processed, r.fps, r.dropped, r.reset, r.cmd_p50, r.cmd_p99, r.applied_p50, r.applied_p99,
+            "| {} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} | {:.0} | {}/{} |",
+            r.name, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.cmd_p50, r.cmd_p99, r.applied_p50, r.applied_p99,
             r.max_age, r.mean_kib, r.level.0, r.level.1
         );
     }
