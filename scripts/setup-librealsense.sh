@@ -60,6 +60,12 @@ LIBDIR=$("$PY" -c 'import sysconfig; print(sysconfig.get_config_var("LIBDIR"))')
 LDLIB=$("$PY" -c 'import sysconfig; print(sysconfig.get_config_var("LDLIBRARY"))')
 LIBPY="$LIBDIR/${LDLIB%.so}.so.1.0"
 [ -f "$LIBPY" ] || LIBPY=$(ls "$LIBDIR"/libpython3*.so.1.0 2>/dev/null | head -n1)
+if [ ! -f "$LIBPY" ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    # Debian's interpreter is linked statically; the shared libpython is its own package.
+    PYVER=$("$PY" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "libpython$PYVER"
+    LIBPY=$(ls "$LIBDIR"/libpython3*.so.1.0 2>/dev/null | head -n1)
+fi
 [ -f "$LIBPY" ] || { echo "setup-librealsense: no libpython3.x.so.1.0 in $LIBDIR (install libpython3.11)" >&2; exit 1; }
 
 cat > "$OUT/pkgconfig/realsense2.pc" <<PC

@@ -304,7 +304,8 @@ pub struct Planner {
     /// Remembered obstacle points: odometry x, y, the distance travelled and the frame count when seen.
     memory: Vec<[f32; 4]>,
     frame_age: u64,
-    last_cloud_len: usize,
+    /// Fingerprint of the last frame's input (see [`digest`]).
+    last_digest: u64,
     cells: std::collections::HashSet<(i32, i32)>,
     last_pose: Option<Pose2D>,
     travelled: f32,
@@ -325,6 +326,23 @@ impl Grid {
         let j = ((y - self.y0) / self.cell).floor();
         (i >= 0.0 && j >= 0.0 && (i as usize) < self.nx && (j as usize) < self.ny).then(|| i as usize * self.ny + j as usize)
     }
+}
+
+/// A fingerprint of a frame's input: sizes and the bits of every obstacle
+/// point and a sample of the cloud (FNV-1a), to recognise a repeated frame.
+fn digest(input: &PlanInput<'_>) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |v: u64| {
+        h ^= v;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    };
+    eat(input.cloud.len() as u64);
+    eat(input.obstacle_points.len() as u64);
+    for q in input.obstacle_points.iter().chain(input.cloud.iter().step_by(97)) {
+        eat(((q[0].to_bits() as u64) << 32) | q[1].to_bits() as u64);
+        eat(q[2].to_bits() as u64);
+    }
+    h
 }
 
 fn wrap(a: f32) -> f32 {
@@ -354,7 +372,7 @@ impl Planner {
             last_pose: None,
             travelled: 0.0,
             frame_age: 0,
-            last_cloud_len: 0,
+            last_digest: 0,
         })
     }
 
@@ -542,6 +560,13 @@ impl Planner {
     /// are back in view are dropped: the frame shows whether they are still there.
     fn merge_obstacles(&mut self, input: &PlanInput<'_>) {
         let p = self.params;
+        // A repeat of the last frame (same pose and cloud size, as when a
+        // simulator re-sends an instant) plans with exactly what that frame did.
+        let digest = digest(input);
+        let repeat = input.pose.is_some() && self.last_pose == input.pose && self.last_digest == digest;
+        if repeat && p.memory_m > 0.0 {
+            return;
+        }
         self.merged.clear();
         for q in input.obstacle_points {
             let h = self.height(q, input.plane);
@@ -556,14 +581,9 @@ impl Planner {
         if let Some(lp) = self.last_pose {
             self.travelled += (pose.x_m - lp.x_m).hypot(pose.y_m - lp.y_m);
         }
-        // Age counts distinct frames: a repeat of the same frame (same pose and
-        // cloud size, as when a simulator re-sends an instant) does not age the memory.
-        let repeat = self.last_pose == Some(pose) && self.last_cloud_len == input.cloud.len();
-        if !repeat {
-            self.frame_age += 1;
-        }
+        self.frame_age += 1;
         self.last_pose = Some(pose);
-        self.last_cloud_len = input.cloud.len();
+        self.last_digest = digest;
         let now = self.frame_age as f32;
         let current = self.merged.len();
         let (s, c) = pose.yaw_rad.sin_cos();
@@ -587,10 +607,9 @@ impl Planner {
             self.merged.push([x, y]);
             true
         });
-        // Remember this frame's points in the odometry frame, one per 5 cm cell
-        // (a repeated frame adds nothing: its points are already remembered).
+        // Remember this frame's points in the odometry frame, one per 5 cm cell.
         self.cells.clear();
-        for q in self.merged[..current].iter().filter(|_| !repeat) {
+        for q in &self.merged[..current] {
             let (ox, oy) = (pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]);
             if self.cells.insert(((ox / 0.05).floor() as i32, (oy / 0.05).floor() as i32)) {
                 memory.push([ox, oy, travelled, now]);

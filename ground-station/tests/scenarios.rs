@@ -7,8 +7,13 @@ use ground_station::cli::demo::{run_demo, DemoOptions, DemoReport};
 use rover_agent::sim::world::World;
 
 fn run(name: &str) -> DemoReport {
+    run_with(name, |_| {})
+}
+
+fn run_with(name: &str, tweak: impl FnOnce(&mut DemoOptions)) -> DemoReport {
     let world = World::bundled(name).unwrap();
-    let opts = DemoOptions { width: 424, height: 240, duration_s: 90.0, ..DemoOptions::new(world) };
+    let mut opts = DemoOptions { width: 424, height: 240, duration_s: 90.0, ..DemoOptions::new(world) };
+    tweak(&mut opts);
     let r = run_demo(&opts, None).unwrap_or_else(|e| panic!("{name}: {e:#}"));
     eprintln!(
         "scenario {:13} end {:8} goal {:5} time_to_goal_s {:>6} min_clearance_m {:.3} collisions {} fell {} frames {} holds {} latency p50 {:.1} ms p99 {:.1} ms",
@@ -80,9 +85,12 @@ fn drop_off_stops_before_the_edge() {
 }
 
 #[test]
-fn same_seed_same_outcome() {
+fn same_seed_same_outcome_whatever_the_link_timing() {
     let a = run("crossing");
-    let b = run("crossing");
+    // The camera gives up waiting for each command after 3 ms and re-sends the
+    // instant: many frames are repeated, sim time is held, the outcome must not change.
+    let b = run_with("crossing", |o| o.lockstep_wait_ms = 3);
+    assert!(b.lockstep_holds > a.lockstep_holds + 20, "the timing really differed: {} vs {} holds", a.lockstep_holds, b.lockstep_holds);
     // Everything the simulation decides must match; wall-clock measures (fps,
     // latency, how many frames flowed before the run was seen to end) may differ.
     assert_eq!(

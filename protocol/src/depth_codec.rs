@@ -49,12 +49,19 @@ pub enum CodecError {
 
 impl CodecId {
     /// All codec ids, in wire-id order.
-    pub const ALL: [CodecId; 4] =
-        [CodecId::Raw16, CodecId::DepthLossless, CodecId::DepthSensorPrecision, CodecId::QuantizedPoints];
+    pub const ALL: [CodecId; 4] = [
+        CodecId::Raw16,
+        CodecId::DepthLossless,
+        CodecId::DepthSensorPrecision,
+        CodecId::QuantizedPoints,
+    ];
 
     /// The codec with wire id `id`.
     pub fn from_u8(id: u8) -> Result<CodecId, CodecError> {
-        CodecId::ALL.get(id as usize).copied().ok_or(CodecError::UnknownCodec(id))
+        CodecId::ALL
+            .get(id as usize)
+            .copied()
+            .ok_or(CodecError::UnknownCodec(id))
     }
 
     /// Short name used on command lines and in reports.
@@ -82,7 +89,10 @@ impl CodecId {
 pub fn checked_pixels(width: u32, height: u32) -> Result<usize, CodecError> {
     let n = width as u64 * height as u64;
     if n == 0 || n > MAX_PIXELS {
-        return Err(CodecError::BadSize { width: width as u64, height: height as u64 });
+        return Err(CodecError::BadSize {
+            width: width as u64,
+            height: height as u64,
+        });
     }
     Ok(n as usize)
 }
@@ -91,7 +101,11 @@ pub fn checked_pixels(width: u32, height: u32) -> Result<usize, CodecError> {
 pub fn encode(codec: CodecId, img: &DepthImage, out: &mut Vec<u8>) -> Result<(), CodecError> {
     let n = checked_pixels(img.width, img.height)?;
     if img.data.len() != n {
-        return Err(CodecError::SizeMismatch { got: img.data.len(), width: img.width, height: img.height });
+        return Err(CodecError::SizeMismatch {
+            got: img.data.len(),
+            width: img.width,
+            height: img.height,
+        });
     }
     out.clear();
     match codec {
@@ -107,7 +121,9 @@ pub fn encode(codec: CodecId, img: &DepthImage, out: &mut Vec<u8>) -> Result<(),
         }
         CodecId::DepthSensorPrecision => {
             if !(img.depth_unit_m.is_finite() && img.depth_unit_m > 0.0) {
-                return Err(CodecError::Invalid("depth unit must be a positive number of metres"));
+                return Err(CodecError::Invalid(
+                    "depth unit must be a positive number of metres",
+                ));
             }
             let q = quantizer(&img.data, img.depth_unit_m);
             let recon: Vec<u16> = img.data.iter().map(|&v| q[v as usize]).collect();
@@ -123,36 +139,60 @@ pub fn encode(codec: CodecId, img: &DepthImage, out: &mut Vec<u8>) -> Result<(),
 }
 
 /// Decodes a `width`×`height` depth payload made by [`encode`] with `codec`.
-pub fn decode(codec: CodecId, payload: &[u8], width: u32, height: u32) -> Result<Vec<u16>, CodecError> {
+pub fn decode(
+    codec: CodecId,
+    payload: &[u8],
+    width: u32,
+    height: u32,
+) -> Result<Vec<u16>, CodecError> {
     let n = checked_pixels(width, height)?;
     match codec {
         CodecId::Raw16 => {
             if payload.len() < 2 * n {
-                return Err(CodecError::Truncated("raw16 depth shorter than width × height × 2"));
+                return Err(CodecError::Truncated(
+                    "raw16 depth shorter than width × height × 2",
+                ));
             }
             if payload.len() > 2 * n {
-                return Err(CodecError::Trailing { extra: payload.len() - 2 * n });
+                return Err(CodecError::Trailing {
+                    extra: payload.len() - 2 * n,
+                });
             }
-            Ok(payload.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect())
+            Ok(payload
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect())
         }
         CodecId::DepthLossless => {
-            let (&ver, body) = payload.split_first().ok_or(CodecError::Truncated("empty lossless payload"))?;
+            let (&ver, body) = payload
+                .split_first()
+                .ok_or(CodecError::Truncated("empty lossless payload"))?;
             if ver != LOSSLESS_VERSION {
-                return Err(CodecError::Version { what: "lossless depth", version: ver });
+                return Err(CodecError::Version {
+                    what: "lossless depth",
+                    version: ver,
+                });
             }
             lossless::decode_packed(body, width as usize, n, u16::MAX as u32)
         }
         CodecId::DepthSensorPrecision => {
-            let (&ver, body) = payload.split_first().ok_or(CodecError::Truncated("empty sensor-precision payload"))?;
+            let (&ver, body) = payload
+                .split_first()
+                .ok_or(CodecError::Truncated("empty sensor-precision payload"))?;
             if ver != SENSOR_VERSION {
-                return Err(CodecError::Version { what: "sensor-precision depth", version: ver });
+                return Err(CodecError::Version {
+                    what: "sensor-precision depth",
+                    version: ver,
+                });
             }
             if body.len() < 4 {
                 return Err(CodecError::Truncated("sensor-precision header"));
             }
             let unit = f32::from_le_bytes([body[0], body[1], body[2], body[3]]);
             if !(unit.is_finite() && unit > 0.0) {
-                return Err(CodecError::Corrupt("sensor-precision depth unit is not a positive number"));
+                return Err(CodecError::Corrupt(
+                    "sensor-precision depth unit is not a positive number",
+                ));
             }
             lossless::decode_packed(&body[4..], width as usize, n, u16::MAX as u32)
         }
@@ -217,13 +257,22 @@ fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
 /// gives the same points the rover built (bit-identical for lossless codecs).
 pub fn decode_frame(frame: &CloudFrame, depth_unit_m: f32) -> Result<DepthImage, CodecError> {
     if frame.intrinsics.width != frame.width || frame.intrinsics.height != frame.height {
-        return Err(CodecError::Invalid("frame size differs from its intrinsics"));
+        return Err(CodecError::Invalid(
+            "frame size differs from its intrinsics",
+        ));
     }
     if !(depth_unit_m.is_finite() && depth_unit_m > 0.0) {
-        return Err(CodecError::Invalid("depth unit must be a positive number of metres"));
+        return Err(CodecError::Invalid(
+            "depth unit must be a positive number of metres",
+        ));
     }
     let data = decode(frame.codec, &frame.payload, frame.width, frame.height)?;
-    Ok(DepthImage { width: frame.width, height: frame.height, depth_unit_m, data })
+    Ok(DepthImage {
+        width: frame.width,
+        height: frame.height,
+        depth_unit_m,
+        data,
+    })
 }
 
 /// Keeps every `n`-th pixel in both directions and scales the intrinsics to
@@ -251,7 +300,15 @@ pub fn decimate(img: &DepthImage, intr: &Intrinsics, n: u32) -> (DepthImage, Int
         ppy: intr.ppy * s,
         ..*intr
     };
-    (DepthImage { width: dw as u32, height: dh as u32, depth_unit_m: img.depth_unit_m, data }, di)
+    (
+        DepthImage {
+            width: dw as u32,
+            height: dh as u32,
+            depth_unit_m: img.depth_unit_m,
+            data,
+        },
+        di,
+    )
 }
 
 /// Lossless coder of 16-bit images where 0 means "no value".
@@ -490,7 +547,9 @@ mod lossless {
     fn get_varint(data: &[u8], pos: &mut usize) -> Result<u32, CodecError> {
         let mut v = 0u32;
         for shift in (0..35).step_by(7) {
-            let &b = data.get(*pos).ok_or(CodecError::Truncated("frequency tables"))?;
+            let &b = data
+                .get(*pos)
+                .ok_or(CodecError::Truncated("frequency tables"))?;
             *pos += 1;
             v |= ((b & 0x7f) as u32).checked_shl(shift).unwrap_or(0);
             if b & 0x80 == 0 {
@@ -538,7 +597,11 @@ mod lossless {
             sc[q.min(ESC) as usize] += k;
         }
         let n: u32 = sc.iter().sum();
-        let ent: f64 = sc.iter().filter(|&&k| k > 0).map(|&k| k as f64 * (n as f64 / k as f64).log2()).sum();
+        let ent: f64 = sc
+            .iter()
+            .filter(|&&k| k > 0)
+            .map(|&k| k as f64 * (n as f64 / k as f64).log2())
+            .sum();
         ent + extra + n as f64 * s as f64
     }
 
@@ -560,14 +623,26 @@ mod lossless {
             let x_max = ((RANS_L >> PROB_BITS) << 8) * freq;
             let cmpl = PROB_SCALE - freq;
             if freq == 1 {
-                return EncSym { x_max, rcp: u32::MAX, rcp_shift: 0, bias: start + PROB_SCALE - 1, cmpl };
+                return EncSym {
+                    x_max,
+                    rcp: u32::MAX,
+                    rcp_shift: 0,
+                    bias: start + PROB_SCALE - 1,
+                    cmpl,
+                };
             }
             let mut shift = 0;
             while freq > (1u32 << shift) {
                 shift += 1;
             }
             let rcp = (1u64 << (shift + 31)).div_ceil(freq as u64) as u32;
-            EncSym { x_max, rcp, rcp_shift: shift - 1, bias: start, cmpl }
+            EncSym {
+                x_max,
+                rcp,
+                rcp_shift: shift - 1,
+                bias: start,
+                cmpl,
+            }
         }
     }
 
@@ -583,8 +658,14 @@ mod lossless {
         }
         present[0] &= !1; // 0 is "no data", never a value
         let distinct: u32 = present.iter().map(|b| b.count_ones()).sum();
-        let lo = present.iter().position(|&b| b != 0).map(|i| i * 64 + present[i].trailing_zeros() as usize);
-        let hi = present.iter().rposition(|&b| b != 0).map(|i| i * 64 + 63 - present[i].leading_zeros() as usize);
+        let lo = present
+            .iter()
+            .position(|&b| b != 0)
+            .map(|i| i * 64 + present[i].trailing_zeros() as usize);
+        let hi = present
+            .iter()
+            .rposition(|&b| b != 0)
+            .map(|i| i * 64 + 63 - present[i].leading_zeros() as usize);
         let span = match (lo, hi) {
             (Some(lo), Some(hi)) => (hi - lo + 1) as u32,
             _ => 0,
@@ -612,8 +693,15 @@ mod lossless {
     }
 
     /// Decodes what [`encode_packed`] wrote; valid values are in `1..=max`.
-    pub(super) fn decode_packed(data: &[u8], w: usize, n: usize, max: u32) -> Result<Vec<u16>, CodecError> {
-        let (&packed, rest) = data.split_first().ok_or(CodecError::Truncated("packing flag"))?;
+    pub(super) fn decode_packed(
+        data: &[u8],
+        w: usize,
+        n: usize,
+        max: u32,
+    ) -> Result<Vec<u16>, CodecError> {
+        let (&packed, rest) = data
+            .split_first()
+            .ok_or(CodecError::Truncated("packing flag"))?;
         match packed {
             0 => decode(rest, w, n, max),
             1 => {
@@ -627,7 +715,10 @@ mod lossless {
                 let mut v = 0u32;
                 for _ in 0..count {
                     let d = get_varint(rest, &mut pos)?;
-                    v = v.checked_add(d).filter(|&x| d > 0 && x <= max).ok_or(CodecError::Corrupt("value table out of order or range"))?;
+                    v = v
+                        .checked_add(d)
+                        .filter(|&x| d > 0 && x <= max)
+                        .ok_or(CodecError::Corrupt("value table out of order or range"))?;
                     table.push(v as u16);
                 }
                 let mut img = decode(&rest[pos..], w, n, count)?;
@@ -642,7 +733,11 @@ mod lossless {
 
     /// Appends the coded image to `out`.
     pub(super) fn encode(img: &[u16], w: usize, out: &mut Vec<u8>) {
-        let mut bw = BitWriter { out: Vec::with_capacity(img.len() / 16), acc: 0, n: 0 };
+        let mut bw = BitWriter {
+            out: Vec::with_capacity(img.len() / 16),
+            acc: 0,
+            n: 0,
+        };
         // Hole mask as alternating runs, starting with a (possibly empty) valid run.
         let mut runs = run_ctxs();
         let (mut i, mut kind) = (0usize, 0usize);
@@ -773,33 +868,49 @@ mod lossless {
                 syms[c][s] = EncSym::new(start[c][s], freq[c][s]);
             }
         }
-        let mut st = [RANS_L; 2];
-        for (j, (&m, &c)) in ms.iter().zip(&cs).enumerate().rev() {
+        // `x` codes the current symbol, `y` the next; swapping them per symbol keeps both
+        // states in registers (an array indexed by parity would go through memory).
+        let (mut x, mut y) = (RANS_L, RANS_L);
+        for (&m, &c) in ms.iter().zip(&cs).rev() {
             let c = c as usize;
             let sym = &syms[c][(m >> shift[c]).min(ESC) as usize];
-            let x = &mut st[j & 1];
-            while *x >= sym.x_max {
-                rans.push(*x as u8);
-                *x >>= 8;
+            while x >= sym.x_max {
+                rans.push(x as u8);
+                x >>= 8;
             }
             // x' = (x / f) · 2^PROB_BITS + x mod f + start, with the division by a reciprocal.
-            let q = (((*x as u64 * sym.rcp as u64) >> 32) as u32) >> sym.rcp_shift;
-            *x = x.wrapping_add(sym.bias).wrapping_add(q.wrapping_mul(sym.cmpl));
+            let q = (((x as u64 * sym.rcp as u64) >> 32) as u32) >> sym.rcp_shift;
+            x = x
+                .wrapping_add(sym.bias)
+                .wrapping_add(q.wrapping_mul(sym.cmpl));
+            std::mem::swap(&mut x, &mut y);
         }
-        rans.extend_from_slice(&st[1].to_be_bytes());
-        rans.extend_from_slice(&st[0].to_be_bytes());
+        // After the last swap, `y` holds the state of symbol 0 (even symbols), `x` the odd one.
+        rans.extend_from_slice(&x.to_be_bytes());
+        rans.extend_from_slice(&y.to_be_bytes());
         rans.reverse();
         out.extend_from_slice(&rans);
     }
 
     /// Decodes `n` pixels of width `w`, every valid value in `1..=max`.
-    pub(super) fn decode(data: &[u8], w: usize, n: usize, max: u32) -> Result<Vec<u16>, CodecError> {
+    pub(super) fn decode(
+        data: &[u8],
+        w: usize,
+        n: usize,
+        max: u32,
+    ) -> Result<Vec<u16>, CodecError> {
         if data.len() < 4 {
             return Err(CodecError::Truncated("lossless header"));
         }
         let bits_len = u32::from_le_bytes(data[..4].try_into().unwrap()) as usize;
-        let bits = data.get(4..4 + bits_len).ok_or(CodecError::Truncated("lossless bit stream"))?;
-        let mut br = BitReader { buf: bits, len_bits: bits.len() as u64 * 8, pos: 0 };
+        let bits = data
+            .get(4..4 + bits_len)
+            .ok_or(CodecError::Truncated("lossless bit stream"))?;
+        let mut br = BitReader {
+            buf: bits,
+            len_bits: bits.len() as u64 * 8,
+            pos: 0,
+        };
         let mut img = vec![0u16; n];
         let mut runs = run_ctxs();
         let (mut i, mut kind) = (0usize, 0usize);
@@ -827,7 +938,9 @@ mod lossless {
         let mut start = [[0u32; SYMBOLS]; CONTEXTS];
         let mut lut = vec![0u8; CONTEXTS * PROB_SCALE as usize];
         for c in 0..CONTEXTS {
-            let &sh = data.get(pos).ok_or(CodecError::Truncated("frequency tables"))?;
+            let &sh = data
+                .get(pos)
+                .ok_or(CodecError::Truncated("frequency tables"))?;
             pos += 1;
             if sh == 0xff {
                 continue;
@@ -849,16 +962,19 @@ mod lossless {
                 acc += f;
             }
             if acc != PROB_SCALE {
-                return Err(CodecError::Corrupt("frequencies do not sum to the table size"));
+                return Err(CodecError::Corrupt(
+                    "frequencies do not sum to the table size",
+                ));
             }
         }
         let rans = &data[pos..];
         if rans.len() < 8 {
             return Err(CodecError::Truncated("rANS state"));
         }
-        let mut st = [u32::from_le_bytes(rans[..4].try_into().unwrap()), u32::from_le_bytes(rans[4..8].try_into().unwrap())];
+        // `sa` decodes the current symbol, `sb` the next (see the encoder).
+        let mut sa = u32::from_le_bytes(rans[..4].try_into().unwrap());
+        let mut sb = u32::from_le_bytes(rans[4..8].try_into().unwrap());
         let mut rp = 8usize;
-        let mut j = 0usize;
         let mut last = 0i32;
         let h = n / w;
         let mask = PROB_SCALE - 1;
@@ -873,16 +989,17 @@ mod lossless {
                 if !used[ci] {
                     return Err(CodecError::Corrupt("pixel in a context with no table"));
                 }
-                let x = &mut st[j & 1];
-                j += 1;
-                let slot = *x & mask;
+                let slot = sa & mask;
                 let s = lut[ci * PROB_SCALE as usize + slot as usize] as usize;
-                *x = freq[ci][s] * (*x >> PROB_BITS) + slot - start[ci][s];
-                while *x < RANS_L {
-                    let &b = rans.get(rp).ok_or(CodecError::Truncated("rANS stream ends early"))?;
+                sa = freq[ci][s] * (sa >> PROB_BITS) + slot - start[ci][s];
+                while sa < RANS_L {
+                    let &b = rans
+                        .get(rp)
+                        .ok_or(CodecError::Truncated("rANS stream ends early"))?;
                     rp += 1;
-                    *x = (*x << 8) | b as u32;
+                    sa = (sa << 8) | b as u32;
                 }
+                std::mem::swap(&mut sa, &mut sb);
                 let sh = shift[ci];
                 let mut q = s as u32;
                 if q == ESC {
@@ -910,11 +1027,15 @@ mod lossless {
         if br.pos.div_ceil(8) as usize != bits.len() {
             return Err(CodecError::Corrupt("bit stream longer than its content"));
         }
-        if st != [RANS_L; 2] {
-            return Err(CodecError::Corrupt("rANS stream does not end in its initial state"));
+        if sa != RANS_L || sb != RANS_L {
+            return Err(CodecError::Corrupt(
+                "rANS stream does not end in its initial state",
+            ));
         }
         if rp != rans.len() {
-            return Err(CodecError::Trailing { extra: rans.len() - rp });
+            return Err(CodecError::Trailing {
+                extra: rans.len() - rp,
+            });
         }
         Ok(img)
     }
@@ -925,9 +1046,15 @@ mod lossless {
 ///
 /// Order is kept. Layout: version, step (f32), count (u32), then zstd of the
 /// zig-zag varint deltas between consecutive grid points.
-pub fn encode_points(points: &[[f32; 3]], step_m: f32, out: &mut Vec<u8>) -> Result<(), CodecError> {
+pub fn encode_points(
+    points: &[[f32; 3]],
+    step_m: f32,
+    out: &mut Vec<u8>,
+) -> Result<(), CodecError> {
     if !(step_m.is_finite() && step_m > 0.0) {
-        return Err(CodecError::Invalid("point grid step must be a positive number of metres"));
+        return Err(CodecError::Invalid(
+            "point grid step must be a positive number of metres",
+        ));
     }
     if points.len() as u64 > MAX_PIXELS {
         return Err(CodecError::Invalid("too many points"));
@@ -939,7 +1066,9 @@ pub fn encode_points(points: &[[f32; 3]], step_m: f32, out: &mut Vec<u8>) -> Res
         for (k, &c) in p.iter().enumerate() {
             let q = (c as f64 * inv).round();
             if !q.is_finite() || q.abs() > i32::MAX as f64 {
-                return Err(CodecError::Invalid("point coordinate is not finite or too far for the grid"));
+                return Err(CodecError::Invalid(
+                    "point coordinate is not finite or too far for the grid",
+                ));
             }
             let q = q as i64;
             let d = q - prev[k];
@@ -967,19 +1096,27 @@ pub fn decode_points(payload: &[u8]) -> Result<Vec<[f32; 3]>, CodecError> {
         return Err(CodecError::Truncated("quantized-points header"));
     }
     if payload[0] != POINTS_VERSION {
-        return Err(CodecError::Version { what: "quantized points", version: payload[0] });
+        return Err(CodecError::Version {
+            what: "quantized points",
+            version: payload[0],
+        });
     }
     let step = f32::from_le_bytes(payload[1..5].try_into().unwrap());
     let count = u32::from_le_bytes(payload[5..9].try_into().unwrap()) as u64;
     if !(step.is_finite() && step > 0.0) {
-        return Err(CodecError::Corrupt("quantized-points step is not a positive number"));
+        return Err(CodecError::Corrupt(
+            "quantized-points step is not a positive number",
+        ));
     }
     if count > MAX_PIXELS {
-        return Err(CodecError::Corrupt("quantized-points count exceeds the limit"));
+        return Err(CodecError::Corrupt(
+            "quantized-points count exceeds the limit",
+        ));
     }
     // Each coordinate delta is at most 5 varint bytes (|delta| < 2^32).
     let cap = (count as usize * 15).max(1);
-    let raw = zstd::bulk::decompress(&payload[9..], cap).map_err(|_| CodecError::Corrupt("quantized-points zstd stream"))?;
+    let raw = zstd::bulk::decompress(&payload[9..], cap)
+        .map_err(|_| CodecError::Corrupt("quantized-points zstd stream"))?;
     let mut pts = Vec::with_capacity(count as usize);
     let mut prev = [0i64; 3];
     let mut pos = 0usize;
@@ -989,7 +1126,9 @@ pub fn decode_points(payload: &[u8]) -> Result<Vec<[f32; 3]>, CodecError> {
             let mut z: u64 = 0;
             let mut shift = 0;
             loop {
-                let &b = raw.get(pos).ok_or(CodecError::Truncated("quantized-points data"))?;
+                let &b = raw
+                    .get(pos)
+                    .ok_or(CodecError::Truncated("quantized-points data"))?;
                 pos += 1;
                 z |= ((b & 0x7f) as u64) << shift;
                 if b & 0x80 == 0 {
@@ -1001,9 +1140,13 @@ pub fn decode_points(payload: &[u8]) -> Result<Vec<[f32; 3]>, CodecError> {
                 }
             }
             let d = ((z >> 1) as i64) ^ -((z & 1) as i64);
-            let q = prev[k].checked_add(d).ok_or(CodecError::Corrupt("quantized-points delta overflow"))?;
+            let q = prev[k]
+                .checked_add(d)
+                .ok_or(CodecError::Corrupt("quantized-points delta overflow"))?;
             if q.abs() > i32::MAX as i64 {
-                return Err(CodecError::Corrupt("quantized-points coordinate out of range"));
+                return Err(CodecError::Corrupt(
+                    "quantized-points coordinate out of range",
+                ));
             }
             prev[k] = q;
             p[k] = (q as f64 * step as f64) as f32;
@@ -1011,7 +1154,9 @@ pub fn decode_points(payload: &[u8]) -> Result<Vec<[f32; 3]>, CodecError> {
         pts.push(p);
     }
     if pos != raw.len() {
-        return Err(CodecError::Trailing { extra: raw.len() - pos });
+        return Err(CodecError::Trailing {
+            extra: raw.len() - pos,
+        });
     }
     Ok(pts)
 }
@@ -1030,7 +1175,11 @@ pub fn synthetic_frame(width: u32, height: u32, seed: u64) -> DepthImage {
     };
     let intr = Intrinsics::from_fov(width, height, 87f32.to_radians(), 58f32.to_radians());
     let (cam_h, pitch) = (0.25f64, 10f64.to_radians());
-    let boxes = [(-0.6f64, 0.4f64, 1.5f64, 0.5f64), (0.8, 0.3, 2.5, 0.4), (-0.2, 0.6, 4.0, 0.7)];
+    let boxes = [
+        (-0.6f64, 0.4f64, 1.5f64, 0.5f64),
+        (0.8, 0.3, 2.5, 0.4),
+        (-0.2, 0.6, 4.0, 0.7),
+    ];
     let mut data = Vec::with_capacity((width * height) as usize);
     for v in 0..height {
         for u in 0..width {
@@ -1060,14 +1209,20 @@ pub fn synthetic_frame(width: u32, height: u32, seed: u64) -> DepthImage {
                 0
             } else {
                 // Box-Muller normal noise, σ = 0.002·z² m.
-                let g = (-2.0 * rnd().max(1e-12).ln()).sqrt() * (std::f64::consts::TAU * rnd()).cos();
+                let g =
+                    (-2.0 * rnd().max(1e-12).ln()).sqrt() * (std::f64::consts::TAU * rnd()).cos();
                 let zn = z + g * 0.002 * z * z;
                 (zn * 1000.0).round().clamp(0.0, 65535.0) as u16
             };
             data.push(d);
         }
     }
-    DepthImage { width, height, depth_unit_m: 0.001, data }
+    DepthImage {
+        width,
+        height,
+        depth_unit_m: 0.001,
+        data,
+    }
 }
 
 #[cfg(test)]
@@ -1079,13 +1234,46 @@ mod tests {
     fn frames() -> Vec<DepthImage> {
         let mut v = vec![synthetic_frame(848, 480, 1), synthetic_frame(64, 48, 2)];
         // Edge cases: all holes, no holes, single row/column, extreme values.
-        v.push(DepthImage { width: 17, height: 3, depth_unit_m: 0.001, data: vec![0; 51] });
-        v.push(DepthImage { width: 5, height: 4, depth_unit_m: 0.001, data: (1..=20).map(|i| i * 3000).collect() });
-        v.push(DepthImage { width: 1, height: 9, depth_unit_m: 0.001, data: vec![65535, 1, 65535, 0, 1, 2, 0, 0, 40000] });
-        v.push(DepthImage { width: 9, height: 1, depth_unit_m: 0.001, data: vec![1, 65535, 1, 0, 0, 2, 3, 0, 7] });
+        v.push(DepthImage {
+            width: 17,
+            height: 3,
+            depth_unit_m: 0.001,
+            data: vec![0; 51],
+        });
+        v.push(DepthImage {
+            width: 5,
+            height: 4,
+            depth_unit_m: 0.001,
+            data: (1..=20).map(|i| i * 3000).collect(),
+        });
+        v.push(DepthImage {
+            width: 1,
+            height: 9,
+            depth_unit_m: 0.001,
+            data: vec![65535, 1, 65535, 0, 1, 2, 0, 0, 40000],
+        });
+        v.push(DepthImage {
+            width: 9,
+            height: 1,
+            depth_unit_m: 0.001,
+            data: vec![1, 65535, 1, 0, 0, 2, 3, 0, 7],
+        });
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let data = (0..40 * 30).map(|_| if rng.gen_bool(0.3) { 0 } else { rng.gen::<u16>() }).collect();
-        v.push(DepthImage { width: 40, height: 30, depth_unit_m: 0.001, data });
+        let data = (0..40 * 30)
+            .map(|_| {
+                if rng.gen_bool(0.3) {
+                    0
+                } else {
+                    rng.gen::<u16>()
+                }
+            })
+            .collect();
+        v.push(DepthImage {
+            width: 40,
+            height: 30,
+            depth_unit_m: 0.001,
+            data,
+        });
         v
     }
 
@@ -1107,7 +1295,12 @@ mod tests {
         let mut out = Vec::new();
         encode(CodecId::DepthLossless, &img, &mut out).unwrap();
         let zstd3 = zstd::bulk::compress(&encode_raw(&img), 3).unwrap();
-        assert!(out.len() < zstd3.len(), "lossless {} B vs zstd-3 {} B", out.len(), zstd3.len());
+        assert!(
+            out.len() < zstd3.len(),
+            "lossless {} B vs zstd-3 {} B",
+            out.len(),
+            zstd3.len()
+        );
     }
 
     fn encode_raw(img: &DepthImage) -> Vec<u8> {
@@ -1123,12 +1316,16 @@ mod tests {
                 img.depth_unit_m = unit;
                 let mut out = Vec::new();
                 encode(CodecId::DepthSensorPrecision, &img, &mut out).unwrap();
-                let back = decode(CodecId::DepthSensorPrecision, &out, img.width, img.height).unwrap();
+                let back =
+                    decode(CodecId::DepthSensorPrecision, &out, img.width, img.height).unwrap();
                 for (&o, &d) in img.data.iter().zip(&back) {
                     assert_eq!(o == 0, d == 0, "holes stay holes, valid stays valid");
                     let z = o as f64 * unit as f64;
                     let err = (d as f64 - o as f64).abs() * unit as f64;
-                    assert!(err <= sensor_precision_bound_m(z) + 1e-9, "unit {unit}: {o} -> {d}");
+                    assert!(
+                        err <= sensor_precision_bound_m(z) + 1e-9,
+                        "unit {unit}: {o} -> {d}"
+                    );
                 }
             }
         }
@@ -1140,7 +1337,12 @@ mod tests {
         let (mut a, mut b) = (Vec::new(), Vec::new());
         encode(CodecId::DepthLossless, &img, &mut a).unwrap();
         encode(CodecId::DepthSensorPrecision, &img, &mut b).unwrap();
-        assert!(b.len() * 10 < a.len() * 8, "sensor {} vs lossless {}", b.len(), a.len());
+        assert!(
+            b.len() * 10 < a.len() * 8,
+            "sensor {} vs lossless {}",
+            b.len(),
+            a.len()
+        );
     }
 
     #[test]
@@ -1148,15 +1350,43 @@ mod tests {
         assert_eq!(CodecId::from_u8(9), Err(CodecError::UnknownCodec(9)));
         for (w, h) in [(0, 10), (10, 0), (u32::MAX, u32::MAX), (1 << 16, 1 << 16)] {
             for codec in CodecId::ALL {
-                assert!(matches!(decode(codec, &[1, 2, 3], w, h), Err(CodecError::BadSize { .. })), "{w}x{h}");
+                assert!(
+                    matches!(
+                        decode(codec, &[1, 2, 3], w, h),
+                        Err(CodecError::BadSize { .. })
+                    ),
+                    "{w}x{h}"
+                );
             }
         }
-        let img = DepthImage { width: 4, height: 4, depth_unit_m: 0.001, data: vec![1; 15] };
-        assert!(matches!(encode(CodecId::DepthLossless, &img, &mut Vec::new()), Err(CodecError::SizeMismatch { .. })));
-        let img = DepthImage { width: 4, height: 4, depth_unit_m: 0.001, data: vec![1; 16] };
-        assert_eq!(encode(CodecId::QuantizedPoints, &img, &mut Vec::new()), Err(CodecError::NotADepthCodec(CodecId::QuantizedPoints)));
-        assert!(matches!(decode(CodecId::Raw16, &[0; 31], 4, 4), Err(CodecError::Truncated(_))));
-        assert!(matches!(decode(CodecId::Raw16, &[0; 33], 4, 4), Err(CodecError::Trailing { extra: 1 })));
+        let img = DepthImage {
+            width: 4,
+            height: 4,
+            depth_unit_m: 0.001,
+            data: vec![1; 15],
+        };
+        assert!(matches!(
+            encode(CodecId::DepthLossless, &img, &mut Vec::new()),
+            Err(CodecError::SizeMismatch { .. })
+        ));
+        let img = DepthImage {
+            width: 4,
+            height: 4,
+            depth_unit_m: 0.001,
+            data: vec![1; 16],
+        };
+        assert_eq!(
+            encode(CodecId::QuantizedPoints, &img, &mut Vec::new()),
+            Err(CodecError::NotADepthCodec(CodecId::QuantizedPoints))
+        );
+        assert!(matches!(
+            decode(CodecId::Raw16, &[0; 31], 4, 4),
+            Err(CodecError::Truncated(_))
+        ));
+        assert!(matches!(
+            decode(CodecId::Raw16, &[0; 33], 4, 4),
+            Err(CodecError::Trailing { extra: 1 })
+        ));
     }
 
     #[test]
@@ -1166,11 +1396,21 @@ mod tests {
             let mut out = Vec::new();
             encode(codec, &img, &mut out).unwrap();
             for cut in 0..out.len() {
-                assert!(decode(codec, &out[..cut], 96, 64).is_err(), "{codec:?} cut at {cut} of {}", out.len());
+                assert!(
+                    decode(codec, &out[..cut], 96, 64).is_err(),
+                    "{codec:?} cut at {cut} of {}",
+                    out.len()
+                );
             }
             let mut longer = out.clone();
             longer.push(0);
-            assert!(matches!(decode(codec, &longer, 96, 64), Err(CodecError::Trailing { extra: 1 })), "{codec:?}");
+            assert!(
+                matches!(
+                    decode(codec, &longer, 96, 64),
+                    Err(CodecError::Trailing { extra: 1 })
+                ),
+                "{codec:?}"
+            );
             // The wrong size is an error too (or at least never a panic).
             let _ = decode(codec, &out, 64, 96);
         }
@@ -1181,20 +1421,38 @@ mod tests {
         // Structured-light/stereo depth sits on a lattice of values: packing kicks in.
         let mut rng = ChaCha8Rng::seed_from_u64(21);
         let data: Vec<u16> = (0..64 * 48)
-            .map(|i| if rng.gen_bool(0.05) { 0 } else { 1000 + 7 * ((i % 64) / 3 + (i / 64) / 4) as u16 + 7 * rng.gen_range(0..2) })
+            .map(|i| {
+                if rng.gen_bool(0.05) {
+                    0
+                } else {
+                    1000 + 7 * ((i % 64) / 3 + (i / 64) / 4) as u16 + 7 * rng.gen_range(0..2)
+                }
+            })
             .collect();
-        let img = DepthImage { width: 64, height: 48, depth_unit_m: 0.001, data };
+        let img = DepthImage {
+            width: 64,
+            height: 48,
+            depth_unit_m: 0.001,
+            data,
+        };
         for codec in [CodecId::DepthLossless, CodecId::DepthSensorPrecision] {
             let mut out = Vec::new();
             encode(codec, &img, &mut out).unwrap();
-            let flag = if codec == CodecId::DepthLossless { out[1] } else { out[5] };
+            let flag = if codec == CodecId::DepthLossless {
+                out[1]
+            } else {
+                out[5]
+            };
             assert_eq!(flag, 1, "{codec:?} packed");
             let back = decode(codec, &out, 64, 48).unwrap();
             if codec == CodecId::DepthLossless {
                 assert_eq!(back, img.data);
             }
             for cut in 0..out.len() {
-                assert!(decode(codec, &out[..cut], 64, 48).is_err(), "{codec:?} cut {cut}");
+                assert!(
+                    decode(codec, &out[..cut], 64, 48).is_err(),
+                    "{codec:?} cut {cut}"
+                );
             }
             for _ in 0..500 {
                 let mut b = out.clone();
@@ -1235,8 +1493,15 @@ mod tests {
     #[test]
     fn points_round_trip_within_half_a_step() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let pts: Vec<[f32; 3]> =
-            (0..5000).map(|_| [rng.gen_range(-5.0..5.0), rng.gen_range(-2.0..2.0), rng.gen_range(0.1..8.0)]).collect();
+        let pts: Vec<[f32; 3]> = (0..5000)
+            .map(|_| {
+                [
+                    rng.gen_range(-5.0..5.0),
+                    rng.gen_range(-2.0..2.0),
+                    rng.gen_range(0.1..8.0),
+                ]
+            })
+            .collect();
         let mut out = Vec::new();
         encode_points(&pts, 0.001, &mut out).unwrap();
         let back = decode_points(&out).unwrap();

@@ -26,7 +26,11 @@ pub struct CloudParams {
 
 impl Default for CloudParams {
     fn default() -> Self {
-        CloudParams { range: RangeLimits::default(), decimation: 1, rover_frame: false }
+        CloudParams {
+            range: RangeLimits::default(),
+            decimation: 1,
+            rover_frame: false,
+        }
     }
 }
 
@@ -45,19 +49,35 @@ impl CloudParams {
     pub fn validate(&self) -> Result<(), CloudError> {
         let r = self.range;
         if !(r.min_m.is_finite() && r.max_m.is_finite() && r.min_m >= 0.0 && r.max_m > r.min_m) {
-            return Err(CloudError::Invalid(format!("range limits must satisfy 0 ≤ min < max (got {} .. {})", r.min_m, r.max_m)));
+            return Err(CloudError::Invalid(format!(
+                "range limits must satisfy 0 ≤ min < max (got {} .. {})",
+                r.min_m, r.max_m
+            )));
         }
         if !(1..=16).contains(&self.decimation) {
-            return Err(CloudError::Invalid(format!("decimation must be 1..=16 (got {})", self.decimation)));
+            return Err(CloudError::Invalid(format!(
+                "decimation must be 1..=16 (got {})",
+                self.decimation
+            )));
         }
         Ok(())
     }
 }
 
 /// Builds the points of `frame` (camera frame, or rover frame if asked), row-major pixel order.
-pub fn build_cloud(frame: &Frame, params: &CloudParams, out: &mut Vec<[f32; 3]>) -> Result<(), CloudError> {
+pub fn build_cloud(
+    frame: &Frame,
+    params: &CloudParams,
+    out: &mut Vec<[f32; 3]>,
+) -> Result<(), CloudError> {
     params.validate()?;
-    deproject(&frame.depth, &frame.intrinsics, params.range, params.decimation, out)?;
+    deproject(
+        &frame.depth,
+        &frame.intrinsics,
+        params.range,
+        params.decimation,
+        out,
+    )?;
     if params.rover_frame {
         frame.extrinsics.to_rover_frame(out);
     }
@@ -70,9 +90,15 @@ pub fn build_cloud(frame: &Frame, params: &CloudParams, out: &mut Vec<[f32; 3]>)
 /// The station rebuilds the depth with [`protocol::depth_codec::decode_frame`]
 /// and deprojects it with the frame's intrinsics; with a lossless codec and
 /// decimation 1 that gives exactly the points [`build_cloud`] gives here.
-pub fn encode_frame(frame: &Frame, codec: CodecId, decimation: u32) -> Result<CloudFrame, CloudError> {
+pub fn encode_frame(
+    frame: &Frame,
+    codec: CodecId,
+    decimation: u32,
+) -> Result<CloudFrame, CloudError> {
     if !(1..=16).contains(&decimation) {
-        return Err(CloudError::Invalid(format!("decimation must be 1..=16 (got {decimation})")));
+        return Err(CloudError::Invalid(format!(
+            "decimation must be 1..=16 (got {decimation})"
+        )));
     }
     frame.intrinsics.validate()?;
     let (depth, intrinsics) = depth_codec::decimate(&frame.depth, &frame.intrinsics, decimation);
@@ -133,7 +159,13 @@ mod tests {
         build_cloud(&f, &CloudParams::default(), &mut pts).unwrap();
         assert_eq!(pts.len(), 1);
         assert!((pts[0][2] - 1.0).abs() < 1e-6);
-        let far = CloudParams { range: RangeLimits { min_m: 0.1, max_m: 8.0 }, ..Default::default() };
+        let far = CloudParams {
+            range: RangeLimits {
+                min_m: 0.1,
+                max_m: 8.0,
+            },
+            ..Default::default()
+        };
         build_cloud(&f, &far, &mut pts).unwrap();
         assert_eq!(pts.len(), 2);
     }
@@ -141,7 +173,10 @@ mod tests {
     #[test]
     fn decimated_wire_frame_matches_decimated_cloud() {
         let f = frame();
-        let p = CloudParams { decimation: 2, ..Default::default() };
+        let p = CloudParams {
+            decimation: 2,
+            ..Default::default()
+        };
         let mut rover = Vec::new();
         build_cloud(&f, &p, &mut rover).unwrap();
         let wire = encode_frame(&f, CodecId::DepthLossless, 2).unwrap();
@@ -160,22 +195,41 @@ mod tests {
     #[test]
     fn rover_frame_puts_the_ground_near_zero_height() {
         let f = frame();
-        let p = CloudParams { rover_frame: true, ..Default::default() };
+        let p = CloudParams {
+            rover_frame: true,
+            ..Default::default()
+        };
         let mut pts = Vec::new();
         build_cloud(&f, &p, &mut pts).unwrap();
         // Most of the synthetic scene is ground: the median height must be ~0 (noise grows with z²).
         let mut z: Vec<f32> = pts.iter().map(|p| p[2]).collect();
         z.sort_by(f32::total_cmp);
-        assert!(z[z.len() / 2].abs() < 0.05, "median height {}", z[z.len() / 2]);
+        assert!(
+            z[z.len() / 2].abs() < 0.05,
+            "median height {}",
+            z[z.len() / 2]
+        );
     }
 
     #[test]
     fn bad_parameters_are_errors() {
         let f = frame();
         let mut out = Vec::new();
-        let bad = CloudParams { decimation: 0, ..Default::default() };
-        assert!(matches!(build_cloud(&f, &bad, &mut out), Err(CloudError::Invalid(_))));
-        let bad = CloudParams { range: RangeLimits { min_m: 2.0, max_m: 1.0 }, ..Default::default() };
+        let bad = CloudParams {
+            decimation: 0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            build_cloud(&f, &bad, &mut out),
+            Err(CloudError::Invalid(_))
+        ));
+        let bad = CloudParams {
+            range: RangeLimits {
+                min_m: 2.0,
+                max_m: 1.0,
+            },
+            ..Default::default()
+        };
         assert!(build_cloud(&f, &bad, &mut out).is_err());
         assert!(encode_frame(&f, CodecId::QuantizedPoints, 1).is_err());
         let mut g = f.clone();

@@ -99,7 +99,12 @@ impl FrameRecord {
             capture_us: self.capture_us,
             intrinsics: self.intrinsics,
             extrinsics: self.extrinsics,
-            depth: DepthImage { width: self.width, height: self.height, depth_unit_m: self.depth_unit_m, data },
+            depth: DepthImage {
+                width: self.width,
+                height: self.height,
+                depth_unit_m: self.depth_unit_m,
+                data,
+            },
             odometry: self.odometry,
         })
     }
@@ -150,12 +155,18 @@ impl std::fmt::Display for Damage {
         write!(f, "frame {} at byte {}: ", self.frame_index, self.offset)?;
         match &self.kind {
             DamageKind::Truncated { needed, available } => {
-                write!(f, "file ends inside the frame ({available} of {needed} bytes present)")
+                write!(
+                    f,
+                    "file ends inside the frame ({available} of {needed} bytes present)"
+                )
             }
             DamageKind::BadMarker => write!(f, "no frame marker (corrupt bytes)"),
             DamageKind::BadLength(n) => write!(f, "impossible frame length {n}"),
             DamageKind::Checksum { stored, computed } => {
-                write!(f, "checksum mismatch (stored {stored:08x}, computed {computed:08x})")
+                write!(
+                    f,
+                    "checksum mismatch (stored {stored:08x}, computed {computed:08x})"
+                )
             }
             DamageKind::Undecodable(d) => write!(f, "frame does not parse: {d}"),
         }
@@ -180,7 +191,9 @@ impl Default for SyncPolicy {
 impl SyncPolicy {
     pub fn validate(&self) -> Result<(), RecordingError> {
         if self.every_frames == 0 {
-            return Err(RecordingError::Invalid("sync every_frames must be ≥ 1".into()));
+            return Err(RecordingError::Invalid(
+                "sync every_frames must be ≥ 1".into(),
+            ));
         }
         Ok(())
     }
@@ -204,13 +217,25 @@ pub struct RecordingWriter {
 
 impl RecordingWriter {
     /// Creates `path` (refusing to overwrite an existing file) and writes the header.
-    pub fn create(path: &Path, info: &SourceInfo, codec: CodecId, sync: SyncPolicy) -> Result<Self, RecordingError> {
+    pub fn create(
+        path: &Path,
+        info: &SourceInfo,
+        codec: CodecId,
+        sync: SyncPolicy,
+    ) -> Result<Self, RecordingError> {
         sync.validate()?;
         if codec == CodecId::QuantizedPoints {
             return Err(RecordingError::Codec(CodecError::NotADepthCodec(codec)));
         }
-        let io_err = |source| RecordingError::Io { path: path.display().to_string(), source };
-        let mut file = OpenOptions::new().write(true).create_new(true).open(path).map_err(io_err)?;
+        let io_err = |source| RecordingError::Io {
+            path: path.display().to_string(),
+            source,
+        };
+        let mut file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(io_err)?;
         let header = RecordingHeader {
             camera_model: info.camera_model.clone(),
             intrinsics: info.intrinsics,
@@ -262,14 +287,22 @@ impl RecordingWriter {
         let body = bincode::serde::encode_to_vec(rec, bincode_cfg())
             .map_err(|e| RecordingError::Invalid(format!("frame: {e}")))?;
         if body.len() as u64 > MAX_RECORD as u64 {
-            return Err(RecordingError::Invalid(format!("frame of {} bytes exceeds {MAX_RECORD}", body.len())));
+            return Err(RecordingError::Invalid(format!(
+                "frame of {} bytes exceeds {MAX_RECORD}",
+                body.len()
+            )));
         }
         self.buf.clear();
         self.buf.extend_from_slice(&FRAME_MARK);
-        self.buf.extend_from_slice(&(body.len() as u32).to_le_bytes());
-        self.buf.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        self.buf
+            .extend_from_slice(&(body.len() as u32).to_le_bytes());
+        self.buf
+            .extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
         self.buf.extend_from_slice(&body);
-        let io_err = |source| RecordingError::Io { path: self.path.display().to_string(), source };
+        let io_err = |source| RecordingError::Io {
+            path: self.path.display().to_string(),
+            source,
+        };
         // One write of the whole record: a killed process leaves whole frames plus at most one partial.
         self.file.write_all(&self.buf).map_err(io_err)?;
         self.frames += 1;
@@ -294,7 +327,10 @@ impl RecordingWriter {
 
     /// Syncs any frames not yet synced and closes the file.
     pub fn finish(self) -> Result<(), RecordingError> {
-        self.file.sync_data().map_err(|source| RecordingError::Io { path: self.path.display().to_string(), source })
+        self.file.sync_data().map_err(|source| RecordingError::Io {
+            path: self.path.display().to_string(),
+            source,
+        })
     }
 }
 
@@ -327,8 +363,14 @@ impl RecordingReader {
     /// Opens `path` and reads its header. A damaged header is an error (nothing is readable).
     pub fn open(path: &Path) -> Result<Self, RecordingError> {
         let p = path.display().to_string();
-        let io_err = |source| RecordingError::Io { path: p.clone(), source };
-        let bad = |detail: String| RecordingError::BadHeader { path: p.clone(), detail };
+        let io_err = |source| RecordingError::Io {
+            path: p.clone(),
+            source,
+        };
+        let bad = |detail: String| RecordingError::BadHeader {
+            path: p.clone(),
+            detail,
+        };
         let f = File::open(path).map_err(io_err)?;
         let file_len = f.metadata().map_err(io_err)?.len();
         let mut file = io::BufReader::with_capacity(1 << 20, f);
@@ -342,7 +384,10 @@ impl RecordingReader {
         }
         let version = u16::from_le_bytes([pre[8], pre[9]]);
         if version != FORMAT_VERSION {
-            return Err(RecordingError::Version { path: p.clone(), version });
+            return Err(RecordingError::Version {
+                path: p.clone(),
+                version,
+            });
         }
         let len = u32::from_le_bytes(pre[10..14].try_into().unwrap());
         let crc = u32::from_le_bytes(pre[14..18].try_into().unwrap());
@@ -352,13 +397,17 @@ impl RecordingReader {
         let mut body = vec![0u8; len as usize];
         let n = read_full(&mut file, &mut body).map_err(io_err)?;
         if n < body.len() {
-            return Err(bad(format!("file ends inside the header ({} of {len} bytes)", n)));
+            return Err(bad(format!(
+                "file ends inside the header ({} of {len} bytes)",
+                n
+            )));
         }
         if crc32fast::hash(&body) != crc {
             return Err(bad("header checksum mismatch".into()));
         }
         let (header, used): (RecordingHeader, usize) =
-            bincode::serde::decode_from_slice(&body, bincode_cfg()).map_err(|e| bad(format!("header: {e}")))?;
+            bincode::serde::decode_from_slice(&body, bincode_cfg())
+                .map_err(|e| bad(format!("header: {e}")))?;
         if used != body.len() {
             return Err(bad("header has trailing bytes".into()));
         }
@@ -397,21 +446,34 @@ impl RecordingReader {
         if self.damage.is_some() {
             return Ok(None);
         }
-        let io_err = |source| RecordingError::Io { path: self.path.display().to_string(), source };
+        let io_err = |source| RecordingError::Io {
+            path: self.path.display().to_string(),
+            source,
+        };
         let mut pre = [0u8; FRAME_PREFIX];
         let n = read_full(&mut self.file, &mut pre).map_err(io_err)?;
         if n == 0 {
             return Ok(None);
         }
         let stop = |s: &mut Self, kind| {
-            s.damage = Some(Damage { offset: s.offset, frame_index: s.index, kind });
+            s.damage = Some(Damage {
+                offset: s.offset,
+                frame_index: s.index,
+                kind,
+            });
             Ok(None)
         };
         if pre[..n.min(4)] != FRAME_MARK[..n.min(4)] {
             return stop(self, DamageKind::BadMarker);
         }
         if n < FRAME_PREFIX {
-            return stop(self, DamageKind::Truncated { needed: FRAME_PREFIX as u64, available: n as u64 });
+            return stop(
+                self,
+                DamageKind::Truncated {
+                    needed: FRAME_PREFIX as u64,
+                    available: n as u64,
+                },
+            );
         }
         let len = u32::from_le_bytes(pre[4..8].try_into().unwrap());
         let crc = u32::from_le_bytes(pre[8..12].try_into().unwrap());
@@ -427,11 +489,23 @@ impl RecordingReader {
         let mut body = vec![0u8; len as usize];
         let got = read_full(&mut self.file, &mut body).map_err(io_err)?;
         if got < body.len() {
-            return stop(self, DamageKind::Truncated { needed, available: (FRAME_PREFIX + got) as u64 });
+            return stop(
+                self,
+                DamageKind::Truncated {
+                    needed,
+                    available: (FRAME_PREFIX + got) as u64,
+                },
+            );
         }
         let computed = crc32fast::hash(&body);
         if computed != crc {
-            return stop(self, DamageKind::Checksum { stored: crc, computed });
+            return stop(
+                self,
+                DamageKind::Checksum {
+                    stored: crc,
+                    computed,
+                },
+            );
         }
         let rec: FrameRecord = match bincode::serde::decode_from_slice(&body, bincode_cfg()) {
             Ok((rec, used)) if used == body.len() => rec,
@@ -531,7 +605,12 @@ pub struct ReplaySource {
 
 impl ReplaySource {
     pub fn open(path: &Path, pacing: Pacing) -> Result<Self, RecordingError> {
-        Ok(ReplaySource { reader: RecordingReader::open(path)?, pacing, start: None, ended: false })
+        Ok(ReplaySource {
+            reader: RecordingReader::open(path)?,
+            pacing,
+            start: None,
+            ended: false,
+        })
     }
 
     /// Where the recording was damaged, once playback reached it.
@@ -559,7 +638,10 @@ impl FrameSource for ReplaySource {
             return Ok(None);
         }
         let path = self.reader.path().display().to_string();
-        let input = |detail: String| SourceError::Input { path: path.clone(), detail };
+        let input = |detail: String| SourceError::Input {
+            path: path.clone(),
+            detail,
+        };
         let rec = match self.reader.next_record() {
             Ok(Some(rec)) => rec,
             Ok(None) => {
@@ -574,7 +656,9 @@ impl FrameSource for ReplaySource {
                 return Err(input(e.to_string()));
             }
         };
-        let frame = rec.decode().map_err(|e| input(format!("frame {}: {e}", rec.sequence)))?;
+        let frame = rec
+            .decode()
+            .map_err(|e| input(format!("frame {}: {e}", rec.sequence)))?;
         if self.pacing == Pacing::RealTime {
             let (t0, c0) = *self.start.get_or_insert((Instant::now(), rec.capture_us));
             let due = t0 + Duration::from_micros(rec.capture_us.saturating_sub(c0));

@@ -39,9 +39,17 @@ fn lossless_is_exact_and_at_most_three_quarters_of_zstd3_on_every_real_frame() {
     for (name, img) in real_frames() {
         let mut out = Vec::new();
         encode(CodecId::DepthLossless, &img, &mut out).unwrap();
-        assert_eq!(decode(CodecId::DepthLossless, &out, img.width, img.height).unwrap(), img.data, "{name}");
+        assert_eq!(
+            decode(CodecId::DepthLossless, &out, img.width, img.height).unwrap(),
+            img.data,
+            "{name}"
+        );
         let z = zstd3_bytes(&img);
-        assert!(out.len() * 4 <= z * 3, "{name}: lossless {} B vs zstd-3 {z} B", out.len());
+        assert!(
+            out.len() * 4 <= z * 3,
+            "{name}: lossless {} B vs zstd-3 {z} B",
+            out.len()
+        );
     }
 }
 
@@ -54,10 +62,17 @@ fn sensor_precision_meets_its_bound_and_halves_zstd3_on_every_real_frame() {
         for (&o, &d) in img.data.iter().zip(&back) {
             assert_eq!(o == 0, d == 0, "{name}");
             let err = (o as f64 - d as f64).abs() * 0.001;
-            assert!(err <= sensor_precision_bound_m(o as f64 * 0.001) + 1e-9, "{name}: {o} -> {d}");
+            assert!(
+                err <= sensor_precision_bound_m(o as f64 * 0.001) + 1e-9,
+                "{name}: {o} -> {d}"
+            );
         }
         let z = zstd3_bytes(&img);
-        assert!(out.len() * 2 <= z, "{name}: sensor-precision {} B vs zstd-3 {z} B", out.len());
+        assert!(
+            out.len() * 2 <= z,
+            "{name}: sensor-precision {} B vs zstd-3 {z} B",
+            out.len()
+        );
     }
 }
 
@@ -70,7 +85,11 @@ fn codec_command_prints_json_measurements() {
             .arg(&file)
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["codec"], codec);
         assert_eq!(v["pixels"], 640 * 480);
@@ -86,14 +105,25 @@ fn codec_command_prints_json_measurements() {
         }
     }
     let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
-        .args(["codec", "--json", "--synthetic", "96x64", "--codec", "lossless"])
+        .args([
+            "codec",
+            "--json",
+            "--synthetic",
+            "96x64",
+            "--codec",
+            "lossless",
+        ])
         .output()
         .unwrap();
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["pixels"], 96 * 64);
     // Bad input: a clear error, not a panic.
-    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent")).args(["codec", "--codec", "nope"]).arg(&file).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
+        .args(["codec", "--codec", "nope"])
+        .arg(&file)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown codec"));
 }
@@ -103,15 +133,27 @@ fn write_pcd(path: &Path, intr: &Intrinsics, seed: u64) -> DepthImage {
     let img = synthetic_frame(intr.width, intr.height, seed);
     let mut pts = Vec::new();
     for (i, &d) in img.data.iter().enumerate() {
-        let (u, v) = ((i % intr.width as usize) as f32, (i / intr.width as usize) as f32);
+        let (u, v) = (
+            (i % intr.width as usize) as f32,
+            (i / intr.width as usize) as f32,
+        );
         if d == 0 {
             pts.push([f32::NAN; 3]);
         } else {
             let z = d as f32 * 0.001;
-            pts.push([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z]);
+            pts.push([
+                (u - intr.ppx) / intr.fx * z,
+                (v - intr.ppy) / intr.fy * z,
+                z,
+            ]);
         }
     }
-    let cloud = protocol::pcd::PointCloud { width: intr.width, height: intr.height, viewpoint: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], points: pts };
+    let cloud = protocol::pcd::PointCloud {
+        width: intr.width,
+        height: intr.height,
+        viewpoint: [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+        points: pts,
+    };
     let mut bytes = Vec::new();
     protocol::pcd::write_pcd_binary(&cloud, &mut bytes);
     std::fs::write(path, bytes).unwrap();
@@ -121,12 +163,29 @@ fn write_pcd(path: &Path, intr: &Intrinsics, seed: u64) -> DepthImage {
 #[test]
 fn pcd_folder_plays_as_depth_frames_with_estimated_intrinsics() {
     let dir = tempfile::tempdir().unwrap();
-    let intr = Intrinsics { ppx: 81.0, ppy: 58.5, ..Intrinsics::from_fov(160, 120, 1.2, 0.9) };
-    let imgs: Vec<DepthImage> = (0..3).map(|i| write_pcd(&dir.path().join(format!("f{i}.pcd")), &intr, 10 + i)).collect();
+    let intr = Intrinsics {
+        ppx: 81.0,
+        ppy: 58.5,
+        ..Intrinsics::from_fov(160, 120, 1.2, 0.9)
+    };
+    let imgs: Vec<DepthImage> = (0..3)
+        .map(|i| write_pcd(&dir.path().join(format!("f{i}.pcd")), &intr, 10 + i))
+        .collect();
     std::fs::write(dir.path().join("notes.txt"), "ignored").unwrap();
-    let mut src = PcdSequence::open(dir.path(), Default::default(), 10.0, Pacing::AsFastAsPossible).unwrap();
+    let mut src = PcdSequence::open(
+        dir.path(),
+        Default::default(),
+        10.0,
+        Pacing::AsFastAsPossible,
+    )
+    .unwrap();
     let info = src.info();
-    assert!((info.intrinsics.fx - intr.fx).abs() < 0.05 && (info.intrinsics.ppy - intr.ppy).abs() < 0.05, "{:?}", info.intrinsics);
+    assert!(
+        (info.intrinsics.fx - intr.fx).abs() < 0.05
+            && (info.intrinsics.ppy - intr.ppy).abs() < 0.05,
+        "{:?}",
+        info.intrinsics
+    );
     for (i, img) in imgs.iter().enumerate() {
         let f = src.next_frame().unwrap().unwrap();
         assert_eq!((f.sequence, f.capture_us), (i as u64, i as u64 * 100_000));
@@ -139,11 +198,22 @@ fn pcd_folder_plays_as_depth_frames_with_estimated_intrinsics() {
         .arg(dir.path().join("f0.pcd"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["valid"], imgs[0].data.iter().filter(|&&d| d != 0).count());
     // An unorganized or broken PCD is a clear error.
     std::fs::write(dir.path().join("bad.pcd"), b"VERSION 0.7\nFIELDS x\n").unwrap();
-    let err = PcdSequence::open(&dir.path().join("bad.pcd"), Default::default(), 10.0, Pacing::AsFastAsPossible).err().unwrap();
+    let err = PcdSequence::open(
+        &dir.path().join("bad.pcd"),
+        Default::default(),
+        10.0,
+        Pacing::AsFastAsPossible,
+    )
+    .err()
+    .unwrap();
     assert!(err.to_string().contains("bad.pcd"), "{err}");
 }

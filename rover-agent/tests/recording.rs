@@ -9,7 +9,14 @@ use rover_agent::source::synthetic::{SyntheticParams, SyntheticSource};
 use rover_agent::source::{Frame, FrameSource, Pacing, ReplaySource, SourceError};
 
 fn frames(n: u64) -> (SyntheticSource, Vec<Frame>) {
-    let p = SyntheticParams { width: 64, height: 48, fps: 30.0, frames: Some(n), pacing: Pacing::AsFastAsPossible, ..Default::default() };
+    let p = SyntheticParams {
+        width: 64,
+        height: 48,
+        fps: 30.0,
+        frames: Some(n),
+        pacing: Pacing::AsFastAsPossible,
+        ..Default::default()
+    };
     let mut src = SyntheticSource::new(p).unwrap();
     let mut v = Vec::new();
     while let Some(f) = src.next_frame().unwrap() {
@@ -51,20 +58,31 @@ fn frame_offsets(path: &Path) -> Vec<u64> {
 #[test]
 fn frames_round_trip_with_every_depth_codec() {
     let dir = tempfile::tempdir().unwrap();
-    for codec in [CodecId::Raw16, CodecId::DepthLossless, CodecId::DepthSensorPrecision] {
+    for codec in [
+        CodecId::Raw16,
+        CodecId::DepthLossless,
+        CodecId::DepthSensorPrecision,
+    ] {
         let path = dir.path().join(format!("{}.rvr", codec.name()));
         let orig = write(&path, 5, codec);
         let (back, damage) = read_all(&path);
         assert_eq!(damage, None);
         assert_eq!(back.len(), 5);
         for (a, b) in orig.iter().zip(&back) {
-            assert_eq!((a.sequence, a.capture_us, a.intrinsics, a.extrinsics), (b.sequence, b.capture_us, b.intrinsics, b.extrinsics));
+            assert_eq!(
+                (a.sequence, a.capture_us, a.intrinsics, a.extrinsics),
+                (b.sequence, b.capture_us, b.intrinsics, b.extrinsics)
+            );
             if codec.is_lossless() {
                 assert_eq!(a.depth, b.depth);
             }
         }
         let s = summarize(&path).unwrap();
-        assert_eq!((s.frames, s.width, s.height, s.damage.clone()), (5, 64, 48, None), "{s:?}");
+        assert_eq!(
+            (s.frames, s.width, s.height, s.damage.clone()),
+            (5, 64, 48, None),
+            "{s:?}"
+        );
         assert!((s.fps.unwrap() - 30.0).abs() < 0.01, "{s:?}");
     }
 }
@@ -76,7 +94,13 @@ fn existing_files_are_never_overwritten() {
     write(&path, 2, CodecId::DepthLossless);
     let before = std::fs::read(&path).unwrap();
     let (src, _) = frames(1);
-    assert!(RecordingWriter::create(&path, &src.info(), CodecId::DepthLossless, SyncPolicy::default()).is_err());
+    assert!(RecordingWriter::create(
+        &path,
+        &src.info(),
+        CodecId::DepthLossless,
+        SyncPolicy::default()
+    )
+    .is_err());
     assert_eq!(std::fs::read(&path).unwrap(), before);
 }
 
@@ -93,7 +117,10 @@ fn truncation_at_any_offset_keeps_the_complete_frames() {
     for &o in &offsets {
         cuts.extend([o.saturating_sub(1), o, o + 1]);
     }
-    for cut in cuts.into_iter().filter(|&c| c >= offsets[0] && c <= bytes.len() as u64) {
+    for cut in cuts
+        .into_iter()
+        .filter(|&c| c >= offsets[0] && c <= bytes.len() as u64)
+    {
         std::fs::write(&cut_path, &bytes[..cut as usize]).unwrap();
         let (back, damage) = read_all(&cut_path);
         let complete = offsets.iter().filter(|&&o| o <= cut).count() as u64 - 1;
@@ -107,13 +134,19 @@ fn truncation_at_any_offset_keeps_the_complete_frames() {
             assert_eq!(d.offset, offsets[complete as usize]);
             assert!(matches!(d.kind, DamageKind::Truncated { .. }), "{d}");
             let s = summarize(&cut_path).unwrap();
-            assert!(s.damage.as_deref().unwrap().contains("file ends inside"), "{s:?}");
+            assert!(
+                s.damage.as_deref().unwrap().contains("file ends inside"),
+                "{s:?}"
+            );
         }
     }
     // A cut inside the header leaves nothing readable: that is an error, not a panic.
     for cut in [0, 5, 9, offsets[0] as usize - 1] {
         std::fs::write(&cut_path, &bytes[..cut]).unwrap();
-        assert!(RecordingReader::open(&cut_path).is_err(), "header cut at {cut}");
+        assert!(
+            RecordingReader::open(&cut_path).is_err(),
+            "header cut at {cut}"
+        );
     }
 }
 
@@ -133,9 +166,19 @@ fn corrupt_bytes_stop_replay_at_the_damaged_frame() {
         let (back, damage) = read_all(&bad_path);
         assert_eq!(back, orig[..hit], "flip at {pos}");
         let d = damage.unwrap_or_else(|| panic!("flip at {pos}: no damage reported"));
-        assert_eq!((d.frame_index, d.offset), (hit as u64, offsets[hit]), "flip at {pos}: {d}");
+        assert_eq!(
+            (d.frame_index, d.offset),
+            (hit as u64, offsets[hit]),
+            "flip at {pos}: {d}"
+        );
         assert!(
-            matches!(d.kind, DamageKind::Checksum { .. } | DamageKind::BadMarker | DamageKind::BadLength(_) | DamageKind::Truncated { .. }),
+            matches!(
+                d.kind,
+                DamageKind::Checksum { .. }
+                    | DamageKind::BadMarker
+                    | DamageKind::BadLength(_)
+                    | DamageKind::Truncated { .. }
+            ),
             "{d}"
         );
     }
@@ -168,7 +211,11 @@ fn replay_is_deterministic_and_reports_damage_once() {
     let t = std::time::Instant::now();
     let mut src = ReplaySource::open(&path, Pacing::RealTime).unwrap();
     while src.next_frame().unwrap().is_some() {}
-    assert!(t.elapsed() >= std::time::Duration::from_millis(99), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() >= std::time::Duration::from_millis(99),
+        "{:?}",
+        t.elapsed()
+    );
 
     let bytes = std::fs::read(&path).unwrap();
     std::fs::write(&path, &bytes[..bytes.len() - 10]).unwrap();
@@ -177,7 +224,9 @@ fn replay_is_deterministic_and_reports_damage_once() {
         assert_eq!(&src.next_frame().unwrap().unwrap(), f);
     }
     match src.next_frame() {
-        Err(SourceError::Input { detail, .. }) => assert!(detail.contains("frame 3 at byte"), "{detail}"),
+        Err(SourceError::Input { detail, .. }) => {
+            assert!(detail.contains("frame 3 at byte"), "{detail}")
+        }
         other => panic!("expected a damage report, got {other:?}"),
     }
     assert!(src.next_frame().unwrap().is_none());
@@ -190,7 +239,14 @@ fn sigkill_mid_recording_loses_at_most_the_frame_being_written() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("killed.rvr");
     let mut child = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
-        .args(["record", "--source", "synthetic:320x240", "--fps", "60", "--out"])
+        .args([
+            "record",
+            "--source",
+            "synthetic:320x240",
+            "--fps",
+            "60",
+            "--out",
+        ])
         .arg(&path)
         .stderr(Stdio::null())
         .spawn()
@@ -207,10 +263,16 @@ fn sigkill_mid_recording_loses_at_most_the_frame_being_written() {
     assert!(back.len() >= 3, "{} frames", back.len());
     for (i, f) in back.iter().enumerate() {
         assert_eq!(f.sequence, i as u64);
-        assert_eq!(f.depth, protocol::depth_codec::synthetic_frame(320, 240, 1 + i as u64));
+        assert_eq!(
+            f.depth,
+            protocol::depth_codec::synthetic_frame(320, 240, 1 + i as u64)
+        );
     }
     if let Some(d) = damage {
-        assert!(matches!(d.kind, DamageKind::Truncated { .. }), "only a torn last frame is acceptable: {d}");
+        assert!(
+            matches!(d.kind, DamageKind::Truncated { .. }),
+            "only a torn last frame is acceptable: {d}"
+        );
         assert_eq!(d.frame_index, back.len() as u64);
     }
 }

@@ -20,7 +20,7 @@ use rover_agent::drive::sim::SimDrive;
 use rover_agent::link::{run_agent, AgentConfig};
 use rover_agent::sim::render::NoiseParams;
 use rover_agent::sim::world::{Prim, PrimKind, World, BUNDLED};
-use rover_agent::sim::{SharedSim, Sim, SimCameraConfig, SimConfig, SimStats, SimTiming};
+use rover_agent::sim::{EndReason, Episode, SharedSim, Sim, SimCameraConfig, SimConfig, SimStats, SimTiming};
 use rover_agent::source::sim::SimCamera;
 use serde::Serialize;
 
@@ -65,6 +65,9 @@ pub struct Args {
     /// Perfect depth: no D435 noise, holes or edge artefacts.
     #[arg(long)]
     pub no_noise: bool,
+    /// Lock-step: ms the camera waits for the command on its frame before re-sending the instant.
+    #[arg(long, default_value_t = 400)]
+    pub lockstep_wait_ms: u64,
     /// Print the station's decision for every frame to stderr.
     #[arg(long)]
     pub trace: bool,
@@ -99,6 +102,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         realtime: !(args.headless || args.fast),
         lockstep: !args.free_running,
         trace: args.trace,
+        lockstep_wait_ms: args.lockstep_wait_ms,
         noise: NoiseParams { enabled: !args.no_noise, ..NoiseParams::default() },
         ..DemoOptions::new(World::bundled("indoor_three")?)
     };
@@ -159,6 +163,8 @@ pub struct DemoOptions {
     pub noise: NoiseParams,
     /// Print each decision to stderr.
     pub trace: bool,
+    /// Lock-step: how long the camera waits for the command on its frame before re-sending the instant (ms).
+    pub lockstep_wait_ms: u64,
 }
 
 impl DemoOptions {
@@ -175,6 +181,7 @@ impl DemoOptions {
             wall_limit_s: 900.0,
             noise: NoiseParams::default(),
             trace: false,
+            lockstep_wait_ms: SimTiming::default().lockstep_wait_ms,
         }
     }
 }
@@ -326,7 +333,9 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
     anyhow::ensure!(opts.duration_s.is_finite() && opts.duration_s > 0.0, "duration must be > 0 s (got {})", opts.duration_s);
     let sim_cfg = SimConfig {
         camera: SimCameraConfig { width: opts.width, height: opts.height, fps: opts.fps, noise: opts.noise, ..Default::default() },
-        timing: SimTiming { lockstep: opts.lockstep, realtime: opts.realtime, ..Default::default() },
+        timing: SimTiming { lockstep: opts.lockstep, realtime: opts.realtime, lockstep_wait_ms: opts.lockstep_wait_ms },
+        // The sim decides when the run is over (in sim time), so the outcome is reproducible.
+        episode: Episode { end_at_goal: true, max_time_s: Some(opts.duration_s), still_for_s: Some(opts.still_for_s) },
         ..Default::default()
     };
     let sim = Sim::new(opts.world.clone(), sim_cfg).with_context(|| format!("world {}", opts.world.name))?;
@@ -390,18 +399,17 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         let mut last_draw = Instant::now() - Duration::from_secs(1);
         let end = loop {
             tokio::time::sleep(Duration::from_millis(20)).await;
-            if agent.is_finished() {
-                break "agent-ended";
-            }
             let st = *handle.lock().stats();
-            let end = if st.reached_goal {
-                Some("goal")
-            } else if st.fell {
-                Some("fell")
-            } else if st.sim_time_s >= opts.duration_s {
-                Some("duration")
-            } else if st.sim_time_s > opts.still_for_s && st.sim_time_s - st.last_moving_s > opts.still_for_s {
-                Some("stopped")
+            let end = if let Some(e) = st.end {
+                Some(match e {
+                    EndReason::Goal => "goal",
+                    EndReason::Fell => "fell",
+                    EndReason::Stopped => "stopped",
+                    EndReason::Duration => "duration",
+                    EndReason::Finished => "finished",
+                })
+            } else if agent.is_finished() {
+                Some("agent-ended")
             } else if t0.elapsed().as_secs_f64() > opts.wall_limit_s {
                 Some("wall-limit")
             } else {

@@ -137,7 +137,8 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
     }
     let (dx, dxy) = (dims[0], dims[0] * dims[1]);
     let cell_of = |p: &[f32; 3]| -> [u64; 3] {
-        let c = |k: usize| (((p[k] as f64 - lo[k] as f64) * inv).floor() as u64).min(dims[k] - 1);
+        // p ≥ lo, so truncation is floor (and needs no libm call).
+        let c = |k: usize| (((p[k] as f64 - lo[k] as f64) * inv) as u64).min(dims[k] - 1);
         [c(0), c(1), c(2)]
     };
     s.keys.clear();
@@ -173,21 +174,10 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
     let ncell = s.cell_keys.len();
     let keys = &s.cell_keys;
     let start = &s.cell_start;
-    let pair = |parent: &mut Vec<u32>, a: usize, b: usize| {
-        let rb = start[b] as usize..start[b + 1] as usize;
-        for p in start[a] as usize..start[a + 1] as usize {
-            let pp = sorted[p];
-            for q in rb.clone() {
-                if d2(&pp, &sorted[q]) < r2 {
-                    union(parent, p as u32, q as u32);
-                }
-            }
-        }
-    };
+    let range = |c: usize| start[c] as usize..start[c + 1] as usize;
+    // Pass 1: pairs within each cell.
     for a in 0..ncell {
-        let key = keys[a];
-        let (ci, cj, ck) = ((key % dx) as i64, ((key / dx) % dims[1]) as i64, (key / dxy) as i64);
-        let ra = start[a] as usize..start[a + 1] as usize;
+        let ra = range(a);
         for p in ra.clone() {
             for q in p + 1..ra.end {
                 if d2(&sorted[p], &sorted[q]) < r2 {
@@ -195,8 +185,53 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
                 }
             }
         }
+    }
+    // A cell whose points already share one component stays so (unions only
+    // merge): joining two such cells needs one close pair, not all of them.
+    let mut uniform: Vec<bool> = (0..ncell)
+        .map(|a| {
+            let r = find(parent, start[a]);
+            range(a).all(|p| find(parent, p as u32) == r)
+        })
+        .collect();
+    let pair = |parent: &mut Vec<u32>, uniform: &mut Vec<bool>, a: usize, b: usize| {
+        let (ra, rb) = (range(a), range(b));
+        if uniform[a] && uniform[b] {
+            if find(parent, ra.start as u32) == find(parent, rb.start as u32) {
+                return;
+            }
+            for p in ra.clone() {
+                let pp = sorted[p];
+                for q in rb.clone() {
+                    if d2(&pp, &sorted[q]) < r2 {
+                        union(parent, p as u32, q as u32);
+                        return;
+                    }
+                }
+            }
+            return;
+        }
+        for p in ra.clone() {
+            let pp = sorted[p];
+            for q in rb.clone() {
+                if d2(&pp, &sorted[q]) < r2 {
+                    union(parent, p as u32, q as u32);
+                }
+            }
+        }
+        for c in [a, b] {
+            if !uniform[c] {
+                let r = find(parent, start[c]);
+                uniform[c] = range(c).all(|p| find(parent, p as u32) == r);
+            }
+        }
+    };
+    // Pass 2: pairs between neighbouring cells.
+    for a in 0..ncell {
+        let key = keys[a];
+        let (ci, cj, ck) = ((key % dx) as i64, ((key / dx) % dims[1]) as i64, (key / dxy) as i64);
         if a + 1 < ncell && keys[a + 1] == key + 1 && ci + 1 < dims[0] as i64 {
-            pair(parent, a, a + 1);
+            pair(parent, &mut uniform, a, a + 1);
         }
         for (r, &(dj, dk)) in ROWS.iter().enumerate() {
             let (nj, nk) = (cj + dj, ck + dk);
@@ -211,7 +246,7 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
             }
             let mut b = cursor[r];
             while b < ncell && keys[b] <= hi {
-                pair(parent, a, b);
+                pair(parent, &mut uniform, a, b);
                 b += 1;
             }
         }

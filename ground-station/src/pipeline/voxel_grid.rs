@@ -44,6 +44,8 @@ pub struct VoxelScratch {
     wide: Vec<(u64, u32)>,
     passed: Vec<[f32; 3]>,
     table: VoxelTable,
+    /// The second half's table when two threads accumulate.
+    table2: VoxelTable,
 }
 
 /// Open-addressing map from a voxel's packed absolute cell to a dense id, with per-voxel sums.
@@ -145,7 +147,7 @@ pub fn voxel_grid(
 ) -> Result<(), PipelineError> {
     params.validate()?;
     out.clear();
-    if let Some((_, b)) = accumulate_cells(points, finite, params, scratch) {
+    if let Some((_, b)) = accumulate_parallel(points, finite, params, scratch) {
         b.map(|b| emit_in_pcl_order(b, params, scratch, out));
         return Ok(());
     }
@@ -169,7 +171,7 @@ pub fn pass_through_voxel_grid(
     pass.validate()?;
     out.clear();
     let (axis, lo, hi) = (pass.axis.index(), pass.min, pass.max);
-    if let Some((n, b)) = accumulate_cells(points, |p| keep(p, axis, lo, hi), params, scratch) {
+    if let Some((n, b)) = accumulate_parallel(points, |p| keep(p, axis, lo, hi), params, scratch) {
         b.map(|b| emit_in_pcl_order(b, params, scratch, out));
         return Ok(n);
     }
@@ -185,6 +187,34 @@ pub fn pass_through_voxel_grid(
     r.map(|()| n)
 }
 
+/// [`accumulate_cells`] into `s.table`; on a rayon pool of more than one
+/// thread, the two halves of a large cloud in parallel, merged.
+fn accumulate_parallel(
+    points: &[[f32; 3]],
+    take: impl Fn(&[f32; 3]) -> bool + Sync,
+    params: &VoxelGridParams,
+    s: &mut VoxelScratch,
+) -> Option<(usize, Option<CellBounds>)> {
+    if rayon::current_num_threads() < 2 || points.len() < 1 << 16 {
+        return accumulate_cells(points, &take, params, &mut s.table);
+    }
+    let (a, b) = points.split_at(points.len() / 2);
+    let (t1, t2) = (&mut s.table, &mut s.table2);
+    let (r1, r2) = rayon::join(|| accumulate_cells(a, &take, params, t1), || accumulate_cells(b, &take, params, t2));
+    let ((n1, b1), (n2, b2)) = (r1?, r2?);
+    for (&key, &(sum, count)) in s.table2.cell.iter().zip(&s.table2.acc) {
+        let id = s.table.id(key);
+        flush(&mut s.table.acc[id], sum, count);
+    }
+    let bounds = match (b1, b2) {
+        (Some((l1, h1)), Some((l2, h2))) => {
+            Some(([l1[0].min(l2[0]), l1[1].min(l2[1]), l1[2].min(l2[2])], [h1[0].max(h2[0]), h1[1].max(h2[1]), h1[2].max(h2[2])]))
+        }
+        (x, y) => x.or(y),
+    };
+    Some((n1 + n2, bounds))
+}
+
 /// Sums the points accepted by `take` per voxel, keyed by absolute cell.
 /// Returns the count taken and the lowest and highest occupied cell per axis
 /// (`None` if none), or `None` when a cell is beyond ±[`HALF_RANGE`].
@@ -193,18 +223,17 @@ fn accumulate_cells(
     points: &[[f32; 3]],
     take: impl Fn(&[f32; 3]) -> bool,
     params: &VoxelGridParams,
-    s: &mut VoxelScratch,
+    t: &mut VoxelTable,
 ) -> Option<(usize, Option<CellBounds>)> {
     let inv = 1.0f32 / params.leaf;
     const M: u64 = (1 << 21) - 1;
-    let t = &mut s.table;
     t.clear();
     let mut n = 0usize;
     let mut out_of_range = false;
     // Nearby points (the previous column and row of an organized cloud) mostly
     // share voxels: a small direct-mapped cache of recent voxels stays in L1,
     // where the table itself would miss the cache on every lookup.
-    const CACHE_BITS: u32 = 11;
+    const CACHE_BITS: u32 = 12;
     let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
     // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
     // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).
@@ -356,14 +385,14 @@ fn generic(
     wide.clear();
     wide.extend(points.iter().enumerate().map(|(i, p)| (key_of(p), i as u32)));
     wide.sort_unstable();
-    accumulate(wide.len(), |n| (wide[n].0, wide[n].1 as usize), points, params.min_points_per_voxel.max(1) as usize, out);
+    accumulate_sorted(wide.len(), |n| (wide[n].0, wide[n].1 as usize), points, params.min_points_per_voxel.max(1) as usize, out);
     Ok(())
 }
 
 /// Walks `(key, point index)` pairs in key order and pushes one centroid per
 /// run of equal keys with at least `min_pts` points (float sums, as PCL).
 #[inline]
-fn accumulate(
+fn accumulate_sorted(
     len: usize,
     at: impl Fn(usize) -> (u64, usize),
     points: &[[f32; 3]],
@@ -522,6 +551,28 @@ mod tests {
         voxel_grid(&fa, fb, &vp, &mut VoxelScratch::default(), &mut fva).unwrap();
         assert_eq!(pass_through_voxel_grid(&far, &pass, &vp, &mut VoxelScratch::default(), &mut fvb).unwrap(), fa.len());
         assert_eq!(fva, fvb);
+    }
+
+    #[test]
+    fn two_threads_give_the_same_voxels() {
+        let pts: Vec<[f32; 3]> = (0..200_000).map(|i| {
+            let (u, v) = ((i % 500) as f32, (i / 500) as f32);
+            [u * 0.004 - 1.0, v * 0.004 - 0.8, 1.0 + 0.3 * (u * 0.01).sin()]
+        }).collect();
+        let vp = VoxelGridParams { leaf: 0.02, min_points_per_voxel: 0 };
+        let mut one = Vec::new();
+        rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| {
+            voxel_grid(&pts, None, &vp, &mut VoxelScratch::default(), &mut one).unwrap()
+        });
+        let mut two = Vec::new();
+        rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| {
+            voxel_grid(&pts, None, &vp, &mut VoxelScratch::default(), &mut two).unwrap()
+        });
+        assert_eq!(one.len(), two.len());
+        assert!(one.len() > 1000);
+        for (a, b) in one.iter().zip(&two) {
+            assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-5), "{a:?} vs {b:?}");
+        }
     }
 
     #[test]

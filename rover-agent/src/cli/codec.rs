@@ -63,13 +63,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (frame, img) = match (&args.synthetic, &args.file) {
         (Some(s), _) => {
             let (w, h) = parse_size(s).with_context(|| format!("--synthetic {s}"))?;
-            (format!("synthetic {w}x{h}"), depth_codec::synthetic_frame(w, h, 1))
+            (
+                format!("synthetic {w}x{h}"),
+                depth_codec::synthetic_frame(w, h, 1),
+            )
         }
-        (None, Some(path)) => (path.display().to_string(), load_frame(path, args.size.as_deref())?),
+        (None, Some(path)) => (
+            path.display().to_string(),
+            load_frame(path, args.size.as_deref())?,
+        ),
         (None, None) => bail!("give a FILE or --synthetic WxH"),
     };
     let codecs: Vec<String> = if args.codec == "all" {
-        ["raw16", "zstd-3", "lossless", "sensor-precision"].iter().map(|s| s.to_string()).collect()
+        ["raw16", "zstd-3", "lossless", "sensor-precision"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
     } else {
         vec![args.codec.clone()]
     };
@@ -97,7 +106,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// Parses `WxH`.
 pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("size {s:?} is not WxH"))?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("size {s:?} is not WxH"))?;
     let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
     depth_codec::checked_pixels(w, h)?;
     Ok((w, h))
@@ -113,10 +124,17 @@ pub fn load_frame(path: &Path, size: Option<&str>) -> anyhow::Result<DepthImage>
     let size = size
         .map(String::from)
         .or_else(|| size_from_name(&name))
-        .with_context(|| format!("{name}: raw depth needs --size WxH (or a name like x.640x480.u16)"))?;
+        .with_context(|| {
+            format!("{name}: raw depth needs --size WxH (or a name like x.640x480.u16)")
+        })?;
     let (w, h) = parse_size(&size)?;
     let data = read_depth16(path, w, h)?;
-    Ok(DepthImage { width: w, height: h, depth_unit_m: 0.001, data })
+    Ok(DepthImage {
+        width: w,
+        height: h,
+        depth_unit_m: 0.001,
+        data,
+    })
 }
 
 /// `name.640x480.u16[.zst]` → `640x480`.
@@ -131,14 +149,23 @@ pub fn read_depth16(path: &Path, w: u32, h: u32) -> anyhow::Result<Vec<u16>> {
     let n = depth_codec::checked_pixels(w, h)?;
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let bytes = if path.extension().is_some_and(|e| e == "zst") {
-        zstd::bulk::decompress(&bytes, 2 * n + 1).with_context(|| format!("{}: not a zstd stream", path.display()))?
+        zstd::bulk::decompress(&bytes, 2 * n + 1)
+            .with_context(|| format!("{}: not a zstd stream", path.display()))?
     } else {
         bytes
     };
     if bytes.len() != 2 * n {
-        bail!("{}: {} bytes of depth, but {w}x{h} needs {}", path.display(), bytes.len(), 2 * n);
+        bail!(
+            "{}: {} bytes of depth, but {w}x{h} needs {}",
+            path.display(),
+            bytes.len(),
+            2 * n
+        );
     }
-    Ok(bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect())
+    Ok(bytes
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -156,7 +183,9 @@ pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow
     let mut decoded = Vec::new();
     let lossless;
     if let Some(level) = name.strip_prefix("zstd-") {
-        let level: i32 = level.parse().with_context(|| format!("codec {name:?}: zstd level"))?;
+        let level: i32 = level
+            .parse()
+            .with_context(|| format!("codec {name:?}: zstd level"))?;
         let mut raw = Vec::new();
         depth_codec::encode(CodecId::Raw16, img, &mut raw)?;
         let mut cx = zstd::bulk::Compressor::new(level)?;
@@ -191,7 +220,9 @@ pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow
     for (&o, &d) in img.data.iter().zip(&decoded) {
         let e = (o as i32 - d as i32).unsigned_abs();
         max_err = max_err.max(e);
-        if (o == 0) != (d == 0) || e as f64 * unit > sensor_precision_bound_m(o as f64 * unit) + 1e-9 {
+        if (o == 0) != (d == 0)
+            || e as f64 * unit > sensor_precision_bound_m(o as f64 * unit) + 1e-9
+        {
             within = false;
         }
     }

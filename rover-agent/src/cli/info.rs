@@ -20,27 +20,53 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     println!("file:        {}", s.path);
-    println!("camera:      {} ({}x{}, depth unit {} m)", s.camera_model, s.width, s.height, s.depth_unit_m);
-    println!("codec:       {}", if s.codecs.is_empty() { "-".to_string() } else { s.codecs.join(", ") });
+    println!(
+        "camera:      {} ({}x{}, depth unit {} m)",
+        s.camera_model, s.width, s.height, s.depth_unit_m
+    );
+    println!(
+        "codec:       {}",
+        if s.codecs.is_empty() {
+            "-".to_string()
+        } else {
+            s.codecs.join(", ")
+        }
+    );
     println!("frames:      {}", s.frames);
     println!("duration:    {:.3} s", s.duration_s);
     match s.fps {
         Some(f) => println!("fps:         {f:.2}"),
         None => println!("fps:         -"),
     }
-    println!("bytes:       {} (payload {})", s.file_bytes, s.payload_bytes);
+    println!(
+        "bytes:       {} (payload {})",
+        s.file_bytes, s.payload_bytes
+    );
     if s.frames > 0 {
-        let mbps = if s.duration_s > 0.0 { 8.0 * s.payload_bytes as f64 / s.duration_s / 1e6 } else { 0.0 };
-        println!("rate:        {:.0} B/frame, {mbps:.2} Mbit/s", s.payload_bytes as f64 / s.frames as f64);
+        let mbps = if s.duration_s > 0.0 {
+            8.0 * s.payload_bytes as f64 / s.duration_s / 1e6
+        } else {
+            0.0
+        };
+        println!(
+            "rate:        {:.0} B/frame, {mbps:.2} Mbit/s",
+            s.payload_bytes as f64 / s.frames as f64
+        );
     }
     if s.sequence_gaps > 0 {
-        println!("gaps:        {} sequence gaps (frames lost before recording)", s.sequence_gaps);
+        println!(
+            "gaps:        {} sequence gaps (frames lost before recording)",
+            s.sequence_gaps
+        );
     }
     if s.undecodable_frames > 0 {
         println!("undecodable: {} frames", s.undecodable_frames);
     }
     match &s.damage {
-        Some(d) => println!("damage:      {d}; {} bytes after the last complete frame", s.unreadable_bytes),
+        Some(d) => println!(
+            "damage:      {d}; {} bytes after the last complete frame",
+            s.unreadable_bytes
+        ),
         None => println!("damage:      none"),
     }
     Ok(())

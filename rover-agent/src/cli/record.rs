@@ -38,7 +38,9 @@ pub struct Args {
 
 /// Opens the source named by `spec` (see [`Args::source`]).
 pub fn open_source(spec: &str, fps: f32, pacing: Pacing) -> anyhow::Result<Box<dyn FrameSource>> {
-    let (kind, arg) = spec.split_once(':').map_or((spec, None), |(k, a)| (k, Some(a)));
+    let (kind, arg) = spec
+        .split_once(':')
+        .map_or((spec, None), |(k, a)| (k, Some(a)));
     Ok(match kind {
         "synthetic" => {
             let (width, height) = match arg {
@@ -75,18 +77,38 @@ pub fn open_source(spec: &str, fps: f32, pacing: Pacing) -> anyhow::Result<Box<d
 pub fn run(args: Args) -> anyhow::Result<()> {
     let codec = CodecId::from_name(&args.codec)
         .filter(|c| *c != CodecId::QuantizedPoints)
-        .with_context(|| format!("--codec {:?}: use raw16, lossless or sensor-precision", args.codec))?;
+        .with_context(|| {
+            format!(
+                "--codec {:?}: use raw16, lossless or sensor-precision",
+                args.codec
+            )
+        })?;
     let mut src = open_source(&args.source, args.fps, args.pacing)?;
     let info = src.info();
-    let mut w = RecordingWriter::create(&args.out, &info, codec, SyncPolicy { every_frames: args.sync_every })?;
-    eprintln!("recording {} → {} ({}, {}x{})", args.source, args.out.display(), codec.name(), info.intrinsics.width, info.intrinsics.height);
+    let mut w = RecordingWriter::create(
+        &args.out,
+        &info,
+        codec,
+        SyncPolicy {
+            every_frames: args.sync_every,
+        },
+    )?;
+    eprintln!(
+        "recording {} → {} ({}, {}x{})",
+        args.source,
+        args.out.display(),
+        codec.name(),
+        info.intrinsics.width,
+        info.intrinsics.height
+    );
     let t0 = Instant::now();
     let mut stalls = 0u32;
     while !matches!(args.frames, Some(n) if w.frames() >= n) {
         match src.next_frame() {
             Ok(Some(f)) => {
                 stalls = 0;
-                w.append(&f).with_context(|| format!("frame {}", f.sequence))?;
+                w.append(&f)
+                    .with_context(|| format!("frame {}", f.sequence))?;
             }
             Ok(None) => break,
             Err(SourceError::Stalled { timeout_ms, detail }) => {
@@ -106,6 +128,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let (frames, bytes) = (w.frames(), w.bytes());
     w.finish()?;
-    eprintln!("{frames} frames, {bytes} bytes in {:.2} s", t0.elapsed().as_secs_f64());
+    eprintln!(
+        "{frames} frames, {bytes} bytes in {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }

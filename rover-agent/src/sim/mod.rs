@@ -108,6 +108,40 @@ pub struct SimConfig {
     pub timing: SimTiming,
     /// Physics sub-step (s).
     pub physics_dt_s: f32,
+    pub episode: Episode,
+}
+
+/// When a run ends, decided inside the simulation (in sim time), so the
+/// outcome does not depend on how quickly someone notices.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Episode {
+    /// End when the rover reaches the goal.
+    pub end_at_goal: bool,
+    /// End after this much sim time (s).
+    pub max_time_s: Option<f64>,
+    /// End when the rover has not moved for this long (s): stopped for good.
+    pub still_for_s: Option<f64>,
+}
+
+impl Default for Episode {
+    fn default() -> Self {
+        Episode { end_at_goal: true, max_time_s: None, still_for_s: None }
+    }
+}
+
+/// Why a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EndReason {
+    Goal,
+    Fell,
+    /// The rover stood still for `still_for_s`.
+    Stopped,
+    /// `max_time_s` passed.
+    Duration,
+    /// Someone called [`Sim::finish`].
+    Finished,
 }
 
 impl Default for SimConfig {
@@ -117,6 +151,7 @@ impl Default for SimConfig {
             camera: SimCameraConfig::default(),
             timing: SimTiming::default(),
             physics_dt_s: 0.005,
+            episode: Episode::default(),
         }
     }
 }
@@ -132,6 +167,11 @@ impl SimConfig {
         let dt = self.physics_dt_s;
         if !(dt.is_finite() && dt > 0.0 && dt <= 0.1) {
             return Err(SimError::Config(format!("physics_dt_s must be in (0, 0.1] (got {dt})")));
+        }
+        for (v, what) in [(self.episode.max_time_s, "episode.max_time_s"), (self.episode.still_for_s, "episode.still_for_s")] {
+            if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
+                return Err(SimError::Config(format!("{what} must be > 0 s")));
+            }
         }
         if self.timing.lockstep && !(1..=60_000).contains(&self.timing.lockstep_wait_ms) {
             return Err(SimError::Config("timing.lockstep_wait_ms must be in 1..=60000".into()));
@@ -160,6 +200,8 @@ pub struct SimStats {
     pub distance_m: f64,
     /// Sim time the rover last moved (m/s or rad/s above a small threshold).
     pub last_moving_s: f64,
+    /// Set when the run has ended.
+    pub end: Option<EndReason>,
 }
 
 /// One simulation: world, rover, camera.
@@ -213,6 +255,7 @@ impl Sim {
                 min_clearance_m: f32::INFINITY,
                 distance_m: 0.0,
                 last_moving_s: 0.0,
+                end: None,
             },
             in_contact: false,
             finished: false,
@@ -257,7 +300,12 @@ impl Sim {
     }
     /// Ends the run: the sim camera returns the end of its stream next.
     pub fn finish(&mut self) {
+        self.end(EndReason::Finished);
+    }
+
+    fn end(&mut self, why: EndReason) {
         self.finished = true;
+        self.stats.end.get_or_insert(why);
     }
 
     /// The rover's pose in the world frame.
@@ -310,6 +358,9 @@ impl Sim {
         let n = (dt / h).ceil().max(1.0) as usize;
         let h = dt / n as f64;
         for _ in 0..n {
+            if self.finished {
+                break;
+            }
             self.substep(h, twist);
         }
         self.stats.steps += 1;
@@ -340,6 +391,16 @@ impl Sim {
         if !self.stats.reached_goal && dg < g.radius as f64 {
             self.stats.reached_goal = true;
             self.stats.time_to_goal_s = Some(t);
+        }
+        let ep = self.cfg.episode;
+        if self.stats.reached_goal && ep.end_at_goal {
+            self.end(EndReason::Goal);
+        } else if self.stats.fell {
+            self.end(EndReason::Fell);
+        } else if ep.still_for_s.is_some_and(|s| t > s && t - self.stats.last_moving_s > s) {
+            self.end(EndReason::Stopped);
+        } else if ep.max_time_s.is_some_and(|m| t >= m) {
+            self.end(EndReason::Duration);
         }
     }
 
@@ -444,12 +505,15 @@ impl SharedSim {
         self.changed.notify_all();
     }
 
-    /// Steps sim time past frame `last_frame` (see the module docs) and
+    /// Steps sim time past the current instant (see the module docs) and
     /// returns whether it advanced (false: lock-step held the instant).
-    pub fn step_after_frame(&self, last_frame: Option<u64>) -> bool {
+    /// `instant_first` is the sequence of the first frame rendered at the
+    /// current instant: a command answering it or any re-render of it (they
+    /// are the same frame) lets the sim step.
+    pub fn step_after_frame(&self, instant_first: Option<u64>) -> bool {
         let mut sim = self.lock();
         let dt = 1.0 / sim.cfg.camera.fps as f64;
-        let Some(last) = last_frame else { return false };
+        let Some(last) = instant_first else { return false };
         if !sim.cfg.timing.lockstep {
             let tw = sim.applied;
             sim.advance(dt, tw);
@@ -524,6 +588,24 @@ mod tests {
     }
 
     #[test]
+    fn episode_ends_inside_the_sim() {
+        let mut s = sim("narrow_gap");
+        s.cfg.episode = Episode { end_at_goal: true, max_time_s: Some(2.0), still_for_s: None };
+        for _ in 0..100 {
+            s.advance(0.1, Twist { linear_mps: 0.2, angular_radps: 0.0 });
+        }
+        assert_eq!(s.stats().end, Some(EndReason::Duration));
+        assert!((s.stats().sim_time_s - 2.0).abs() < 0.01, "stops stepping at the end: {}", s.stats().sim_time_s);
+        let mut s = sim("narrow_gap");
+        s.cfg.episode.still_for_s = Some(1.0);
+        for _ in 0..30 {
+            s.advance(0.1, Twist::STOP);
+        }
+        assert_eq!(s.stats().end, Some(EndReason::Stopped));
+        assert!(s.is_finished());
+    }
+
+    #[test]
     fn config_parses_with_defaults_and_rejects_bad_values() {
         let c: SimConfig = toml::from_str("[camera]\nwidth = 424\nheight = 240\n[timing]\nlockstep = false\n").unwrap();
         assert_eq!((c.camera.width, c.camera.fps, c.timing.lockstep, c.physics_dt_s), (424, 15.0, false, 0.005));
@@ -558,5 +640,7 @@ mod tests {
         assert_eq!(h.lock().stats().steps, 1);
         assert!(h.lock().velocity().0 > 0.0);
         assert!(!h.step_after_frame(Some(1)), "frame 1 not answered yet");
+        h.apply(tw, Some(2));
+        assert!(h.step_after_frame(Some(1)), "frame 2 re-rendered frame 1's instant: its answer counts");
     }
 }

@@ -24,7 +24,10 @@ pub struct PcdFrame {
 }
 
 fn input_err(path: &Path, detail: impl Into<String>) -> SourceError {
-    SourceError::Input { path: path.display().to_string(), detail: detail.into() }
+    SourceError::Input {
+        path: path.display().to_string(),
+        detail: detail.into(),
+    }
 }
 
 impl PcdFrame {
@@ -38,13 +41,22 @@ impl PcdFrame {
         let bytes = std::fs::read(path).map_err(|e| input_err(path, e.to_string()))?;
         let cloud = protocol::pcd::parse(&bytes).map_err(|e| input_err(path, e.to_string()))?;
         if !cloud.is_organized() {
-            return Err(input_err(path, "cloud is not organized (HEIGHT is 1): it cannot become a depth image"));
+            return Err(input_err(
+                path,
+                "cloud is not organized (HEIGHT is 1): it cannot become a depth image",
+            ));
         }
-        Self::from_points(cloud.width, cloud.height, &cloud.points, depth_unit_m).map_err(|d| input_err(path, d))
+        Self::from_points(cloud.width, cloud.height, &cloud.points, depth_unit_m)
+            .map_err(|d| input_err(path, d))
     }
 
     /// Builds depth and intrinsics from organized camera-frame points (NaN = no data).
-    pub fn from_points(width: u32, height: u32, points: &[[f32; 3]], depth_unit_m: f32) -> Result<PcdFrame, String> {
+    pub fn from_points(
+        width: u32,
+        height: u32,
+        points: &[[f32; 3]],
+        depth_unit_m: f32,
+    ) -> Result<PcdFrame, String> {
         protocol::depth_codec::checked_pixels(width, height).map_err(|e| e.to_string())?;
         if points.len() != width as usize * height as usize {
             return Err(format!("{} points but {width}×{height}", points.len()));
@@ -84,10 +96,14 @@ impl PcdFrame {
             let f = (n * st - s * t) / det;
             Some((f, (t - f * s) / n))
         };
-        let (fx, ppx) = fit(sx, sxx, su, sxu).ok_or("too few valid points to estimate intrinsics")?;
-        let (fy, ppy) = fit(sy, syy, sv, syv).ok_or("too few valid points to estimate intrinsics")?;
+        let (fx, ppx) =
+            fit(sx, sxx, su, sxu).ok_or("too few valid points to estimate intrinsics")?;
+        let (fy, ppy) =
+            fit(sy, syy, sv, syv).ok_or("too few valid points to estimate intrinsics")?;
         if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
-            return Err(format!("points do not fit a forward-looking pinhole camera (fx {fx:.1}, fy {fy:.1})"));
+            return Err(format!(
+                "points do not fit a forward-looking pinhole camera (fx {fx:.1}, fy {fy:.1})"
+            ));
         }
         let mut se = 0f64;
         for (i, p) in points.iter().enumerate() {
@@ -110,7 +126,12 @@ impl PcdFrame {
         };
         intrinsics.validate().map_err(|e| e.to_string())?;
         Ok(PcdFrame {
-            depth: DepthImage { width, height, depth_unit_m, data },
+            depth: DepthImage {
+                width,
+                height,
+                depth_unit_m,
+                data,
+            },
             intrinsics,
             fit_rms_px: (se / n).sqrt(),
         })
@@ -131,7 +152,12 @@ pub struct PcdSequence {
 impl PcdSequence {
     /// Opens `path` (a `.pcd` file, or a folder whose `*.pcd` files play in name order).
     /// Frames are `1/fps` apart in capture time.
-    pub fn open(path: &Path, extrinsics: Extrinsics, fps: f32, pacing: Pacing) -> Result<PcdSequence, SourceError> {
+    pub fn open(
+        path: &Path,
+        extrinsics: Extrinsics,
+        fps: f32,
+        pacing: Pacing,
+    ) -> Result<PcdSequence, SourceError> {
         if !(fps.is_finite() && fps > 0.0) {
             return Err(input_err(path, format!("fps must be > 0 (got {fps})")));
         }
@@ -146,9 +172,19 @@ impl PcdSequence {
         } else {
             vec![path.to_path_buf()]
         };
-        let first_path = files.first().ok_or_else(|| input_err(path, "folder has no .pcd files"))?;
+        let first_path = files
+            .first()
+            .ok_or_else(|| input_err(path, "folder has no .pcd files"))?;
         let first = PcdFrame::read(first_path)?;
-        Ok(PcdSequence { files, next: 0, extrinsics, pacing, fps, first, started: None })
+        Ok(PcdSequence {
+            files,
+            next: 0,
+            extrinsics,
+            pacing,
+            fps,
+            first,
+            started: None,
+        })
     }
 }
 
@@ -164,8 +200,14 @@ impl FrameSource for PcdSequence {
     }
 
     fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
-        let Some(path) = self.files.get(self.next) else { return Ok(None) };
-        let f = if self.next == 0 { self.first.clone() } else { PcdFrame::read(path)? };
+        let Some(path) = self.files.get(self.next) else {
+            return Ok(None);
+        };
+        let f = if self.next == 0 {
+            self.first.clone()
+        } else {
+            PcdFrame::read(path)?
+        };
         let seq = self.next as u64;
         let capture_us = (seq as f64 * 1e6 / self.fps as f64).round() as u64;
         if self.pacing == Pacing::RealTime {
@@ -194,7 +236,11 @@ mod tests {
 
     #[test]
     fn intrinsics_are_recovered_from_a_pinhole_cloud() {
-        let intr = Intrinsics { ppx: 300.5, ppy: 250.25, ..Intrinsics::from_fov(640, 480, 1.0, 0.8) };
+        let intr = Intrinsics {
+            ppx: 300.5,
+            ppy: 250.25,
+            ..Intrinsics::from_fov(640, 480, 1.0, 0.8)
+        };
         let img = protocol::depth_codec::synthetic_frame(640, 480, 3);
         let mut pts = Vec::new();
         // Deproject every pixel in place (NaN where no depth) to make an organized cloud.
@@ -205,23 +251,46 @@ mod tests {
                     pts.push([f32::NAN; 3]);
                 } else {
                     let z = d as f32 * 0.001;
-                    pts.push([(u as f32 - intr.ppx) / intr.fx * z, (v as f32 - intr.ppy) / intr.fy * z, z]);
+                    pts.push([
+                        (u as f32 - intr.ppx) / intr.fx * z,
+                        (v as f32 - intr.ppy) / intr.fy * z,
+                        z,
+                    ]);
                 }
             }
         }
         let f = PcdFrame::from_points(640, 480, &pts, 0.001).unwrap();
-        assert!((f.intrinsics.fx - intr.fx).abs() < 0.01, "{} vs {}", f.intrinsics.fx, intr.fx);
+        assert!(
+            (f.intrinsics.fx - intr.fx).abs() < 0.01,
+            "{} vs {}",
+            f.intrinsics.fx,
+            intr.fx
+        );
         assert!((f.intrinsics.fy - intr.fy).abs() < 0.01);
         assert!((f.intrinsics.ppx - intr.ppx).abs() < 0.01);
         assert!((f.intrinsics.ppy - intr.ppy).abs() < 0.01);
         assert!(f.fit_rms_px < 0.01, "{}", f.fit_rms_px);
         assert_eq!(f.depth.data, img.data);
         let mut back = Vec::new();
-        deproject(&f.depth, &f.intrinsics, RangeLimits { min_m: 0.0, max_m: 100.0 }, 1, &mut back).unwrap();
+        deproject(
+            &f.depth,
+            &f.intrinsics,
+            RangeLimits {
+                min_m: 0.0,
+                max_m: 100.0,
+            },
+            1,
+            &mut back,
+        )
+        .unwrap();
         let orig: Vec<_> = pts.iter().filter(|p| p[2].is_finite()).collect();
         assert_eq!(back.len(), orig.len());
         for (a, b) in back.iter().zip(orig) {
-            assert!((a[0] - b[0]).abs() < 1e-3 && (a[1] - b[1]).abs() < 1e-3 && (a[2] - b[2]).abs() < 1e-6);
+            assert!(
+                (a[0] - b[0]).abs() < 1e-3
+                    && (a[1] - b[1]).abs() < 1e-3
+                    && (a[2] - b[2]).abs() < 1e-6
+            );
         }
     }
 

@@ -86,15 +86,32 @@ impl Default for RealsenseParams {
 impl RealsenseParams {
     pub fn validate(&self) -> Result<(), SourceError> {
         let bad = |d: String| SourceError::Device(format!("realsense parameters: {d}"));
-        const MODES: [(u32, u32); 7] = [(424, 240), (480, 270), (640, 360), (640, 480), (848, 480), (1280, 720), (256, 144)];
+        const MODES: [(u32, u32); 7] = [
+            (424, 240),
+            (480, 270),
+            (640, 360),
+            (640, 480),
+            (848, 480),
+            (1280, 720),
+            (256, 144),
+        ];
         if !MODES.contains(&(self.width, self.height)) {
-            return Err(bad(format!("{}x{} is not a D435 depth mode ({MODES:?})", self.width, self.height)));
+            return Err(bad(format!(
+                "{}x{} is not a D435 depth mode ({MODES:?})",
+                self.width, self.height
+            )));
         }
         if ![6, 15, 30, 60, 90, 100, 300].contains(&self.fps) {
-            return Err(bad(format!("{} fps is not a D435 depth rate (6, 15, 30, 60, 90)", self.fps)));
+            return Err(bad(format!(
+                "{} fps is not a D435 depth rate (6, 15, 30, 60, 90)",
+                self.fps
+            )));
         }
         if self.timeout_ms < 50 {
-            return Err(bad(format!("timeout_ms {} is too short (≥ 50)", self.timeout_ms)));
+            return Err(bad(format!(
+                "timeout_ms {} is too short (≥ 50)",
+                self.timeout_ms
+            )));
         }
         if let Some(u) = self.depth_unit_m {
             if !(u > 0.0 && u <= 0.01) {
@@ -103,7 +120,10 @@ impl RealsenseParams {
         }
         if let Some(f) = &self.playback_file {
             if !f.is_file() {
-                return Err(SourceError::Input { path: f.display().to_string(), detail: "no such recording".into() });
+                return Err(SourceError::Input {
+                    path: f.display().to_string(),
+                    detail: "no such recording".into(),
+                });
             }
         }
         Ok(())
@@ -118,7 +138,11 @@ fn take_error(err: *mut sys::rs2_error) -> Option<String> {
     // SAFETY: a non-null rs2_error comes from librealsense and is freed exactly once here.
     unsafe {
         let msg = sys::rs2_get_error_message(err);
-        let s = if msg.is_null() { "unknown librealsense error".to_string() } else { CStr::from_ptr(msg).to_string_lossy().into_owned() };
+        let s = if msg.is_null() {
+            "unknown librealsense error".to_string()
+        } else {
+            CStr::from_ptr(msg).to_string_lossy().into_owned()
+        };
         sys::rs2_free_error(err);
         Some(s)
     }
@@ -145,7 +169,13 @@ unsafe impl Send for Pipeline {}
 
 impl Pipeline {
     fn start(p: &RealsenseParams) -> Result<Pipeline, SourceError> {
-        let mut me = Pipeline { ctx: ptr::null_mut(), pipe: ptr::null_mut(), profile: ptr::null_mut(), device: ptr::null_mut(), playback: p.playback_file.is_some() };
+        let mut me = Pipeline {
+            ctx: ptr::null_mut(),
+            pipe: ptr::null_mut(),
+            profile: ptr::null_mut(),
+            device: ptr::null_mut(),
+            playback: p.playback_file.is_some(),
+        };
         // SAFETY: plain librealsense C calls; every pointer is checked before use and owned by `me`.
         unsafe {
             let mut err = ptr::null_mut();
@@ -157,9 +187,18 @@ impl Pipeline {
             check("create config", err)?;
             let r = (|| {
                 if let Some(file) = &p.playback_file {
-                    let c = CString::new(file.to_string_lossy().as_bytes())
-                        .map_err(|_| SourceError::Input { path: file.display().to_string(), detail: "path has a NUL byte".into() })?;
-                    sys::rs2_config_enable_device_from_file_repeat_option(cfg, c.as_ptr(), 0, &mut err);
+                    let c = CString::new(file.to_string_lossy().as_bytes()).map_err(|_| {
+                        SourceError::Input {
+                            path: file.display().to_string(),
+                            detail: "path has a NUL byte".into(),
+                        }
+                    })?;
+                    sys::rs2_config_enable_device_from_file_repeat_option(
+                        cfg,
+                        c.as_ptr(),
+                        0,
+                        &mut err,
+                    );
                     check("open recording", err)?;
                 } else {
                     sys::rs2_config_enable_stream(
@@ -204,7 +243,11 @@ impl Pipeline {
             if check("get sensor", err).is_err() || s.is_null() {
                 continue;
             }
-            let is_depth = sys::rs2_is_sensor_extendable_to(s, sys::rs2_extension_RS2_EXTENSION_DEPTH_SENSOR, &mut err) != 0;
+            let is_depth = sys::rs2_is_sensor_extendable_to(
+                s,
+                sys::rs2_extension_RS2_EXTENSION_DEPTH_SENSOR,
+                &mut err,
+            ) != 0;
             let _ = take_error(err);
             err = ptr::null_mut();
             if is_depth {
@@ -220,13 +263,25 @@ impl Pipeline {
                     check(&format!("set {name} to {v}"), e)
                 };
                 if let Some(on) = p.emitter {
-                    result = result.and(set(sys::rs2_option_RS2_OPTION_EMITTER_ENABLED, on as i32 as f32, "emitter"));
+                    result = result.and(set(
+                        sys::rs2_option_RS2_OPTION_EMITTER_ENABLED,
+                        on as i32 as f32,
+                        "emitter",
+                    ));
                 }
                 if let Some(v) = p.visual_preset {
-                    result = result.and(set(sys::rs2_option_RS2_OPTION_VISUAL_PRESET, v, "visual preset"));
+                    result = result.and(set(
+                        sys::rs2_option_RS2_OPTION_VISUAL_PRESET,
+                        v,
+                        "visual preset",
+                    ));
                 }
                 if let Some(u) = p.depth_unit_m {
-                    result = result.and(set(sys::rs2_option_RS2_OPTION_DEPTH_UNITS, u, "depth units"));
+                    result = result.and(set(
+                        sys::rs2_option_RS2_OPTION_DEPTH_UNITS,
+                        u,
+                        "depth units",
+                    ));
                 }
             }
             sys::rs2_delete_sensor(s);
@@ -241,9 +296,18 @@ impl Pipeline {
         unsafe {
             let mut err = ptr::null_mut();
             let mut frame = ptr::null_mut();
-            let got = sys::rs2_pipeline_try_wait_for_frames(self.pipe, &mut frame, timeout_ms as u32, &mut err);
+            let got = sys::rs2_pipeline_try_wait_for_frames(
+                self.pipe,
+                &mut frame,
+                timeout_ms as u32,
+                &mut err,
+            );
             check("wait for frames", err)?;
-            Ok(if got != 0 { NonNull::new(frame).map(CompositeFrame::from) } else { None })
+            Ok(if got != 0 {
+                NonNull::new(frame).map(CompositeFrame::from)
+            } else {
+                None
+            })
         }
     }
 
@@ -264,7 +328,11 @@ impl Pipeline {
         // SAFETY: info strings are owned by the device and copied here.
         unsafe {
             let mut err = ptr::null_mut();
-            let s = sys::rs2_get_device_info(self.device, sys::rs2_camera_info_RS2_CAMERA_INFO_NAME, &mut err);
+            let s = sys::rs2_get_device_info(
+                self.device,
+                sys::rs2_camera_info_RS2_CAMERA_INFO_NAME,
+                &mut err,
+            );
             if take_error(err).is_some() || s.is_null() {
                 return "Intel RealSense".into();
             }
@@ -317,10 +385,26 @@ fn block_err(e: impl std::fmt::Display) -> SourceError {
 impl Filters {
     fn new(p: &PostProcessing) -> Result<Filters, SourceError> {
         Ok(Filters {
-            decimation: p.decimation.then(|| Decimation::new(1)).transpose().map_err(block_err)?,
-            spatial: p.spatial.then(|| SpatialFilter::new(1)).transpose().map_err(block_err)?,
-            temporal: p.temporal.then(|| TemporalFilter::new(1)).transpose().map_err(block_err)?,
-            hole_filling: p.hole_filling.then(|| HoleFillingFilter::new(1)).transpose().map_err(block_err)?,
+            decimation: p
+                .decimation
+                .then(|| Decimation::new(1))
+                .transpose()
+                .map_err(block_err)?,
+            spatial: p
+                .spatial
+                .then(|| SpatialFilter::new(1))
+                .transpose()
+                .map_err(block_err)?,
+            temporal: p
+                .temporal
+                .then(|| TemporalFilter::new(1))
+                .transpose()
+                .map_err(block_err)?,
+            hole_filling: p
+                .hole_filling
+                .then(|| HoleFillingFilter::new(1))
+                .transpose()
+                .map_err(block_err)?,
         })
     }
 
@@ -368,19 +452,35 @@ impl RealsenseSource {
         let intrinsics = Intrinsics::d435_848x480();
         let info = SourceInfo {
             camera_model,
-            intrinsics: Intrinsics { width: params.width, height: params.height, ..intrinsics },
+            intrinsics: Intrinsics {
+                width: params.width,
+                height: params.height,
+                ..intrinsics
+            },
             extrinsics: params.extrinsics,
             depth_unit_m: params.depth_unit_m.unwrap_or(0.001),
             fps: Some(params.fps as f32),
         };
         let filters = Filters::new(&params.post)?;
-        let mut src =
-            RealsenseSource { params, pipeline: Some(pipeline), filters, info, next_seq: 0, first_ts_ms: None, restarts: 0, pending: None };
+        let mut src = RealsenseSource {
+            params,
+            pipeline: Some(pipeline),
+            filters,
+            info,
+            next_seq: 0,
+            first_ts_ms: None,
+            restarts: 0,
+            pending: None,
+        };
         // Take the first frame now: its stream gives the real intrinsics and depth unit for
         // `info()` (Hello, recording headers), and a camera that delivers nothing fails here.
         match src.next_frame()? {
             Some(f) => src.pending = Some(f),
-            None => return Err(SourceError::Device("the recording holds no depth frames".into())),
+            None => {
+                return Err(SourceError::Device(
+                    "the recording holds no depth frames".into(),
+                ))
+            }
         }
         Ok(src)
     }
@@ -392,29 +492,58 @@ impl RealsenseSource {
 
     fn convert(&mut self, f: DepthFrame) -> Result<Frame, SourceError> {
         let (w, h, stride) = (f.width(), f.height(), f.stride());
-        let intr = f.stream_profile().intrinsics().map_err(|e| SourceError::Device(format!("intrinsics: {e}")))?;
+        let intr = f
+            .stream_profile()
+            .intrinsics()
+            .map_err(|e| SourceError::Device(format!("intrinsics: {e}")))?;
         let raw = intr.0;
         let model = match raw.model {
             m if m == sys::rs2_distortion_RS2_DISTORTION_NONE => Distortion::None,
             m if m == sys::rs2_distortion_RS2_DISTORTION_BROWN_CONRADY => Distortion::BrownConrady,
-            m if m == sys::rs2_distortion_RS2_DISTORTION_INVERSE_BROWN_CONRADY => Distortion::InverseBrownConrady,
+            m if m == sys::rs2_distortion_RS2_DISTORTION_INVERSE_BROWN_CONRADY => {
+                Distortion::InverseBrownConrady
+            }
             m => {
                 tracing::warn!("depth distortion model {m} is not supported; treating it as none");
                 Distortion::None
             }
         };
-        let intrinsics = Intrinsics { width: w as u32, height: h as u32, fx: raw.fx, fy: raw.fy, ppx: raw.ppx, ppy: raw.ppy, model, coeffs: raw.coeffs };
-        intrinsics.validate().map_err(|e| SourceError::Device(format!("camera intrinsics: {e}")))?;
-        let unit = f.depth_units().ok().filter(|u| *u > 0.0 && u.is_finite()).unwrap_or(self.info.depth_unit_m);
+        let intrinsics = Intrinsics {
+            width: w as u32,
+            height: h as u32,
+            fx: raw.fx,
+            fy: raw.fy,
+            ppx: raw.ppx,
+            ppy: raw.ppy,
+            model,
+            coeffs: raw.coeffs,
+        };
+        intrinsics
+            .validate()
+            .map_err(|e| SourceError::Device(format!("camera intrinsics: {e}")))?;
+        let unit = f
+            .depth_units()
+            .ok()
+            .filter(|u| *u > 0.0 && u.is_finite())
+            .unwrap_or(self.info.depth_unit_m);
         if f.get_data_size() < stride * h || stride < 2 * w {
-            return Err(SourceError::Device(format!("depth frame of {} bytes is too small for {w}x{h} (stride {stride})", f.get_data_size())));
+            return Err(SourceError::Device(format!(
+                "depth frame of {} bytes is too small for {w}x{h} (stride {stride})",
+                f.get_data_size()
+            )));
         }
         // SAFETY: the frame's buffer holds `get_data_size()` ≥ stride·height bytes (checked above)
         // and lives as long as `f`.
-        let bytes = unsafe { std::slice::from_raw_parts(f.get_data() as *const _ as *const u8, stride * h) };
+        let bytes = unsafe {
+            std::slice::from_raw_parts(f.get_data() as *const _ as *const u8, stride * h)
+        };
         let mut data = Vec::with_capacity(w * h);
         for row in bytes.chunks_exact(stride) {
-            data.extend(row[..2 * w].chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])));
+            data.extend(
+                row[..2 * w]
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]])),
+            );
         }
         // Capture time: the camera's timestamp (ms) relative to the first frame, so replays and
         // live runs both start at 0 and keep the camera's own spacing.
@@ -430,7 +559,12 @@ impl RealsenseSource {
             capture_us,
             intrinsics,
             extrinsics: self.params.extrinsics,
-            depth: DepthImage { width: w as u32, height: h as u32, depth_unit_m: unit, data },
+            depth: DepthImage {
+                width: w as u32,
+                height: h as u32,
+                depth_unit_m: unit,
+                data,
+            },
             odometry: None,
         })
     }
@@ -464,7 +598,10 @@ impl FrameSource for RealsenseSource {
                     }
                     idle += 1;
                     if idle >= 10 {
-                        tracing::warn!("recording delivered nothing for {} ms; treating it as ended", 10 * timeout);
+                        tracing::warn!(
+                            "recording delivered nothing for {} ms; treating it as ended",
+                            10 * timeout
+                        );
                         return Ok(None);
                     }
                 }

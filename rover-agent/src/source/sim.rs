@@ -13,14 +13,15 @@ use crate::sim::SimHandle;
 pub struct SimCamera {
     sim: SimHandle,
     sequence: u64,
-    last: Option<u64>,
+    /// Sequence of the first frame rendered at the current sim instant.
+    instant_first: Option<u64>,
     started: Instant,
     labels: Vec<u16>,
 }
 
 impl SimCamera {
     pub fn new(sim: SimHandle) -> Self {
-        SimCamera { sim, sequence: 0, last: None, started: Instant::now(), labels: Vec::new() }
+        SimCamera { sim, sequence: 0, instant_first: None, started: Instant::now(), labels: Vec::new() }
     }
 
     /// Ground-truth labels of the last frame (see `sim::render::LABEL_*`).
@@ -46,7 +47,7 @@ impl FrameSource for SimCamera {
         if self.sim.lock().is_finished() {
             return Ok(None);
         }
-        self.sim.step_after_frame(self.last);
+        let advanced = self.sim.step_after_frame(self.instant_first);
         let (timing, fps) = {
             let s = self.sim.lock();
             (s.config().timing, s.config().camera.fps)
@@ -74,7 +75,9 @@ impl FrameSource for SimCamera {
             depth: DepthImage { width: intr.width, height: intr.height, depth_unit_m: 0.001, data },
             odometry: Some(sim.odometry()),
         };
-        self.last = Some(self.sequence);
+        if advanced || self.instant_first.is_none() {
+            self.instant_first = Some(self.sequence);
+        }
         self.sequence += 1;
         Ok(Some(frame))
     }
@@ -107,7 +110,7 @@ mod tests {
         let f1 = cam.next_frame().unwrap().unwrap();
         assert_eq!((f1.sequence, f1.capture_us), (1, 0));
         assert_eq!(f1.depth, f0.depth);
-        // A command answering frame 1 moves the rover before frame 2.
+        // A command answering frame 1 (a re-render of frame 0's instant) moves the rover before frame 2.
         h.apply(Twist { linear_mps: 0.5, angular_radps: 0.0 }, Some(1));
         let f2 = cam.next_frame().unwrap().unwrap();
         assert!(f2.capture_us > 0 && f2.odometry.unwrap().x_m > 0.0, "{:?}", f2.odometry);

@@ -23,14 +23,25 @@ pub struct SyntheticParams {
 
 impl Default for SyntheticParams {
     fn default() -> Self {
-        SyntheticParams { width: 848, height: 480, fps: 30.0, frames: None, seed: 1, pacing: Pacing::RealTime }
+        SyntheticParams {
+            width: 848,
+            height: 480,
+            fps: 30.0,
+            frames: None,
+            seed: 1,
+            pacing: Pacing::RealTime,
+        }
     }
 }
 
 impl SyntheticParams {
     pub fn validate(&self) -> Result<(), SourceError> {
-        let bad = |d: String| SourceError::Input { path: "synthetic".into(), detail: d };
-        protocol::depth_codec::checked_pixels(self.width, self.height).map_err(|e| bad(e.to_string()))?;
+        let bad = |d: String| SourceError::Input {
+            path: "synthetic".into(),
+            detail: d,
+        };
+        protocol::depth_codec::checked_pixels(self.width, self.height)
+            .map_err(|e| bad(e.to_string()))?;
         if !(self.fps.is_finite() && self.fps > 0.0) {
             return Err(bad(format!("fps must be > 0 (got {})", self.fps)));
         }
@@ -51,8 +62,15 @@ impl SyntheticSource {
     pub fn new(p: SyntheticParams) -> Result<Self, SourceError> {
         p.validate()?;
         // Same field of view as the generator uses.
-        let intrinsics = Intrinsics::from_fov(p.width, p.height, 87f32.to_radians(), 58f32.to_radians());
-        Ok(SyntheticSource { p, intrinsics, extrinsics: Extrinsics::default(), next: 0, start: None })
+        let intrinsics =
+            Intrinsics::from_fov(p.width, p.height, 87f32.to_radians(), 58f32.to_radians());
+        Ok(SyntheticSource {
+            p,
+            intrinsics,
+            extrinsics: Extrinsics::default(),
+            next: 0,
+            start: None,
+        })
     }
 }
 
@@ -73,14 +91,27 @@ impl FrameSource for SyntheticSource {
         }
         let seq = self.next;
         let capture_us = (seq as f64 * 1e6 / self.p.fps as f64).round() as u64;
-        let depth = protocol::depth_codec::synthetic_frame(self.p.width, self.p.height, self.p.seed.wrapping_add(seq));
+        let depth = protocol::depth_codec::synthetic_frame(
+            self.p.width,
+            self.p.height,
+            self.p.seed.wrapping_add(seq),
+        );
         if self.p.pacing == Pacing::RealTime {
             let t0 = *self.start.get_or_insert_with(Instant::now);
-            if let Some(w) = (t0 + Duration::from_micros(capture_us)).checked_duration_since(Instant::now()) {
+            if let Some(w) =
+                (t0 + Duration::from_micros(capture_us)).checked_duration_since(Instant::now())
+            {
                 std::thread::sleep(w);
             }
         }
         self.next += 1;
-        Ok(Some(Frame { sequence: seq, capture_us, intrinsics: self.intrinsics, extrinsics: self.extrinsics, depth, odometry: None }))
+        Ok(Some(Frame {
+            sequence: seq,
+            capture_us,
+            intrinsics: self.intrinsics,
+            extrinsics: self.extrinsics,
+            depth,
+            odometry: None,
+        }))
     }
 }
