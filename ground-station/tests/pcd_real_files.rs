@@ -19,7 +19,9 @@ fn reads_organized_compressed_and_ascii_files() {
 
     let s = pcd::parse(&read("sac_plane_test.pcd")).unwrap();
     assert_eq!((s.width, s.height, s.points.len()), (3283, 1, 3283));
-    assert_eq!(s.points[0], [1.068, 0.094720997, -0.016231]);
+    // First line of the file: "1.068 0.094720997 -0.016231 …" (then 4 normal/curvature fields).
+    let want: Vec<f32> = ["1.068", "0.094720997", "-0.016231"].iter().map(|v| v.parse().unwrap()).collect();
+    assert_eq!(s.points[0].to_vec(), want);
 }
 
 #[test]

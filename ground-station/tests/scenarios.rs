@@ -98,3 +98,14 @@ fn same_seed_same_outcome_whatever_the_link_timing() {
         (b.collisions, b.reached_goal, b.time_to_goal_s, b.min_clearance_m, b.final_pose, &b.end, b.distance_m),
     );
 }
+
+/// The paper's limitation: one RANSAC plane cannot model a hill, so its slope
+/// looks like an obstacle (and its foot like missing ground). Required here is
+/// only safety; the outcome (today: a stop in front of the hill) is reported.
+#[test]
+fn hill_is_safe_though_single_plane_ground_sees_it_as_an_obstacle() {
+    let r = run("hill");
+    assert_eq!(r.collisions, 0, "{r:?}");
+    assert!(!r.fell, "{r:?}");
+    assert!(r.end == "goal" || r.end == "stopped", "{r:?}");
+}

@@ -131,6 +131,10 @@ fn hostile_peers_change_nothing() {
         let flooder = hostile_client(addr, &evil.rover, true, 3).await;
         assert!(!flooder, "hostile client (flood) received a command");
         spray.await.unwrap();
+        // Judge the good rover over at least 1.5 s from the flood's start, however
+        // fast the flood itself went, so the command count below means a rate.
+        let judged = Duration::from_millis(1500).saturating_sub(Duration::from_micros(unix_us() - t_flood));
+        tokio::time::sleep(judged).await;
         let t_end = unix_us();
         let summary = agent.await.unwrap().unwrap();
         assert_eq!(summary.connections, 1, "good rover was disconnected: {summary:?}");
@@ -140,7 +144,7 @@ fn hostile_peers_change_nothing() {
         // The good rover drove through the whole flood: no stop lines in it, and fresh commands throughout.
         let lines = log_lines(&log);
         let during: Vec<_> = lines.iter().filter(|l| l.unix_us >= t_flood && l.unix_us <= t_end).collect();
-        assert!(during.len() > 20);
+        assert!(during.len() > 20, "only {} commands applied in {} ms of flood", during.len(), (t_end - t_flood) / 1000);
         assert!(during.iter().all(|l| l.state == Some(DriveState::Driving)), "rover stopped during the flood");
         server.shutdown().await;
     });

@@ -599,12 +599,13 @@ impl LiveView {
 
 fn status_line(s: &Snapshot) -> String {
     let plan = s.plan.map(|p| format!("{:?}", p.reason)).unwrap_or_else(|| "-".into());
+    let ms = |v: f64| if v.is_finite() { format!("{v:5.1}") } else { "    -".into() };
     format!(
-        "t {:5.1} s  fps {:4.1}  latency p50 {:5.1} ms p99 {:5.1} ms  cmd v {:+.2} m/s w {:+.2} rad/s ({plan})  collisions {}  min clearance {:.2} m{}",
+        "t {:5.1} s  fps {:4.1}  latency p50 {} ms p99 {} ms  cmd v {:+.2} m/s w {:+.2} rad/s ({plan})  collisions {}  min clearance {:.2} m{}",
         s.stats.sim_time_s,
         s.fps,
-        s.latency.p50,
-        s.latency.p99,
+        ms(s.latency.p50),
+        ms(s.latency.p99),
         s.applied.linear_mps,
         s.applied.angular_radps,
         s.stats.collisions,

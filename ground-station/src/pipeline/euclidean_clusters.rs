@@ -253,15 +253,15 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
     }
     // Label each original point with the smallest original index in its component.
     let mut root_min = vec![u32::MAX; n];
-    for pos in 0..n {
+    for (pos, &orig) in order.iter().enumerate() {
         let r = find(parent, pos as u32) as usize;
-        root_min[r] = root_min[r].min(order[pos]);
+        root_min[r] = root_min[r].min(orig);
     }
     s.label.clear();
     s.label.resize(n, 0);
-    for pos in 0..n {
+    for (pos, &orig) in order.iter().enumerate() {
         let r = find(parent, pos as u32) as usize;
-        s.label[order[pos] as usize] = root_min[r];
+        s.label[orig as usize] = root_min[r];
     }
     Some(())
 }
@@ -342,7 +342,7 @@ fn collect(label: &[u32], params: &ClusterParams) -> Clusters {
         groups[slot[l] as usize].push(i as u32);
     }
     // Stable: equal sizes keep seed order.
-    groups.sort_by(|a, b| b.len().cmp(&a.len()));
+    groups.sort_by_key(|g| std::cmp::Reverse(g.len()));
     let split = groups.partition_point(|g| g.len() > params.max_size);
     let clusters = groups.split_off(split);
     Clusters { clusters, oversized: groups }

@@ -94,13 +94,17 @@ impl Bounds {
     }
 }
 
+/// All three coordinates finite (non-short-circuiting `&`: no branches).
+#[inline(always)]
+pub(crate) fn finite(p: &[f32; 3]) -> bool {
+    p[0].is_finite() & p[1].is_finite() & p[2].is_finite()
+}
+
 /// The pass-through test: all coordinates finite and `p[axis]` in `[lo, hi]` (PCL: inclusive).
 #[inline(always)]
 pub(crate) fn keep(p: &[f32; 3], axis: usize, lo: f32, hi: f32) -> bool {
-    // `x - x == 0` is false exactly for NaN and ±Inf: one test per coordinate, branch-free.
-    let finite = (p[0] - p[0] == 0.0) & (p[1] - p[1] == 0.0) & (p[2] - p[2] == 0.0);
     let v = p[axis];
-    finite & (v >= lo) & (v <= hi)
+    finite(p) & (v >= lo) & (v <= hi)
 }
 
 /// Writes into `out` (cleared first) the finite points of `points` whose

@@ -115,8 +115,7 @@ pub fn ransac_plane(points: &[[f32; 3]], params: &RansacParams) -> Result<PlaneF
     let (mut iterations, mut skipped) = (0u32, 0u32);
     let mut k = f64::MAX;
     let mut best: Option<([f32; 4], usize)> = None;
-    loop {
-        let Some(sample) = draw_sample(points, &mut rng) else { break };
+    while let Some(sample) = draw_sample(points, &mut rng) {
         let Some(model) = plane_through(sample) else {
             skipped += 1;
             if skipped < max_skip {
@@ -125,7 +124,10 @@ pub fn ransac_plane(points: &[[f32; 3]], params: &RansacParams) -> Result<PlaneF
             break;
         };
         // A plane outside the prior counts as a trial with no inliers (PCL's perpendicular-plane model).
-        let valid = axis.map_or(true, |a| (model[0] * a[0] + model[1] * a[1] + model[2] * a[2]).abs() >= cos_tilt);
+        let valid = match axis {
+            Some(a) => (model[0] * a[0] + model[1] * a[1] + model[2] * a[2]).abs() >= cos_tilt,
+            None => true,
+        };
         let count = if valid { soa.count_within(&model, thr) } else { 0 };
         if count > best.map_or(0, |b| b.1) {
             best = Some((model, count));

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::pass_through::{keep, pass_through, Bounds, PassThroughParams};
+use super::pass_through::{finite, keep, pass_through, Bounds, PassThroughParams};
 use super::PipelineError;
 
 /// Parameters of [`voxel_grid`].
@@ -54,6 +54,8 @@ struct VoxelTable {
     /// (packed cell, id) per slot; EMPTY cell = free.
     slots: Vec<(u64, u32)>,
     cell: Vec<u64>,
+    /// The slot of each voxel, so clearing touches only used slots.
+    slot: Vec<u32>,
     /// x, y, z sums and the point count.
     acc: Vec<([f32; 3], u32)>,
 }
@@ -65,8 +67,11 @@ impl VoxelTable {
         if self.slots.len() < 1 << 12 {
             self.slots = vec![(EMPTY, 0); 1 << 12];
         } else {
-            self.slots.fill((EMPTY, 0));
+            for &s in &self.slot {
+                self.slots[s as usize] = (EMPTY, 0);
+            }
         }
+        self.slot.clear();
         self.cell.clear();
         self.acc.clear();
     }
@@ -93,6 +98,7 @@ impl VoxelTable {
         }
         let id = self.cell.len();
         self.slots[s] = (key, id as u32);
+        self.slot.push(s as u32);
         self.cell.push(key);
         self.acc.push(([0.0; 3], 0));
         if self.cell.len() * 2 > self.slots.len() {
@@ -110,6 +116,7 @@ impl VoxelTable {
                 s = (s + 1) & (cap - 1);
             }
             self.slots[s] = (key, id as u32);
+            self.slot[id] = s as u32;
         }
     }
 }
@@ -124,11 +131,6 @@ fn ffloor(v: f32) -> i32 {
 /// Cells per axis on each side of the origin that the packed 21-bit cell
 /// coordinates of the fast path cover (10 km at 1 cm); beyond, [`generic`] runs.
 const HALF_RANGE: i32 = 1 << 20;
-
-#[inline(always)]
-fn finite(p: &[f32; 3]) -> bool {
-    (p[0] - p[0] == 0.0) & (p[1] - p[1] == 0.0) & (p[2] - p[2] == 0.0)
-}
 
 /// Down-samples `points` (finite; `bounds` their bounding box, as returned by
 /// [`super::pass_through::pass_through`], or `None`) into `out` (cleared first).
@@ -148,7 +150,9 @@ pub fn voxel_grid(
     params.validate()?;
     out.clear();
     if let Some((_, b)) = accumulate_parallel(points, finite, params, scratch) {
-        b.map(|b| emit_in_pcl_order(b, params, scratch, out));
+        if let Some(b) = b {
+            emit_in_pcl_order(b, params, scratch, out);
+        }
         return Ok(());
     }
     match bounds.or_else(|| Bounds::of(points)) {
@@ -172,7 +176,9 @@ pub fn pass_through_voxel_grid(
     out.clear();
     let (axis, lo, hi) = (pass.axis.index(), pass.min, pass.max);
     if let Some((n, b)) = accumulate_parallel(points, |p| keep(p, axis, lo, hi), params, scratch) {
-        b.map(|b| emit_in_pcl_order(b, params, scratch, out));
+        if let Some(b) = b {
+            emit_in_pcl_order(b, params, scratch, out);
+        }
         return Ok(n);
     }
     // Points too far from the origin for packed cells: the two stages apart.
@@ -233,7 +239,7 @@ fn accumulate_cells(
     // Nearby points (the previous column and row of an organized cloud) mostly
     // share voxels: a small direct-mapped cache of recent voxels stays in L1,
     // where the table itself would miss the cache on every lookup.
-    const CACHE_BITS: u32 = 12;
+    const CACHE_BITS: u32 = 11;
     let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
     // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
     // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).

@@ -438,32 +438,92 @@ fn hole_or_ground(world: &World, o: [f32; 3], d: [f32; 3], t: f32) -> (f32, u16)
 
 /// Ray vs ramps and hills by marching with a step that grows with distance, then bisecting.
 fn ground_march(world: &World, o: [f32; 3], d: [f32; 3], t_max: f32) -> (f32, u16) {
-    let f = |t: f32| o[2] + t * d[2] - world.smooth_height(o[0] + t * d[0], o[1] + t * d[1]);
-    let mut t0 = 0.05;
-    let mut f0 = f(t0);
-    if f0 <= 0.0 {
-        return (f32::INFINITY, LABEL_NONE);
+    // The smooth ground differs from z = 0 only inside the hills' circles and
+    // the ramps' rectangles: march only where the ray's ground track crosses
+    // them; elsewhere the plane test is exact.
+    let t_plane = if d[2] < -1e-6 { -o[2] / d[2] } else { f32::INFINITY };
+    let mut spans: [(f32, f32); 16] = [(0.0, 0.0); 16];
+    let mut n = 0;
+    let mut add = |a: f32, b: f32| {
+        if n < spans.len() && b > a && b > 0.0 {
+            spans[n] = (a.max(0.05), b);
+            n += 1;
+        }
+    };
+    for h in &world.ground.hills {
+        let (ox, oy) = (o[0] - h.x, o[1] - h.y);
+        let a = d[0] * d[0] + d[1] * d[1];
+        let b = ox * d[0] + oy * d[1];
+        let c = ox * ox + oy * oy - h.radius * h.radius;
+        if a > 1e-12 && b * b - a * c > 0.0 {
+            let r = (b * b - a * c).sqrt();
+            add((-b - r) / a, (-b + r) / a);
+        } else if c <= 0.0 {
+            add(0.0, t_max);
+        }
     }
-    while t0 < t_max {
-        let t1 = t0 + (0.02 + 0.02 * t0);
-        let f1 = f(t1);
-        if f1 <= 0.0 {
-            let (mut a, mut b) = (t0, t1);
+    for r in &world.ground.ramps {
+        let x_end = r.plateau_end_x.unwrap_or(r.max[0]).max(r.max[0]);
+        let slab = |oa: f32, da: f32, lo: f32, hi: f32| {
+            if da.abs() < 1e-12 {
+                if oa >= lo && oa <= hi { (f32::NEG_INFINITY, f32::INFINITY) } else { (f32::INFINITY, f32::NEG_INFINITY) }
+            } else {
+                let (t1, t2) = ((lo - oa) / da, (hi - oa) / da);
+                (t1.min(t2), t1.max(t2))
+            }
+        };
+        let (x0, x1) = slab(o[0], d[0], r.min[0], x_end);
+        let (y0, y1) = slab(o[1], d[1], r.min[1], r.max[1]);
+        add(x0.max(y0), x1.min(y1));
+    }
+    let spans = &mut spans[..n];
+    spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let f = |t: f32| o[2] + t * d[2] - world.smooth_height(o[0] + t * d[0], o[1] + t * d[1]);
+    let mut plane_covered = false;
+    for &(a, b) in spans.iter() {
+        if a >= t_max {
+            break;
+        }
+        if a > t_plane && !plane_covered {
+            return hole_or_ground(world, o, d, t_plane); // the flat ground comes first
+        }
+        if t_plane >= a && t_plane <= b {
+            plane_covered = true;
+        }
+        if let Some(t) = march(&f, a, b.min(t_max)) {
+            return hole_or_ground(world, o, d, t);
+        }
+    }
+    if t_plane < t_max && !plane_covered {
+        return hole_or_ground(world, o, d, t_plane);
+    }
+    (f32::INFINITY, LABEL_NONE)
+}
+
+/// First root of `f` (ray height above the ground) in `[a, b]`, by steps that
+/// grow with distance and then bisection.
+fn march(f: &impl Fn(f32) -> f32, a: f32, b: f32) -> Option<f32> {
+    let mut t0 = a;
+    if f(t0) <= 0.0 {
+        return Some(t0); // entering the region below its surface: the face at its edge
+    }
+    while t0 < b {
+        let t1 = (t0 + 0.02 + 0.02 * t0).min(b);
+        if f(t1) <= 0.0 {
+            let (mut lo, mut hi) = (t0, t1);
             for _ in 0..8 {
-                let m = 0.5 * (a + b);
+                let m = 0.5 * (lo + hi);
                 if f(m) > 0.0 {
-                    a = m
+                    lo = m
                 } else {
-                    b = m
+                    hi = m
                 }
             }
-            return hole_or_ground(world, o, d, 0.5 * (a + b));
+            return Some(0.5 * (lo + hi));
         }
         t0 = t1;
-        f0 = f1;
     }
-    let _ = f0;
-    (f32::INFINITY, LABEL_NONE)
+    None
 }
 
 /// Ray (box frame: origin `o`, direction `d`) vs the box `[-hx, hx]×[-hy, hy]×[0, h]`:
@@ -600,6 +660,30 @@ mod tests {
         for p in &pts {
             assert!(p[2].abs() < 0.01, "ground point off the plane: {p:?}");
         }
+    }
+
+    #[test]
+    fn hill_surface_is_where_the_height_field_says() {
+        let w = World::bundled("hill").unwrap();
+        let intr = Intrinsics::from_fov(212, 120, 87f32.to_radians(), 58f32.to_radians());
+        let extr = Extrinsics::default();
+        let mut r = Renderer::new(intr, extr, NoiseParams { enabled: false, ..Default::default() }, 1);
+        let (mut d, mut l) = (Vec::new(), Vec::new());
+        // Standing 1.5 m before the hill's centre, looking at it.
+        let pose = RoverPose { x: 1.5, y: 0.0, yaw: 0.0, z: 0.0 };
+        r.render(&w, &[], pose, 0, 0.001, RenderTargets { depth: &mut d, labels: &mut l });
+        let img = DepthImage { width: intr.width, height: intr.height, depth_unit_m: 0.001, data: d };
+        let mut pts = Vec::new();
+        deproject(&img, &intr, RangeLimits { min_m: 0.1, max_m: 10.0 }, 1, &mut pts).unwrap();
+        extr.to_rover_frame(&mut pts);
+        let mut on_hill = 0;
+        for p in &pts {
+            let (x, y) = (p[0] + pose.x, p[1]);
+            let h = w.smooth_height(x, y);
+            assert!((p[2] - h).abs() < 0.01, "point {p:?} is {:.3} m off the surface ({h:.3})", p[2] - h);
+            on_hill += (h > 0.05) as usize;
+        }
+        assert!(on_hill > 500, "the hill is in view: {on_hill} points on it");
     }
 
     #[test]
