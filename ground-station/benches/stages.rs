@@ -21,6 +21,8 @@ fn median_ms(runs: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
+    // Single-threaded, like the speed target (the voxel grid splits work on a larger pool).
+    rayon::ThreadPoolBuilder::new().num_threads(1).build_global().expect("rayon pool");
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pcl");
     let runs = 60;
     for name in ["table_scene_mug_stereo_textured", "milk_cartoon_all_small_clorox", "frame_20121214T142255.814212"] {

@@ -23,6 +23,7 @@
 
 use crate::camera::{DepthImage, Intrinsics, MAX_PIXELS};
 use crate::messages::{CloudFrame, CodecId};
+use std::cell::RefCell;
 
 /// Errors of the depth and point decoders/encoders.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -97,111 +98,209 @@ pub fn checked_pixels(width: u32, height: u32) -> Result<usize, CodecError> {
     Ok(n as usize)
 }
 
-/// Encodes `img` with `codec`, replacing the contents of `out`.
-pub fn encode(codec: CodecId, img: &DepthImage, out: &mut Vec<u8>) -> Result<(), CodecError> {
-    let n = checked_pixels(img.width, img.height)?;
-    if img.data.len() != n {
-        return Err(CodecError::SizeMismatch {
-            got: img.data.len(),
-            width: img.width,
-            height: img.height,
-        });
-    }
-    out.clear();
-    match codec {
-        CodecId::Raw16 => {
-            out.reserve(2 * n);
-            for v in &img.data {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        CodecId::DepthLossless => {
-            out.push(LOSSLESS_VERSION);
-            lossless::encode_packed(&img.data, img.width as usize, out);
-        }
-        CodecId::DepthSensorPrecision => {
-            if !(img.depth_unit_m.is_finite() && img.depth_unit_m > 0.0) {
-                return Err(CodecError::Invalid(
-                    "depth unit must be a positive number of metres",
-                ));
-            }
-            let q = quantizer(&img.data, img.depth_unit_m);
-            let recon: Vec<u16> = img.data.iter().map(|&v| q[v as usize]).collect();
-            out.push(SENSOR_VERSION);
-            out.extend_from_slice(&img.depth_unit_m.to_le_bytes());
-            // The reconstructed image uses few distinct values: histogram packing in
-            // the lossless coder sends them as its value table and codes level indices.
-            lossless::encode_packed(&recon, img.width as usize, out);
-        }
-        CodecId::QuantizedPoints => return Err(CodecError::NotADepthCodec(codec)),
-    }
-    Ok(())
+/// Encodes depth images, keeping its scratch buffers between frames: a stream
+/// of frames of one size allocates nothing after the first (keep one per stream).
+#[derive(Default)]
+pub struct DepthEncoder {
+    scratch: lossless::EncScratch,
+    recon: Vec<u16>,
 }
 
-/// Decodes a `width`×`height` depth payload made by [`encode`] with `codec`.
+impl DepthEncoder {
+    /// An encoder with empty scratch buffers.
+    pub fn new() -> DepthEncoder {
+        DepthEncoder::default()
+    }
+
+    /// Encodes `img` with `codec`, replacing the contents of `out`.
+    pub fn encode(
+        &mut self,
+        codec: CodecId,
+        img: &DepthImage,
+        out: &mut Vec<u8>,
+    ) -> Result<(), CodecError> {
+        let n = checked_pixels(img.width, img.height)?;
+        if img.data.len() != n {
+            return Err(CodecError::SizeMismatch {
+                got: img.data.len(),
+                width: img.width,
+                height: img.height,
+            });
+        }
+        out.clear();
+        match codec {
+            CodecId::Raw16 => {
+                out.reserve(2 * n);
+                for v in &img.data {
+                    out.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            CodecId::DepthLossless => {
+                out.push(LOSSLESS_VERSION);
+                lossless::encode_packed(&img.data, img.width as usize, out, &mut self.scratch);
+            }
+            CodecId::DepthSensorPrecision => {
+                if !(img.depth_unit_m.is_finite() && img.depth_unit_m > 0.0) {
+                    return Err(CodecError::Invalid(
+                        "depth unit must be a positive number of metres",
+                    ));
+                }
+                let q = quantizer(&img.data, img.depth_unit_m);
+                self.recon.clear();
+                self.recon.extend(img.data.iter().map(|&v| q[v as usize]));
+                out.push(SENSOR_VERSION);
+                out.extend_from_slice(&img.depth_unit_m.to_le_bytes());
+                // The reconstructed image uses few distinct values: histogram packing in
+                // the lossless coder sends them as its value table and codes level indices.
+                lossless::encode_packed(&self.recon, img.width as usize, out, &mut self.scratch);
+            }
+            CodecId::QuantizedPoints => return Err(CodecError::NotADepthCodec(codec)),
+        }
+        Ok(())
+    }
+}
+
+/// Decodes depth payloads, keeping its scratch buffers between frames (keep one per stream).
+#[derive(Default)]
+pub struct DepthDecoder {
+    scratch: lossless::DecScratch,
+}
+
+impl DepthDecoder {
+    /// A decoder with empty scratch buffers.
+    pub fn new() -> DepthDecoder {
+        DepthDecoder::default()
+    }
+
+    /// Decodes a `width`×`height` depth payload made by [`encode`] with `codec`.
+    pub fn decode(
+        &mut self,
+        codec: CodecId,
+        payload: &[u8],
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<u16>, CodecError> {
+        let mut out = Vec::new();
+        self.decode_into(codec, payload, width, height, &mut out)?;
+        Ok(out)
+    }
+
+    /// Like [`DepthDecoder::decode`], into `out` (resized to `width × height`;
+    /// reusing it saves an allocation per frame). `out` is unspecified after an error.
+    pub fn decode_into(
+        &mut self,
+        codec: CodecId,
+        payload: &[u8],
+        width: u32,
+        height: u32,
+        out: &mut Vec<u16>,
+    ) -> Result<(), CodecError> {
+        let n = checked_pixels(width, height)?;
+        match codec {
+            CodecId::Raw16 => {
+                if payload.len() < 2 * n {
+                    return Err(CodecError::Truncated(
+                        "raw16 depth shorter than width × height × 2",
+                    ));
+                }
+                if payload.len() > 2 * n {
+                    return Err(CodecError::Trailing {
+                        extra: payload.len() - 2 * n,
+                    });
+                }
+                out.clear();
+                out.extend(
+                    payload
+                        .chunks_exact(2)
+                        .map(|c| u16::from_le_bytes([c[0], c[1]])),
+                );
+                Ok(())
+            }
+            CodecId::DepthLossless => {
+                let (&ver, body) = payload
+                    .split_first()
+                    .ok_or(CodecError::Truncated("empty lossless payload"))?;
+                if ver != LOSSLESS_VERSION {
+                    return Err(CodecError::Version {
+                        what: "lossless depth",
+                        version: ver,
+                    });
+                }
+                lossless::decode_packed(
+                    body,
+                    width as usize,
+                    n,
+                    u16::MAX as u32,
+                    out,
+                    &mut self.scratch,
+                )
+            }
+            CodecId::DepthSensorPrecision => {
+                let (&ver, body) = payload
+                    .split_first()
+                    .ok_or(CodecError::Truncated("empty sensor-precision payload"))?;
+                if ver != SENSOR_VERSION {
+                    return Err(CodecError::Version {
+                        what: "sensor-precision depth",
+                        version: ver,
+                    });
+                }
+                if body.len() < 4 {
+                    return Err(CodecError::Truncated("sensor-precision header"));
+                }
+                let unit = f32::from_le_bytes([body[0], body[1], body[2], body[3]]);
+                if !(unit.is_finite() && unit > 0.0) {
+                    return Err(CodecError::Corrupt(
+                        "sensor-precision depth unit is not a positive number",
+                    ));
+                }
+                lossless::decode_packed(
+                    &body[4..],
+                    width as usize,
+                    n,
+                    u16::MAX as u32,
+                    out,
+                    &mut self.scratch,
+                )
+            }
+            CodecId::QuantizedPoints => Err(CodecError::NotADepthCodec(codec)),
+        }
+    }
+}
+
+thread_local! {
+    // Scratch for the free functions: one coder per thread, reused across calls.
+    static ENCODER: RefCell<DepthEncoder> = RefCell::new(DepthEncoder::new());
+    static DECODER: RefCell<DepthDecoder> = RefCell::new(DepthDecoder::new());
+}
+
+/// Encodes `img` with `codec`, replacing the contents of `out` (with this
+/// thread's [`DepthEncoder`], whose scratch buffers stay allocated).
+pub fn encode(codec: CodecId, img: &DepthImage, out: &mut Vec<u8>) -> Result<(), CodecError> {
+    ENCODER.with(|e| match e.try_borrow_mut() {
+        Ok(mut e) => e.encode(codec, img, out),
+        Err(_) => DepthEncoder::new().encode(codec, img, out),
+    })
+}
+
+/// Decodes a `width`×`height` depth payload made by [`encode`] with `codec`
+/// (with this thread's [`DepthDecoder`], whose scratch buffers stay allocated).
 pub fn decode(
     codec: CodecId,
     payload: &[u8],
     width: u32,
     height: u32,
 ) -> Result<Vec<u16>, CodecError> {
-    let n = checked_pixels(width, height)?;
-    match codec {
-        CodecId::Raw16 => {
-            if payload.len() < 2 * n {
-                return Err(CodecError::Truncated(
-                    "raw16 depth shorter than width × height × 2",
-                ));
-            }
-            if payload.len() > 2 * n {
-                return Err(CodecError::Trailing {
-                    extra: payload.len() - 2 * n,
-                });
-            }
-            Ok(payload
-                .chunks_exact(2)
-                .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                .collect())
-        }
-        CodecId::DepthLossless => {
-            let (&ver, body) = payload
-                .split_first()
-                .ok_or(CodecError::Truncated("empty lossless payload"))?;
-            if ver != LOSSLESS_VERSION {
-                return Err(CodecError::Version {
-                    what: "lossless depth",
-                    version: ver,
-                });
-            }
-            lossless::decode_packed(body, width as usize, n, u16::MAX as u32)
-        }
-        CodecId::DepthSensorPrecision => {
-            let (&ver, body) = payload
-                .split_first()
-                .ok_or(CodecError::Truncated("empty sensor-precision payload"))?;
-            if ver != SENSOR_VERSION {
-                return Err(CodecError::Version {
-                    what: "sensor-precision depth",
-                    version: ver,
-                });
-            }
-            if body.len() < 4 {
-                return Err(CodecError::Truncated("sensor-precision header"));
-            }
-            let unit = f32::from_le_bytes([body[0], body[1], body[2], body[3]]);
-            if !(unit.is_finite() && unit > 0.0) {
-                return Err(CodecError::Corrupt(
-                    "sensor-precision depth unit is not a positive number",
-                ));
-            }
-            lossless::decode_packed(&body[4..], width as usize, n, u16::MAX as u32)
-        }
-        CodecId::QuantizedPoints => Err(CodecError::NotADepthCodec(codec)),
-    }
+    DECODER.with(|d| match d.try_borrow_mut() {
+        Ok(mut d) => d.decode(codec, payload, width, height),
+        Err(_) => DepthDecoder::new().decode(codec, payload, width, height),
+    })
 }
 
-const LOSSLESS_VERSION: u8 = 1;
-const SENSOR_VERSION: u8 = 2;
+/// Lossless payload format version (2: four-state 64-bit rANS, 12-bit probabilities).
+const LOSSLESS_VERSION: u8 = 2;
+/// Sensor-precision payload format version (3: the lossless coder of version 2).
+const SENSOR_VERSION: u8 = 3;
 const POINTS_VERSION: u8 = 1;
 
 /// The sensor-precision error bound at depth `z_m` (metres): `max(1 mm, 0.001 · z²)`.
@@ -320,8 +419,11 @@ pub fn decimate(img: &DepthImage, intr: &Intrinsics, n: u32) -> (DepthImage, Int
 ///   valid/hole run lengths (adaptive Golomb-Rice), then, per valid pixel in
 ///   raster order, the escape and low bits of its residual.
 /// - `tables`: per context, the low-bit shift and the rANS frequencies (varints).
-/// - `rans`: byte-wise rANS (10-bit probabilities, two interleaved states) of the residual
-///   symbols, each coded with its context's static, per-frame distribution.
+/// - `rans`: four interleaved rANS states (u64 each, 12-bit probabilities,
+///   states in [2^20, 2^52)), then the 32-bit little-endian renormalisation
+///   words, of the residual symbols, each coded with its context's static,
+///   per-frame distribution; symbol `k` (raster order of the valid pixels)
+///   uses state `k mod 4`.
 ///
 /// Prediction: MED (`median(a, b, a + b − c)`) from the left, up and up-left
 /// neighbours when all are valid (no LOCO-I bias correction: it shifts
@@ -329,6 +431,12 @@ pub fn decimate(img: &DepthImage, intr: &Intrinsics, n: u32) -> (DepthImage, Int
 /// cameras produce, which costs far more than it gains); next to holes, the
 /// nearest valid neighbour. Context: the bucketed gradient activity of the row
 /// above. Encode makes a statistics pass then codes; decode is one pass.
+///
+/// Speed: both sides walk the valid runs of each row (no per-pixel hole test),
+/// take each row's contexts from the row above in a pass the compiler
+/// vectorizes, and keep four rANS states in flight; the decoding table is
+/// indexed by context and slot and gives the symbol's frequency, offset and
+/// (when there are no low bits) residual in one load.
 mod lossless {
     use super::CodecError;
 
@@ -342,10 +450,147 @@ mod lossless {
     /// Residual symbols per context; the last one escapes to an Exp-Golomb value.
     const SYMBOLS: usize = 16;
     const ESC: u32 = SYMBOLS as u32 - 1;
-    const PROB_BITS: u32 = 10;
+    const PROB_BITS: u32 = 12;
     const PROB_SCALE: u32 = 1 << PROB_BITS;
-    /// rANS state lower bound (byte-wise renormalisation keeps x in [L, 256·L)).
-    const RANS_L: u32 = 1 << 23;
+    const SLOT_MASK: u64 = PROB_SCALE as u64 - 1;
+    /// Interleaved rANS states.
+    const LANES: usize = 4;
+    /// rANS states stay in [L, 2^52), renormalising 32 bits at a time. Below
+    /// 2^52 a 64-bit reciprocal divides exactly by any frequency ≤ 2^12 without
+    /// a shift.
+    const RANS_L: u64 = 1 << 20;
+    const RANS_TOP: u64 = RANS_L << 32;
+    /// Largest low-bit shift.
+    const MAX_SHIFT: u32 = 16;
+    /// Largest mapped residual: |v − pred| ≤ 65535 (the first prediction may be 0).
+    const MAX_M: u32 = 2 * 65535;
+    /// Residual histogram: exact bins below EXACT, then one bin per octave.
+    const EXACT: usize = 1024;
+    const HIST: usize = EXACT + 8;
+    /// Largest shift whose symbol counts the histogram gives exactly (ESC << s ≤ EXACT).
+    const MAX_HIST_SHIFT: u32 = 6;
+    /// Decoding-table entry: frequency (13 bits) | slot − start (12 bits) | the
+    /// symbol (4 bits) or, without low bits, the residual (signed, 7 bits).
+    const E_FREQ: u32 = 0x1fff;
+    const E_BIAS_SHIFT: u32 = 13;
+    const E_SYM_SHIFT: u32 = 25;
+
+    /// Scratch buffers of the encoder, kept between frames.
+    #[derive(Default)]
+    pub(super) struct EncScratch {
+        seen: Vec<u8>,
+        map: Vec<u16>,
+        idx: Vec<u16>,
+        runs: Vec<(u32, u32)>,
+        mrow: Vec<u32>,
+        crow: Vec<u8>,
+        zero: Vec<u16>,
+        ms: Vec<u32>,
+        cs: Vec<u8>,
+        hist: Vec<[[u32; 4]; HIST]>,
+        ss: Vec<u16>,
+        words: Vec<u32>,
+        bits: Vec<u8>,
+    }
+
+    /// Scratch buffers of the decoder, kept between frames.
+    #[derive(Default)]
+    pub(super) struct DecScratch {
+        idx: Vec<u16>,
+        table: Vec<u16>,
+        runs: Vec<(u32, u32)>,
+        row: RowCtx,
+        zero: Vec<u16>,
+        tab: Vec<u32>,
+    }
+
+    /// What a row's pixels need from the row above, for a pixel whose left
+    /// neighbour `a` is valid: the context (as its decoding-table offset), and
+    /// `b` and `b − c` for MED, zeroed when `b` or `c` is a hole, which makes
+    /// MED give `a`.
+    #[derive(Default)]
+    struct RowCtx {
+        t: Vec<Term>,
+    }
+
+    /// One pixel's [`RowCtx`] terms.
+    #[derive(Clone, Copy, Default, Debug, PartialEq)]
+    struct Term {
+        off: u32,
+        b: i32,
+        bc: i32,
+    }
+
+    impl RowCtx {
+        #[inline(always)]
+        fn terms(b: u16, c: u16, d: u16) -> Term {
+            let (b, c, d) = (b as i32, c as i32, d as i32);
+            let d = if d != 0 { d } else { b };
+            let act = (d - b).abs() + 2 * (b - c).abs();
+            // bucket(act) from the float's exponent and first mantissa bit.
+            let fb = ((act as f32).to_bits() >> 22) as i32 - 254;
+            let bucket = if act < 2 { act } else { fb.min(HOLE_CTX as i32 - 1) };
+            let valid = b != 0 && c != 0;
+            let ctx = if valid { bucket } else { HOLE_CTX as i32 };
+            let (b, bc) = if valid { (b, b - c) } else { (0, 0) };
+            Term {
+                off: (ctx as u32) << PROB_BITS,
+                b,
+                bc,
+            }
+        }
+
+        /// Fills the terms of each pixel from the row above, `up` (zeros for the first row).
+        #[inline(always)]
+        fn fill(&mut self, up: &[u16]) {
+            let w = up.len();
+            self.t.resize(w, Term::default());
+            // x = 0 starts a run: its terms are never used.
+            self.t[0] = Self::terms(0, 0, 0);
+            if w == 1 {
+                return;
+            }
+            let n = w - 2;
+            let it = up[..n]
+                .iter()
+                .zip(&up[1..n + 1])
+                .zip(&up[2..])
+                .zip(&mut self.t[1..n + 1]);
+            for (((&c, &b), &d), t) in it {
+                *t = Self::terms(b, c, d);
+            }
+            self.t[w - 1] = Self::terms(up[w - 1], up[w - 2], 0);
+        }
+    }
+
+    /// The encoder's residuals and contexts of row `cur` below `up`, for every
+    /// pixel as if its left neighbour were valid (the caller redoes run starts),
+    /// in one pass the compiler vectorizes.
+    #[inline(always)]
+    fn residual_row(up: &[u16], cur: &[u16], m: &mut Vec<u32>, c: &mut Vec<u8>) {
+        let w = up.len();
+        m.resize(w, 0);
+        c.resize(w, 0);
+        if w == 1 {
+            return;
+        }
+        let n = w - 2;
+        let ins = up[..n]
+            .iter()
+            .zip(&up[1..n + 1])
+            .zip(&up[2..])
+            .zip(&cur[..n])
+            .zip(&cur[1..n + 1]);
+        let outs = m[1..n + 1].iter_mut().zip(&mut c[1..n + 1]);
+        for (((((&uc, &ub), &ud), &a), &v), (mo, co)) in ins.zip(outs) {
+            let t = RowCtx::terms(ub, uc, ud);
+            *mo = zigzag(v as i32 - med(a as i32, t.b, t.bc));
+            *co = (t.off >> PROB_BITS) as u8;
+        }
+        let t = RowCtx::terms(up[w - 1], up[w - 2], 0);
+        m[w - 1] = zigzag(cur[w - 1] as i32 - med(cur[w - 2] as i32, t.b, t.bc));
+        c[w - 1] = (t.off >> PROB_BITS) as u8;
+    }
 
     /// Running-mean Rice parameter for run lengths.
     struct RunCtx {
@@ -354,13 +599,16 @@ mod lossless {
     }
 
     impl RunCtx {
+        /// The smallest k ≤ 24 with n·2^k ≥ a.
+        #[inline]
         fn k(&self) -> u32 {
-            let mut k = 0;
-            while (self.n << k) < self.a && k < 24 {
-                k += 1;
+            if self.n >= self.a {
+                return 0;
             }
-            k
+            let k0 = self.a.ilog2() - self.n.ilog2();
+            (k0 + ((self.n << k0) < self.a) as u32).min(24)
         }
+        #[inline]
         fn update(&mut self, r: u32) {
             self.a += r as u64;
             self.n += 1;
@@ -382,14 +630,16 @@ mod lossless {
     }
 
     impl BitWriter {
-        /// Appends the low `len` (≤ 32) bits of `v`, most significant first.
+        /// Appends the low `len` (≤ 32) bits of `v` (which has no higher bits), most significant first.
         #[inline(always)]
         fn put(&mut self, v: u32, len: u32) {
+            // n < 32 on entry, so n + len < 64.
             self.acc = (self.acc << len) | v as u64;
             self.n += len;
-            while self.n >= 8 {
-                self.n -= 8;
-                self.out.push((self.acc >> self.n) as u8);
+            if self.n >= 32 {
+                self.n -= 32;
+                self.out
+                    .extend_from_slice(&((self.acc >> self.n) as u32).to_be_bytes());
             }
         }
         /// Golomb-Rice code of `m` with parameter `k`, escaping large quotients to `raw` bits.
@@ -397,9 +647,7 @@ mod lossless {
             let q = m >> k;
             if q < LIMIT {
                 self.put(1, q + 1);
-                if k > 0 {
-                    self.put(m & ((1 << k) - 1), k);
-                }
+                self.put(m & ((1 << k) - 1), k);
             } else {
                 self.put(1, LIMIT + 1);
                 self.put(m, raw);
@@ -413,117 +661,138 @@ mod lossless {
             self.put(v + 1, n);
         }
         fn finish(mut self) -> Vec<u8> {
+            while self.n >= 8 {
+                self.n -= 8;
+                self.out.push((self.acc >> self.n) as u8);
+            }
             if self.n > 0 {
-                let pad = 8 - self.n;
-                self.put(0, pad);
+                self.out.push((self.acc << (8 - self.n)) as u8);
             }
             self.out
         }
     }
 
+    /// MSB-first bit reader with a 64-bit buffer; past the end it reads zeros
+    /// (and `overrun` says so).
+    #[derive(Clone, Copy)]
     struct BitReader<'a> {
         buf: &'a [u8],
-        len_bits: u64,
-        pos: u64,
+        /// Next byte of `buf` to load (counts the zeros loaded past the end too).
+        next: usize,
+        /// Unread bits, most significant first: `cnt` valid ones, zeros below.
+        acc: u64,
+        cnt: u32,
     }
 
-    impl BitReader<'_> {
-        #[inline(always)]
-        fn window(&self) -> u64 {
-            let byte = (self.pos >> 3) as usize;
-            let w = if byte + 8 <= self.buf.len() {
-                u64::from_be_bytes(self.buf[byte..byte + 8].try_into().unwrap())
-            } else {
-                // Near (or, for garbage, past) the end: zero-fill; `overrun` reports it.
-                let mut t = [0u8; 8];
-                let tail = self.buf.get(byte..).unwrap_or(&[]);
-                t[..tail.len()].copy_from_slice(tail);
-                u64::from_be_bytes(t)
+    impl<'a> BitReader<'a> {
+        fn new(buf: &'a [u8]) -> BitReader<'a> {
+            let mut r = BitReader {
+                buf,
+                next: 0,
+                acc: 0,
+                cnt: 0,
             };
-            w << (self.pos & 7)
+            r.refill();
+            r.refill();
+            r
         }
+        /// Makes at least 33 bits available.
+        #[inline(always)]
+        fn refill(&mut self) {
+            if self.cnt <= 32 {
+                let w = match self.buf.get(self.next..self.next + 4) {
+                    Some(b) => u32::from_be_bytes(b.try_into().unwrap()),
+                    None => tail_word(self.buf, self.next),
+                };
+                self.acc |= (w as u64) << (32 - self.cnt);
+                self.cnt += 32;
+                self.next += 4;
+            }
+        }
+
+        /// Drops `len` (≤ cnt) bits.
+        #[inline(always)]
+        fn skip(&mut self, len: u32) {
+            self.acc <<= len;
+            self.cnt -= len;
+        }
+        /// The next `len` (≤ 32, ≤ cnt) bits; 0 for `len` 0.
         #[inline(always)]
         fn get(&mut self, len: u32) -> u32 {
-            if len == 0 {
-                return 0;
-            }
-            let v = (self.window() >> (64 - len)) as u32;
-            self.pos += len as u64;
+            let v = ((self.acc >> 1) >> (63 - len)) as u32;
+            self.skip(len);
             v
         }
         fn rice(&mut self, k: u32, raw: u32) -> u32 {
-            let lz = self.window().leading_zeros();
+            self.refill();
+            let lz = self.acc.leading_zeros();
             if lz < LIMIT {
-                self.pos += lz as u64 + 1;
+                self.skip(lz + 1);
+                self.refill();
                 (lz << k) | self.get(k)
             } else {
-                self.pos += LIMIT as u64 + 1;
+                self.skip(LIMIT + 1);
+                self.refill();
                 self.get(raw)
             }
         }
+        /// Exp-Golomb value, leaving at least 33 bits available.
         #[inline(always)]
         fn exp_golomb(&mut self) -> Result<u32, CodecError> {
-            let lz = self.window().leading_zeros();
+            self.refill();
+            let lz = self.acc.leading_zeros();
             if lz > 20 {
                 return Err(CodecError::Corrupt("escape code too long"));
             }
-            self.pos += lz as u64;
-            Ok(self.get(lz + 1) - 1)
+            self.skip(lz);
+            self.refill();
+            let v = self.get(lz + 1) - 1;
+            self.refill();
+            Ok(v)
+        }
+        /// Bits read so far.
+        fn pos(&self) -> u64 {
+            self.next as u64 * 8 - self.cnt as u64
         }
         fn overrun(&self) -> bool {
-            self.pos > self.len_bits
+            self.pos() > self.buf.len() as u64 * 8
         }
     }
 
-    #[inline(always)]
-    fn bucket(act: u32) -> usize {
-        // 0, 1, 2, 3, then half-octaves: 4-5, 6-7, 8-11, 12-15, ..., capped.
-        if act < 4 {
-            return act as usize;
-        }
-        let l = 31 - act.leading_zeros();
-        ((2 * l + ((act >> (l - 1)) & 1)) as usize).min(HOLE_CTX - 1)
+    /// The (zero-padded) big-endian word at `buf[next..]`, near or past the end.
+    /// A free function with plain arguments, so the reader stays in registers.
+    #[cold]
+    fn tail_word(buf: &[u8], next: usize) -> u32 {
+        let mut t = [0u8; 4];
+        let tail = buf.get(next..).unwrap_or(&[]);
+        t[..tail.len()].copy_from_slice(tail);
+        u32::from_be_bytes(t)
     }
 
-    /// Prediction and context of the valid pixel at `i` from already coded pixels.
-    ///
-    /// The context only looks at the row above, so the decoder knows it before
-    /// the left neighbour is reconstructed (that keeps the serial dependency
-    /// chain per pixel short).
+    /// Prediction and context of the first pixel of a valid run starting at
+    /// `x0` (its left neighbour is a hole or outside): the nearest valid of up,
+    /// up-left, up-right, else the last valid pixel coded.
     #[inline(always)]
-    fn predict(img: &[u16], i: usize, x: usize, y: usize, w: usize, last: i32) -> (i32, usize) {
-        let a = if x > 0 { img[i - 1] as i32 } else { 0 };
-        let (b, c, d) = if y > 0 {
-            let up = i - w;
-            (
-                img[up] as i32,
-                if x > 0 { img[up - 1] as i32 } else { 0 },
-                if x + 1 < w { img[up + 1] as i32 } else { 0 },
-            )
+    fn first_prediction(up: &[u16], x0: usize, last: i32) -> (i32, usize) {
+        let b = up[x0] as i32;
+        let c = if x0 > 0 { up[x0 - 1] as i32 } else { 0 };
+        let d = up.get(x0 + 1).map_or(0, |&d| d as i32);
+        let pred = if b != 0 {
+            b
+        } else if c != 0 {
+            c
+        } else if d != 0 {
+            d
         } else {
-            (0, 0, 0)
+            last
         };
-        if a != 0 && b != 0 && c != 0 {
-            // MED is the median of a, b and a + b − c.
-            let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-            let pred = (a + b - c).max(lo).min(hi);
-            let d = if d != 0 { d } else { b };
-            let act = (d - b).unsigned_abs() + 2 * (b - c).unsigned_abs();
-            (pred, bucket(act))
-        } else {
-            let pred = if a != 0 {
-                a
-            } else if b != 0 {
-                b
-            } else if c != 0 {
-                c
-            } else if d != 0 {
-                d
-            } else {
-                last
-            };
-            (pred, HOLE_CTX + (a == 0 && b == 0) as usize)
-        }
+        (pred, HOLE_CTX + (b == 0) as usize)
+    }
+
+    /// MED: the median of a, b and a + b − c, from a, b and b − c.
+    #[inline(always)]
+    fn med(a: i32, b: i32, bc: i32) -> i32 {
+        a.wrapping_add(bc).max(a.min(b)).min(a.max(b))
     }
 
     #[inline(always)]
@@ -534,6 +803,121 @@ mod lossless {
     #[inline(always)]
     fn unzigzag(m: u32) -> i32 {
         ((m >> 1) as i32) ^ -((m & 1) as i32)
+    }
+
+    /// The valid runs of `img`, as `[start, end)`, from a validity bit mask per
+    /// 64 pixels (its changes are the run boundaries).
+    #[inline(always)]
+    fn find_valid_runs(img: &[u16], runs: &mut Vec<(u32, u32)>) {
+        runs.clear();
+        let (mut start, mut prev) = (0usize, 0u64);
+        for (ci, chunk) in img.chunks(64).enumerate() {
+            let mut m = 0u64;
+            for (i, &v) in chunk.iter().enumerate() {
+                m |= ((v != 0) as u64) << i;
+            }
+            let base = ci * 64;
+            let mut t = m ^ ((m << 1) | prev);
+            if chunk.len() < 64 {
+                t &= (1u64 << chunk.len()) - 1;
+            }
+            while t != 0 {
+                let i = t.trailing_zeros() as usize;
+                t &= t - 1;
+                if (m >> i) & 1 == 1 {
+                    start = base + i;
+                } else {
+                    runs.push((start as u32, (base + i) as u32));
+                }
+            }
+            prev = (m >> (chunk.len() - 1)) & 1;
+        }
+        if prev == 1 {
+            runs.push((start as u32, img.len() as u32));
+        }
+    }
+
+    /// Writes the hole mask as alternating valid/hole run lengths, starting with a
+    /// (possibly empty) valid run.
+    fn write_mask(runs: &[(u32, u32)], n: usize, bw: &mut BitWriter) {
+        let mut rc = run_ctxs();
+        let mut put = |kind: usize, r: u32| {
+            bw.rice(r, rc[kind].k(), RUN_RAW_BITS);
+            rc[kind].update(r);
+        };
+        let mut pos = 0u32;
+        for (i, &(s, e)) in runs.iter().enumerate() {
+            if i == 0 {
+                if s > 0 {
+                    put(0, 0);
+                    put(1, s);
+                }
+            } else {
+                put(1, s - pos);
+            }
+            put(0, e - s);
+            pos = e;
+        }
+        if runs.is_empty() {
+            put(0, 0);
+            put(1, n as u32);
+        } else if (pos as usize) < n {
+            put(1, n as u32 - pos);
+        }
+    }
+
+    /// Reads the hole mask into valid runs; runs must be non-empty (but a
+    /// leading valid run) and tile the image exactly.
+    fn read_mask(
+        br: &mut BitReader,
+        n: usize,
+        runs: &mut Vec<(u32, u32)>,
+    ) -> Result<(), CodecError> {
+        runs.clear();
+        let mut rc = run_ctxs();
+        let (mut i, mut kind) = (0usize, 0usize);
+        while i < n {
+            let r = br.rice(rc[kind].k(), RUN_RAW_BITS) as usize;
+            rc[kind].update(r as u32);
+            if br.overrun() {
+                return Err(CodecError::Truncated("hole mask ends early"));
+            }
+            if r > n - i {
+                return Err(CodecError::Corrupt("hole-mask runs exceed the image"));
+            }
+            if r == 0 && (i > 0 || kind == 1) {
+                return Err(CodecError::Corrupt("empty hole-mask run"));
+            }
+            if kind == 0 && r > 0 {
+                runs.push((i as u32, (i + r) as u32));
+            }
+            i += r;
+            kind ^= 1;
+        }
+        Ok(())
+    }
+
+    /// The next valid run `[x0, x1)` of the row `[rs, re)` (row-relative), from
+    /// `runs` (sorted, over the whole image) at cursor `j`; `from` is where the
+    /// row's last run ended (`rs` at the row's start).
+    #[inline(always)]
+    fn next_run(
+        runs: &[(u32, u32)],
+        j: &mut usize,
+        from: &mut usize,
+        re: usize,
+        rs: usize,
+    ) -> Option<(usize, usize)> {
+        let &(s, e) = runs.get(*j)?;
+        let (s, e) = ((s as usize).max(*from), e as usize);
+        if s >= re {
+            return None;
+        }
+        if e <= re {
+            *j += 1;
+        }
+        *from = e.min(re);
+        Some((s - rs, *from - rs))
     }
 
     fn put_varint(out: &mut Vec<u8>, mut v: u32) {
@@ -578,41 +962,74 @@ mod lossless {
         f
     }
 
-    /// Histogram bins of mapped residuals used to choose the low-bit shift.
-    const HIST: usize = 1024;
-
-    /// Estimated bits of one context's residuals at low-bit shift `s`.
-    fn shift_cost(hist: &[u32; HIST], s: u32) -> f64 {
-        let mut sc = [0u32; SYMBOLS];
-        let mut extra = 0f64;
-        for (m, &k) in hist.iter().enumerate() {
-            if k == 0 {
-                continue;
-            }
-            let q = (m as u32) >> s;
-            if q >= ESC {
-                let v = q - ESC + 1;
-                extra += k as f64 * (2 * (31 - v.leading_zeros()) + 1) as f64;
-            }
-            sc[q.min(ESC) as usize] += k;
+    /// The low-bit shift with the fewest estimated bits for one context's
+    /// residual histogram (entropy of the symbols + escape codes + low bits).
+    fn choose_shift(h: &[u32; HIST]) -> u32 {
+        let mut pre = [0u64; EXACT + 1];
+        for m in 0..EXACT {
+            pre[m + 1] = pre[m] + h[m] as u64;
         }
-        let n: u32 = sc.iter().sum();
-        let ent: f64 = sc
-            .iter()
-            .filter(|&&k| k > 0)
-            .map(|&k| k as f64 * (n as f64 / k as f64).log2())
-            .sum();
-        ent + extra + n as f64 * s as f64
+        let octaves = &h[EXACT..];
+        let total = pre[EXACT] + octaves.iter().map(|&k| k as u64).sum::<u64>();
+        if total == 0 {
+            return 0;
+        }
+        // How many residuals are < t (spread evenly within an octave bin).
+        let cum = |t: u64| -> f64 {
+            if t <= EXACT as u64 {
+                return pre[t as usize] as f64;
+            }
+            let mut acc = pre[EXACT] as f64;
+            for (i, &k) in octaves.iter().enumerate() {
+                let lo = (EXACT as u64) << i;
+                if t >= 2 * lo {
+                    acc += k as f64;
+                } else {
+                    acc += k as f64 * (t - lo) as f64 / lo as f64;
+                    break;
+                }
+            }
+            acc
+        };
+        let n = total as f64;
+        let mut best = (f64::INFINITY, 0u32);
+        for s in 0..=MAX_SHIFT {
+            let mut bits = n * s as f64;
+            let mut prev = 0.0;
+            for q in 1..=SYMBOLS as u64 {
+                let c = if q == SYMBOLS as u64 { n } else { cum(q << s) };
+                let k = c - prev;
+                if k > 0.0 {
+                    bits += k * (n / k).log2();
+                }
+                prev = c;
+            }
+            // Escapes: Exp-Golomb of q − ESC, 2j + 1 bits for q − ESC + 1 in [2^j, 2^(j+1)).
+            let mut j = 0u32;
+            loop {
+                let lo = (ESC as u64 - 1 + (1 << j)) << s;
+                if lo > MAX_M as u64 {
+                    break;
+                }
+                let hi = (ESC as u64 - 1 + (2 << j)) << s;
+                bits += (cum(hi) - cum(lo)) * (2 * j + 1) as f64;
+                j += 1;
+            }
+            if bits < best.0 {
+                best = (bits, s);
+            }
+        }
+        best.1
     }
 
-    /// A symbol's rANS encoding constants (ryg_rans's reciprocal form, valid for x < 2^31).
+    /// A symbol's rANS encoding constants: `x / freq` is `mulhi(x, rcp)` for every
+    /// state below 2^52 (ryg_rans's reciprocal form, without its shift).
     #[derive(Clone, Copy, Default)]
     struct EncSym {
-        x_max: u32,
-        rcp: u32,
-        rcp_shift: u32,
-        bias: u32,
-        cmpl: u32,
+        x_max: u64,
+        rcp: u64,
+        bias: u64,
+        cmpl: u64,
     }
 
     impl EncSym {
@@ -620,29 +1037,37 @@ mod lossless {
             if freq == 0 {
                 return EncSym::default();
             }
-            let x_max = ((RANS_L >> PROB_BITS) << 8) * freq;
-            let cmpl = PROB_SCALE - freq;
+            let x_max = ((RANS_L >> PROB_BITS) << 32) * freq as u64;
+            let cmpl = (PROB_SCALE - freq) as u64;
             if freq == 1 {
+                // mulhi(x, 2^64 − 1) = x − 1; the bias makes up for it.
                 return EncSym {
                     x_max,
-                    rcp: u32::MAX,
-                    rcp_shift: 0,
-                    bias: start + PROB_SCALE - 1,
+                    rcp: u64::MAX,
+                    bias: (start + PROB_SCALE - 1) as u64,
                     cmpl,
                 };
             }
-            let mut shift = 0;
-            while freq > (1u32 << shift) {
-                shift += 1;
-            }
-            let rcp = (1u64 << (shift + 31)).div_ceil(freq as u64) as u32;
+            // ceil(2^64 / freq): the error of x·rcp/2^64 is below x/2^64 < 2^-12 ≤ 1/freq.
+            let rcp = (1u128 << 64).div_ceil(freq as u128) as u64;
             EncSym {
                 x_max,
                 rcp,
-                rcp_shift: shift - 1,
-                bias: start,
+                bias: start as u64,
                 cmpl,
             }
+        }
+        /// Renormalises `x` into `words` if needed, then codes the symbol.
+        #[inline(always)]
+        fn put(&self, x: &mut u64, words: &mut Vec<u32>) {
+            let mut v = *x;
+            if v >= self.x_max {
+                words.push(v as u32);
+                v >>= 32;
+            }
+            // x' = (x / f) · 2^PROB_BITS + x mod f + start, with the division by a reciprocal.
+            let q = ((v as u128 * self.rcp as u128) >> 64) as u64;
+            *x = v + self.bias + q * self.cmpl;
         }
     }
 
@@ -651,172 +1076,229 @@ mod lossless {
     /// range; coding indices into the sorted list of values present, sent up front,
     /// shrinks the residuals. Layout: `packed:u8`, then for packed images
     /// `count` and the value deltas (varints), then the coded image.
-    pub(super) fn encode_packed(img: &[u16], w: usize, out: &mut Vec<u8>) {
-        let mut present = vec![0u64; 1024];
+    pub(super) fn encode_packed(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
+        s.seen.clear();
+        s.seen.resize(1 << 16, 0);
+        let seen: &mut [u8; 1 << 16] = s.seen.as_mut_slice().try_into().unwrap();
         for &v in img {
-            present[v as usize >> 6] |= 1 << (v & 63);
+            seen[v as usize] = 1;
         }
-        present[0] &= !1; // 0 is "no data", never a value
-        let distinct: u32 = present.iter().map(|b| b.count_ones()).sum();
-        let lo = present
-            .iter()
-            .position(|&b| b != 0)
-            .map(|i| i * 64 + present[i].trailing_zeros() as usize);
-        let hi = present
-            .iter()
-            .rposition(|&b| b != 0)
-            .map(|i| i * 64 + 63 - present[i].leading_zeros() as usize);
-        let span = match (lo, hi) {
-            (Some(lo), Some(hi)) => (hi - lo + 1) as u32,
-            _ => 0,
+        seen[0] = 0; // 0 is "no data", never a value
+        let distinct: u32 = seen.iter().map(|&b| b as u32).sum();
+        let lo = seen.iter().position(|&b| b != 0);
+        let hi = seen.iter().rposition(|&b| b != 0);
+        let (lo, hi) = match (lo, hi) {
+            (Some(lo), Some(hi)) => (lo, hi),
+            _ => (1, 0),
         };
+        let span = (hi + 1).saturating_sub(lo) as u32;
         // Pack when at most half the range is used and the table is small next to the image.
         if distinct == 0 || distinct * 2 > span || distinct as usize * 8 > img.len() {
             out.push(0);
-            encode(img, w, out);
+            encode(img, w, out, s);
             return;
         }
         out.push(1);
         put_varint(out, distinct);
-        let mut map = vec![0u16; 65536];
+        s.map.resize(1 << 16, 0);
+        let map: &mut [u16; 1 << 16] = s.map.as_mut_slice().try_into().unwrap();
+        map[0] = 0;
         let (mut prev, mut k) = (0u32, 0u16);
-        for v in 1..65536u32 {
-            if present[v as usize >> 6] >> (v & 63) & 1 == 1 {
-                put_varint(out, v - prev);
-                prev = v;
+        for v in lo..=hi {
+            if seen[v] != 0 {
+                put_varint(out, v as u32 - prev);
+                prev = v as u32;
                 k += 1;
-                map[v as usize] = k;
+                map[v] = k;
             }
         }
-        let idx: Vec<u16> = img.iter().map(|&v| map[v as usize]).collect();
-        encode(&idx, w, out);
+        let mut idx = std::mem::take(&mut s.idx);
+        idx.clear();
+        idx.extend(img.iter().map(|&v| map[v as usize]));
+        encode(&idx, w, out, s);
+        s.idx = idx;
     }
 
-    /// Decodes what [`encode_packed`] wrote; valid values are in `1..=max`.
+    /// Decodes what [`encode_packed`] wrote into `out` (`n` pixels of width `w`);
+    /// valid values are in `1..=max`. `out` is unspecified after an error.
     pub(super) fn decode_packed(
         data: &[u8],
         w: usize,
         n: usize,
         max: u32,
-    ) -> Result<Vec<u16>, CodecError> {
+        out: &mut Vec<u16>,
+        s: &mut DecScratch,
+    ) -> Result<(), CodecError> {
         let (&packed, rest) = data
             .split_first()
             .ok_or(CodecError::Truncated("packing flag"))?;
+        if out.len() != n {
+            out.clear();
+            out.resize(n, 0);
+        }
         match packed {
-            0 => decode(rest, w, n, max),
+            0 => decode(rest, w, out, max, s),
             1 => {
                 let mut pos = 0;
                 let count = get_varint(rest, &mut pos)?;
                 if count == 0 || count > max {
                     return Err(CodecError::Corrupt("value table size out of range"));
                 }
-                let mut table = Vec::with_capacity(count as usize + 1);
-                table.push(0u16);
+                // A full-size table needs no bounds checks (the decoder keeps indices ≤ count).
+                let mut table = std::mem::take(&mut s.table);
+                table.clear();
+                table.resize(1 << 16, 0);
                 let mut v = 0u32;
-                for _ in 0..count {
-                    let d = get_varint(rest, &mut pos)?;
-                    v = v
-                        .checked_add(d)
-                        .filter(|&x| d > 0 && x <= max)
-                        .ok_or(CodecError::Corrupt("value table out of order or range"))?;
-                    table.push(v as u16);
+                let mut r = Ok(());
+                for t in &mut table[1..=count as usize] {
+                    let d = match get_varint(rest, &mut pos) {
+                        Ok(d) => d,
+                        Err(e) => {
+                            r = Err(e);
+                            break;
+                        }
+                    };
+                    match v.checked_add(d).filter(|&x| d > 0 && x <= max) {
+                        Some(x) => v = x,
+                        None => {
+                            r = Err(CodecError::Corrupt("value table out of order or range"));
+                            break;
+                        }
+                    }
+                    *t = v as u16;
                 }
-                let mut img = decode(&rest[pos..], w, n, count)?;
-                for p in img.iter_mut() {
-                    *p = table[*p as usize];
+                let mut idx = std::mem::take(&mut s.idx);
+                if r.is_ok() {
+                    idx.clear();
+                    idx.resize(n, 0);
+                    r = decode(&rest[pos..], w, &mut idx, count, s);
                 }
-                Ok(img)
+                if r.is_ok() {
+                    let table: &[u16; 1 << 16] = table.as_slice().try_into().unwrap();
+                    for (o, &i) in out.iter_mut().zip(&idx) {
+                        *o = table[i as usize];
+                    }
+                }
+                s.idx = idx;
+                s.table = table;
+                r
             }
             _ => Err(CodecError::Corrupt("unknown packing flag")),
         }
     }
 
+    /// Whether this CPU has x86-64-v3's AVX2, BMI1/2 and LZCNT (the hot loops
+    /// are compiled twice: for the baseline and for these).
+    #[cfg(target_arch = "x86_64")]
+    fn has_v3() -> bool {
+        #[cfg(test)]
+        if tests::BASELINE_ONLY.with(|b| b.get()) {
+            return false;
+        }
+        std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("bmi1")
+            && std::is_x86_feature_detected!("bmi2")
+            && std::is_x86_feature_detected!("lzcnt")
+    }
+
     /// Appends the coded image to `out`.
-    pub(super) fn encode(img: &[u16], w: usize, out: &mut Vec<u8>) {
+    pub(super) fn encode(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
+        #[cfg(target_arch = "x86_64")]
+        if has_v3() {
+            // SAFETY: the CPU has the features `encode_v3` is compiled for.
+            return unsafe { encode_v3(img, w, out, s) };
+        }
+        encode_impl(img, w, out, s)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+    fn encode_v3(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
+        encode_impl(img, w, out, s)
+    }
+
+    #[inline(always)]
+    fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
+        let n = img.len();
+        let h = n / w;
+        find_valid_runs(img, &mut s.runs);
+        let mut bits = std::mem::take(&mut s.bits);
+        bits.clear();
         let mut bw = BitWriter {
-            out: Vec::with_capacity(img.len() / 16),
+            out: bits,
             acc: 0,
             n: 0,
         };
-        // Hole mask as alternating runs, starting with a (possibly empty) valid run.
-        let mut runs = run_ctxs();
-        let (mut i, mut kind) = (0usize, 0usize);
-        while i < img.len() {
-            let start = i;
-            if kind == 0 {
-                while i < img.len() && img[i] != 0 {
-                    i += 1;
-                }
-            } else {
-                while i < img.len() && img[i] == 0 {
-                    i += 1;
-                }
-            }
-            let r = (i - start) as u32;
-            bw.rice(r, runs[kind].k(), RUN_RAW_BITS);
-            runs[kind].update(r);
-            kind ^= 1;
-        }
+        write_mask(&s.runs, n, &mut bw);
+        let nvalid: usize = s.runs.iter().map(|&(a, b)| (b - a) as usize).sum();
+        s.ms.clear();
+        s.ms.resize(nvalid, 0);
+        s.cs.clear();
+        s.cs.resize(nvalid, 0);
+        s.hist.clear();
+        s.hist.resize(CONTEXTS, [[0; 4]; HIST]);
+        s.zero.clear();
+        s.zero.resize(w, 0);
         // Pass 1: residuals, contexts and per-context histograms.
-        let mut ms: Vec<u32> = Vec::with_capacity(img.len());
-        let mut cs: Vec<u8> = Vec::with_capacity(img.len());
-        let mut hist = vec![[0u32; HIST]; CONTEXTS];
-        let mut sum_m = [0u64; CONTEXTS];
-        let mut cnt = [0u64; CONTEXTS];
-        let mut last = 0i32;
-        let h = img.len() / w;
-        for y in 0..h {
-            let row = y * w;
-            for x in 0..w {
-                let i = row + x;
-                let v = img[i] as i32;
-                if v == 0 {
-                    continue;
-                }
-                let (pred, ci) = predict(img, i, x, y, w, last);
-                let m = zigzag(v - pred);
-                ms.push(m);
-                cs.push(ci as u8);
-                hist[ci][(m as usize).min(HIST - 1)] += 1;
-                sum_m[ci] += m as u64;
-                cnt[ci] += 1;
-                last = v;
-            }
-        }
-        // Per-context low-bit shift: the cheapest of a few candidates around the
-        // one that brings the mean residual under 4, costed from the histogram.
-        let mut shift = [0u32; CONTEXTS];
-        for c in 0..CONTEXTS {
-            if cnt[c] == 0 {
-                continue;
-            }
-            let mean = sum_m[c] / cnt[c];
-            let mut s0 = 0u32;
-            while (mean >> s0) > 3 && s0 < 16 {
-                s0 += 1;
-            }
-            let mut best = (f64::INFINITY, 0u32);
-            for s in s0.saturating_sub(2)..=s0 {
-                let cost = shift_cost(&hist[c], s);
-                if cost < best.0 {
-                    best = (cost, s);
+        {
+            let (ms, cs, hist) = (&mut s.ms[..], &mut s.cs[..], &mut s.hist[..]);
+            let (mrow, crow) = (&mut s.mrow, &mut s.crow);
+            let (mut k, mut last, mut j) = (0usize, 0i32, 0usize);
+            for y in 0..h {
+                let cur = &img[y * w..(y + 1) * w];
+                let up = if y == 0 { &s.zero[..] } else { &img[(y - 1) * w..y * w] };
+                residual_row(up, cur, mrow, crow);
+                let mut from = y * w;
+                while let Some((x0, x1)) = next_run(&s.runs, &mut j, &mut from, y * w + w, y * w) {
+                    let (pred, ctx) = first_prediction(up, x0, last);
+                    ms[k] = zigzag(cur[x0] as i32 - pred);
+                    cs[k] = ctx as u8;
+                    let (k0, k1) = (k + 1, k + x1 - x0);
+                    ms[k0..k1].copy_from_slice(&mrow[x0 + 1..x1]);
+                    cs[k0..k1].copy_from_slice(&crow[x0 + 1..x1]);
+                    // Four interleaved copies of each bin: runs of equal residuals
+                    // would otherwise wait on each other's increments.
+                    for (i, (&m, &c)) in ms[k..k1].iter().zip(&cs[k..k1]).enumerate() {
+                        let h = &mut hist[c as usize];
+                        let bin = if m < EXACT as u32 {
+                            m as usize
+                        } else {
+                            (EXACT - 10 + m.ilog2() as usize).min(HIST - 1)
+                        };
+                        h[bin][i & 3] += 1;
+                    }
+                    k = k1;
+                    last = cur[x1 - 1] as i32;
                 }
             }
-            shift[c] = best.1;
         }
-        // Symbol counts. The histogram's last bin holds every m ≥ HIST − 1, which is
-        // an escape for shifts ≤ MAX_HIST_SHIFT; larger shifts need a pass over the data.
-        const MAX_HIST_SHIFT: u32 = (HIST as u32 - 1).ilog2() - ESC.ilog2() - 1;
+        let (ms, cs) = (&s.ms[..], &s.cs[..]);
+        let hist: Vec<[u32; HIST]> = s
+            .hist
+            .iter()
+            .map(|h| std::array::from_fn(|m| h[m].iter().sum()))
+            .collect();
+        // Per-context low-bit shift and symbol counts.
+        let mut shift = [0u32; 32];
+        let mut used = [false; CONTEXTS];
         let mut counts = [[0u32; SYMBOLS]; CONTEXTS];
         for c in 0..CONTEXTS {
-            if shift[c] <= MAX_HIST_SHIFT {
-                for (m, &k) in hist[c].iter().enumerate() {
-                    counts[c][((m as u32) >> shift[c]).min(ESC) as usize] += k;
+            used[c] = hist[c].iter().any(|&k| k > 0);
+            if !used[c] {
+                continue;
+            }
+            let sh = choose_shift(&hist[c]);
+            shift[c] = sh;
+            if sh <= MAX_HIST_SHIFT {
+                for (m, &k) in hist[c][..EXACT].iter().enumerate() {
+                    counts[c][((m as u32) >> sh).min(ESC) as usize] += k;
                 }
+                counts[c][ESC as usize] += hist[c][EXACT..].iter().sum::<u32>();
             }
         }
+        // Larger shifts: the octave bins are too coarse, count from the data.
         if shift.iter().any(|&s| s > MAX_HIST_SHIFT) {
-            for (&m, &c) in ms.iter().zip(&cs) {
+            for (&m, &c) in ms.iter().zip(cs) {
                 let c = c as usize;
                 if shift[c] > MAX_HIST_SHIFT {
                     counts[c][(m >> shift[c]).min(ESC) as usize] += 1;
@@ -824,33 +1306,44 @@ mod lossless {
             }
         }
         let mut freq = [[0u32; SYMBOLS]; CONTEXTS];
-        let mut start = [[0u32; SYMBOLS]; CONTEXTS];
+        let mut syms = [EncSym::default(); 32 * SYMBOLS];
         for c in 0..CONTEXTS {
             freq[c] = normalize(&counts[c]);
             let mut acc = 0;
             for s in 0..SYMBOLS {
-                start[c][s] = acc;
+                syms[c * SYMBOLS + s] = EncSym::new(acc, freq[c][s]);
                 acc += freq[c][s];
             }
         }
         // Pass 2: escapes and low bits, in decoding order (nothing to write when
         // no context shifts and none escapes, the common case for real depth).
+        // Each symbol's index into `syms`.
         let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || counts[c][ESC as usize] > 0);
-        for (&m, &c) in ms.iter().zip(&cs).filter(|_| any_bits) {
-            let sh = shift[c as usize];
-            let q = m >> sh;
-            if q >= ESC {
-                bw.exp_golomb(q - ESC);
-            }
-            if sh > 0 {
+        s.ss.clear();
+        s.ss.resize(ms.len(), 0);
+        if any_bits {
+            for ((&m, &c), o) in ms.iter().zip(cs).zip(&mut s.ss) {
+                let sh = shift[c as usize & 31];
+                let q = m >> sh;
+                if q >= ESC {
+                    bw.exp_golomb(q - ESC);
+                }
                 bw.put(m & ((1 << sh) - 1), sh);
+                *o = (c as u16) << 4 | q.min(ESC) as u16;
+            }
+        } else {
+            // Every residual is a symbol (< ESC).
+            for ((&m, &c), o) in ms.iter().zip(cs).zip(&mut s.ss) {
+                *o = (c as u16) << 4 | m as u16;
             }
         }
+        let ss = &s.ss[..];
         let bits = bw.finish();
         out.extend_from_slice(&(bits.len() as u32).to_le_bytes());
         out.extend_from_slice(&bits);
+        s.bits = bits;
         for c in 0..CONTEXTS {
-            if cnt[c] == 0 {
+            if !used[c] {
                 out.push(0xff);
                 continue;
             }
@@ -859,84 +1352,58 @@ mod lossless {
                 put_varint(out, f);
             }
         }
-        // Pass 3: rANS, backwards, so the decoder reads forwards. Two states take
-        // alternate symbols, so consecutive symbols' arithmetic overlaps in the CPU.
-        let mut rans: Vec<u8> = Vec::with_capacity(ms.len() / 4 + 8);
-        let mut syms = [[EncSym::default(); SYMBOLS]; CONTEXTS];
-        for c in 0..CONTEXTS {
-            for s in 0..SYMBOLS {
-                syms[c][s] = EncSym::new(start[c][s], freq[c][s]);
-            }
+        // Pass 3: rANS, backwards, so the decoder reads forwards. Symbol k goes to
+        // state k mod LANES, so consecutive symbols' arithmetic overlaps in the CPU.
+        let words = &mut s.words;
+        words.clear();
+        let mut x = [RANS_L; LANES];
+        let sym = |k: usize| &syms[ss[k] as usize & (32 * SYMBOLS - 1)];
+        let mut k = ss.len();
+        while k % LANES != 0 {
+            k -= 1;
+            sym(k).put(&mut x[k % LANES], words);
         }
-        // `x` codes the current symbol, `y` the next; swapping them per symbol keeps both
-        // states in registers (an array indexed by parity would go through memory).
-        let (mut x, mut y) = (RANS_L, RANS_L);
-        for (&m, &c) in ms.iter().zip(&cs).rev() {
-            let c = c as usize;
-            let sym = &syms[c][(m >> shift[c]).min(ESC) as usize];
-            while x >= sym.x_max {
-                rans.push(x as u8);
-                x >>= 8;
-            }
-            // x' = (x / f) · 2^PROB_BITS + x mod f + start, with the division by a reciprocal.
-            let q = (((x as u64 * sym.rcp as u64) >> 32) as u32) >> sym.rcp_shift;
-            x = x
-                .wrapping_add(sym.bias)
-                .wrapping_add(q.wrapping_mul(sym.cmpl));
-            std::mem::swap(&mut x, &mut y);
+        let [mut x0, mut x1, mut x2, mut x3] = x;
+        while k > 0 {
+            k -= LANES;
+            sym(k + 3).put(&mut x3, words);
+            sym(k + 2).put(&mut x2, words);
+            sym(k + 1).put(&mut x1, words);
+            sym(k).put(&mut x0, words);
         }
-        // After the last swap, `y` holds the state of symbol 0 (even symbols), `x` the odd one.
-        rans.extend_from_slice(&x.to_be_bytes());
-        rans.extend_from_slice(&y.to_be_bytes());
-        rans.reverse();
-        out.extend_from_slice(&rans);
+        for st in [x0, x1, x2, x3] {
+            out.extend_from_slice(&st.to_le_bytes());
+        }
+        out.reserve(4 * words.len());
+        for wd in words.iter().rev() {
+            out.extend_from_slice(&wd.to_le_bytes());
+        }
     }
 
-    /// Decodes `n` pixels of width `w`, every valid value in `1..=max`.
-    pub(super) fn decode(
+    /// Decodes `out.len()` pixels of width `w`, every valid value in `1..=max`.
+    fn decode(
         data: &[u8],
         w: usize,
-        n: usize,
+        out: &mut [u16],
         max: u32,
-    ) -> Result<Vec<u16>, CodecError> {
+        s: &mut DecScratch,
+    ) -> Result<(), CodecError> {
+        let n = out.len();
         if data.len() < 4 {
             return Err(CodecError::Truncated("lossless header"));
         }
         let bits_len = u32::from_le_bytes(data[..4].try_into().unwrap()) as usize;
         let bits = data
-            .get(4..4 + bits_len)
+            .get(4..)
+            .and_then(|d| d.get(..bits_len))
             .ok_or(CodecError::Truncated("lossless bit stream"))?;
-        let mut br = BitReader {
-            buf: bits,
-            len_bits: bits.len() as u64 * 8,
-            pos: 0,
-        };
-        let mut img = vec![0u16; n];
-        let mut runs = run_ctxs();
-        let (mut i, mut kind) = (0usize, 0usize);
-        while i < n {
-            let r = br.rice(runs[kind].k(), RUN_RAW_BITS) as usize;
-            runs[kind].update(r as u32);
-            if r > n - i {
-                return Err(CodecError::Corrupt("hole-mask runs exceed the image"));
-            }
-            if kind == 0 {
-                // Placeholder: non-zero marks "valid, value still to decode".
-                img[i..i + r].fill(1);
-            }
-            i += r;
-            kind ^= 1;
-            if br.overrun() {
-                return Err(CodecError::Truncated("hole mask ends early"));
-            }
-        }
+        let mut br = BitReader::new(bits);
+        read_mask(&mut br, n, &mut s.runs)?;
         // Tables.
         let mut pos = 4 + bits_len;
-        let mut shift = [0u32; CONTEXTS];
-        let mut used = [false; CONTEXTS];
+        let mut shift = [0u32; 32];
         let mut freq = [[0u32; SYMBOLS]; CONTEXTS];
-        let mut start = [[0u32; SYMBOLS]; CONTEXTS];
-        let mut lut = vec![0u8; CONTEXTS * PROB_SCALE as usize];
+        let mut used = [false; CONTEXTS];
         for c in 0..CONTEXTS {
             let &sh = data
                 .get(pos)
@@ -945,21 +1412,18 @@ mod lossless {
             if sh == 0xff {
                 continue;
             }
-            if sh > 16 {
+            if sh as u32 > MAX_SHIFT {
                 return Err(CodecError::Corrupt("low-bit shift out of range"));
             }
             shift[c] = sh as u32;
             used[c] = true;
             let mut acc = 0u32;
-            for s in 0..SYMBOLS {
-                let f = get_varint(data, &mut pos)?;
-                if f > PROB_SCALE - acc {
+            for f in &mut freq[c] {
+                *f = get_varint(data, &mut pos)?;
+                if *f > PROB_SCALE - acc {
                     return Err(CodecError::Corrupt("frequencies exceed the table"));
                 }
-                freq[c][s] = f;
-                start[c][s] = acc;
-                lut[c * PROB_SCALE as usize + acc as usize..][..f as usize].fill(s as u8);
-                acc += f;
+                acc += *f;
             }
             if acc != PROB_SCALE {
                 return Err(CodecError::Corrupt(
@@ -967,77 +1431,364 @@ mod lossless {
                 ));
             }
         }
+        let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || freq[c][ESC as usize] > 0);
+        // Decoding tables; an unused context's stays zero (a corrupt stream that
+        // reaches it decodes garbage, which the final checks reject).
+        s.tab.resize(CONTEXTS << PROB_BITS, 0);
+        for c in 0..CONTEXTS {
+            let tab = &mut s.tab[c << PROB_BITS..(c + 1) << PROB_BITS];
+            if !used[c] {
+                tab.fill(0);
+                continue;
+            }
+            let mut acc = 0usize;
+            for (sym, &f) in freq[c].iter().enumerate() {
+                // With low bits the entry carries the symbol, else the residual itself.
+                let top = if any_bits {
+                    (sym as u32) << E_SYM_SHIFT
+                } else {
+                    (unzigzag(sym as u32) << E_SYM_SHIFT) as u32
+                };
+                for (i, e) in tab[acc..acc + f as usize].iter_mut().enumerate() {
+                    *e = f | (i as u32) << E_BIAS_SHIFT | top;
+                }
+                acc += f as usize;
+            }
+        }
         let rans = &data[pos..];
-        if rans.len() < 8 {
+        if rans.len() < 8 * LANES {
             return Err(CodecError::Truncated("rANS state"));
         }
-        // `sa` decodes the current symbol, `sb` the next (see the encoder).
-        let mut sa = u32::from_le_bytes(rans[..4].try_into().unwrap());
-        let mut sb = u32::from_le_bytes(rans[4..8].try_into().unwrap());
-        let mut rp = 8usize;
-        let mut last = 0i32;
-        let h = n / w;
-        let mask = PROB_SCALE - 1;
-        for y in 0..h {
-            let row = y * w;
-            for xx in 0..w {
-                let i = row + xx;
-                if img[i] == 0 {
-                    continue;
-                }
-                let (pred, ci) = predict(&img, i, xx, y, w, last);
-                if !used[ci] {
-                    return Err(CodecError::Corrupt("pixel in a context with no table"));
-                }
-                let slot = sa & mask;
-                let s = lut[ci * PROB_SCALE as usize + slot as usize] as usize;
-                sa = freq[ci][s] * (sa >> PROB_BITS) + slot - start[ci][s];
-                while sa < RANS_L {
-                    let &b = rans
-                        .get(rp)
-                        .ok_or(CodecError::Truncated("rANS stream ends early"))?;
-                    rp += 1;
-                    sa = (sa << 8) | b as u32;
-                }
-                std::mem::swap(&mut sa, &mut sb);
-                let sh = shift[ci];
-                let mut q = s as u32;
-                if q == ESC {
-                    q += br.exp_golomb()?;
-                }
-                let m = (q << sh) | br.get(sh);
-                if m > 1 << 17 {
-                    return Err(CodecError::Corrupt("residual out of range"));
-                }
-                let e = unzigzag(m);
-                let v = pred + e;
-                if v < 1 || v as u32 > max {
-                    return Err(CodecError::Corrupt("decoded depth out of range"));
-                }
-                img[i] = v as u16;
-                last = v;
+        let mut x = [0u64; LANES];
+        for (l, st) in x.iter_mut().enumerate() {
+            *st = u64::from_le_bytes(rans[8 * l..8 * l + 8].try_into().unwrap());
+            if !(RANS_L..RANS_TOP).contains(st) {
+                return Err(CodecError::Corrupt("rANS state out of range"));
             }
-            if br.overrun() {
-                return Err(CodecError::Truncated("bit stream ends early"));
-            }
+        }
+        // Holes are zero; the decoder writes every valid pixel.
+        let mut end = 0usize;
+        for &(a, b) in &s.runs {
+            out[end..a as usize].fill(0);
+            end = b as usize;
+        }
+        out[end..].fill(0);
+        s.zero.clear();
+        s.zero.resize(w, 0);
+        let mut d = Body {
+            out,
+            w,
+            runs: &s.runs,
+            tab: &s.tab,
+            shift: &shift,
+            rans,
+            rp: 8 * LANES,
+            x,
+            zero: &s.zero,
+            max,
+        };
+        if any_bits {
+            d.run::<true>(&mut br, &mut s.row)?;
+        } else {
+            d.run::<false>(&mut br, &mut s.row)?;
         }
         if br.overrun() {
             return Err(CodecError::Truncated("bit stream ends early"));
         }
-        if br.pos.div_ceil(8) as usize != bits.len() {
+        if br.pos().div_ceil(8) as usize != bits.len() {
             return Err(CodecError::Corrupt("bit stream longer than its content"));
         }
-        if sa != RANS_L || sb != RANS_L {
+        if d.x.iter().any(|&st| st != RANS_L) {
             return Err(CodecError::Corrupt(
                 "rANS stream does not end in its initial state",
             ));
         }
-        if rp != rans.len() {
+        if d.rp != rans.len() {
             return Err(CodecError::Trailing {
-                extra: rans.len() - rp,
+                extra: rans.len() - d.rp,
             });
         }
-        Ok(img)
+        Ok(())
+    }
+
+    /// The per-pixel part of the decoder.
+    struct Body<'a> {
+        out: &'a mut [u16],
+        w: usize,
+        runs: &'a [(u32, u32)],
+        /// Per context, 2^PROB_BITS decoding-table entries indexed by slot.
+        tab: &'a [u32],
+        shift: &'a [u32; 32],
+        rans: &'a [u8],
+        /// Read position in `rans`.
+        rp: usize,
+        x: [u64; LANES],
+        zero: &'a [u16],
+        max: u32,
+    }
+
+    impl Body<'_> {
+        /// Decodes every valid pixel; `BITS` when the bit stream has escapes or low bits.
+        fn run<const BITS: bool>(
+            &mut self,
+            bits: &mut BitReader,
+            row: &mut RowCtx,
+        ) -> Result<(), CodecError> {
+            #[cfg(target_arch = "x86_64")]
+            if has_v3() {
+                // SAFETY: the CPU has the features `run_v3` is compiled for.
+                return unsafe { self.run_v3::<BITS>(bits, row) };
+            }
+            self.run_impl::<BITS, false>(bits, row)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
+        fn run_v3<const BITS: bool>(
+            &mut self,
+            bits: &mut BitReader,
+            row: &mut RowCtx,
+        ) -> Result<(), CodecError> {
+            self.run_impl::<BITS, true>(bits, row)
+        }
+
+        #[inline(always)]
+        fn run_impl<const BITS: bool, const SIMD: bool>(
+            &mut self,
+            bits: &mut BitReader,
+            row: &mut RowCtx,
+        ) -> Result<(), CodecError> {
+            // A local copy stays in registers.
+            let mut br = *bits;
+            let w = self.w;
+            let h = self.out.len() / w;
+            let (tab, shift, rans, max, runs) = (self.tab, self.shift, self.rans, self.max, self.runs);
+            let mut rp = self.rp;
+            let [mut x0, mut x1, mut x2, mut x3] = self.x;
+            let (mut last, mut j) = (0i32, 0usize);
+            // The residual of the next symbol, from state x0 with the context whose
+            // table starts at `off`; then the states rotate.
+            macro_rules! residual {
+                ($off:expr) => {{
+                    let off = $off as usize;
+                    let e = tab[off | (x0 & SLOT_MASK) as usize];
+                    let mut nx = (e & E_FREQ) as u64 * (x0 >> PROB_BITS)
+                        + ((e >> E_BIAS_SHIFT) & (PROB_SCALE - 1)) as u64;
+                    if nx < RANS_L {
+                        let Some(b) = rans.get(rp..rp + 4) else {
+                            return Err(CodecError::Truncated("rANS stream ends early"));
+                        };
+                        nx = (nx << 32) | u32::from_le_bytes(b.try_into().unwrap()) as u64;
+                        rp += 4;
+                    }
+                    (x0, x1, x2, x3) = (x1, x2, x3, nx);
+                    if BITS {
+                        br.refill();
+                        let mut q = e >> E_SYM_SHIFT;
+                        if q == ESC {
+                            q += br.exp_golomb()?;
+                        }
+                        let sh = shift[(off >> PROB_BITS) & 31];
+                        unzigzag((q << sh) | br.get(sh))
+                    } else {
+                        e as i32 >> E_SYM_SHIFT
+                    }
+                }};
+            }
+            for y in 0..h {
+                let (done, rest) = self.out.split_at_mut(y * w);
+                let cur = &mut rest[..w];
+                let up: &[u16] = if y == 0 { self.zero } else { &done[(y - 1) * w..] };
+                row.fill(up);
+                let mut bad = false;
+                let mut from = y * w;
+                while let Some((xs, xe)) = next_run(runs, &mut j, &mut from, y * w + w, y * w) {
+                    let (pred, ctx) = first_prediction(up, xs, last);
+                    // `a`, the left neighbour, is the loop's one serial dependency:
+                    // with SSE4.1 it stays in a vector register, where min and max
+                    // take one cycle each.
+                    let mut a = pred.wrapping_add(residual!(ctx << PROB_BITS));
+                    cur[xs] = a as u16;
+                    let it = cur[xs + 1..xe].iter_mut().zip(&row.t[xs + 1..xe]);
+                    #[cfg(target_arch = "x86_64")]
+                    if SIMD {
+                        use std::arch::x86_64::*;
+                        // SAFETY: SIMD is only set by `run_v3`, which runs on CPUs with SSE4.1.
+                        unsafe {
+                            let mut av = _mm_cvtsi32_si128(a);
+                            for (o, t) in it {
+                                let e = _mm_cvtsi32_si128(residual!(t.off));
+                                let b = _mm_cvtsi32_si128(t.b);
+                                let lo = _mm_min_epi32(av, b);
+                                let hi = _mm_max_epi32(av, b);
+                                let ab = _mm_add_epi32(av, _mm_cvtsi32_si128(t.bc));
+                                av = _mm_add_epi32(_mm_min_epi32(_mm_max_epi32(ab, lo), hi), e);
+                                *o = _mm_cvtsi128_si32(av) as u16;
+                            }
+                            a = _mm_cvtsi128_si32(av);
+                        }
+                        last = a;
+                        bad |= cur[xs..xe]
+                            .iter()
+                            .fold(false, |bad, &v| bad | (v == 0) | (v as u32 > max));
+                        continue;
+                    }
+                    for (o, t) in it {
+                        let e = residual!(t.off);
+                        a = med(a, t.b, t.bc).wrapping_add(e);
+                        *o = a as u16;
+                    }
+                    last = a;
+                    bad |= cur[xs..xe]
+                        .iter()
+                        .fold(false, |bad, &v| bad | (v == 0) | (v as u32 > max));
+                }
+                if bad {
+                    return Err(CodecError::Corrupt("decoded depth out of range"));
+                }
+                if BITS && br.overrun() {
+                    return Err(CodecError::Truncated("bit stream ends early"));
+                }
+            }
+            self.rp = rp;
+            self.x = [x0, x1, x2, x3];
+            *bits = br;
+            Ok(())
+        }
+    }
+
+    #[cfg(test)]
+    pub(super) mod tests {
+        use super::*;
+        use crate::camera::DepthImage;
+        use crate::depth_codec::{synthetic_frame, DepthDecoder, DepthEncoder};
+        use crate::messages::CodecId;
+
+        thread_local! {
+            /// Makes this thread's coders take the baseline (non-x86-64-v3) code path.
+            pub(in crate::depth_codec) static BASELINE_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+        }
+
+        #[test]
+        fn baseline_and_dispatched_code_paths_agree() {
+            let mut frames = vec![synthetic_frame(848, 480, 1), synthetic_frame(61, 47, 2)];
+            // Low-noise depth: no low bits (the other decoder specialisation).
+            let mut smooth = synthetic_frame(200, 100, 3);
+            for (i, v) in smooth.data.iter_mut().enumerate() {
+                if *v != 0 {
+                    *v = 1000 + (i % 200) as u16 / 8;
+                }
+            }
+            frames.push(smooth);
+            frames.push(DepthImage {
+                width: 1,
+                height: 9,
+                depth_unit_m: 0.001,
+                data: vec![65535, 1, 65535, 0, 1, 2, 0, 0, 40000],
+            });
+            for img in frames {
+                for codec in [CodecId::DepthLossless, CodecId::DepthSensorPrecision] {
+                    let mut payloads = Vec::new();
+                    for baseline in [false, true] {
+                        BASELINE_ONLY.with(|b| b.set(baseline));
+                        let mut out = Vec::new();
+                        DepthEncoder::new().encode(codec, &img, &mut out).unwrap();
+                        payloads.push(out);
+                    }
+                    assert_eq!(payloads[0], payloads[1], "{codec:?} {}x{}", img.width, img.height);
+                    let mut decoded = Vec::new();
+                    for baseline in [false, true] {
+                        BASELINE_ONLY.with(|b| b.set(baseline));
+                        decoded.push(
+                            DepthDecoder::new()
+                                .decode(codec, &payloads[0], img.width, img.height)
+                                .unwrap(),
+                        );
+                    }
+                    BASELINE_ONLY.with(|b| b.set(false));
+                    assert_eq!(decoded[0], decoded[1]);
+                    if codec == CodecId::DepthLossless {
+                        assert_eq!(decoded[0], img.data);
+                    }
+                }
+            }
+        }
+
+        #[test]
+        fn coders_reuse_scratch_across_frame_sizes() {
+            let (mut enc, mut dec) = (DepthEncoder::new(), DepthDecoder::new());
+            let mut out = Vec::new();
+            let mut back = Vec::new();
+            for (w, h, seed) in [(848, 480, 1), (64, 48, 2), (320, 240, 3), (848, 480, 4)] {
+                let img = synthetic_frame(w, h, seed);
+                enc.encode(CodecId::DepthLossless, &img, &mut out).unwrap();
+                dec.decode_into(CodecId::DepthLossless, &out, w, h, &mut back).unwrap();
+                assert_eq!(back, img.data);
+            }
+        }
+
+        /// The activity buckets of the first version of the format.
+        fn bucket(act: u32) -> i32 {
+            if act < 4 {
+                return act as i32;
+            }
+            let l = 31 - act.leading_zeros();
+            ((2 * l + ((act >> (l - 1)) & 1)) as i32).min(HOLE_CTX as i32 - 1)
+        }
+
+        #[test]
+        fn float_bucket_matches_the_integer_one() {
+            for b in [1u16, 2, 100, 30000, 65535] {
+                for c in (1..=65535u16).step_by(7).chain([b, b.saturating_add(1), 65535]) {
+                    for d in [0u16, 1, b, b.wrapping_add(3), 65535] {
+                        let (bi, ci, di) = (b as i32, c as i32, d as i32);
+                        let di = if d != 0 { di } else { bi };
+                        let act = (di - bi).unsigned_abs() + 2 * (bi - ci).unsigned_abs();
+                        let Term { off, b: bb, bc } = RowCtx::terms(b, c, d);
+                        assert_eq!((off >> PROB_BITS) as i32, bucket(act), "{b} {c} {d}");
+                        assert_eq!((bb, bc), (bi, bi - ci));
+                    }
+                }
+            }
+            for act in 0..=3 * 65535u32 {
+                let fb = ((act as f32).to_bits() >> 22) as i32 - 254;
+                let got = if act < 2 { act as i32 } else { fb.min(HOLE_CTX as i32 - 1) };
+                assert_eq!(got, bucket(act), "{act}");
+            }
+            let hole = Term {
+                off: (HOLE_CTX as u32) << PROB_BITS,
+                b: 0,
+                bc: 0,
+            };
+            assert_eq!(RowCtx::terms(0, 5, 5), hole);
+            assert_eq!(RowCtx::terms(5, 0, 5), hole);
+        }
+
+        #[test]
+        fn med_with_zeroed_terms_predicts_the_left_neighbour() {
+            for a in [1, 7, 65535] {
+                assert_eq!(med(a, 0, 0), a);
+            }
+            assert_eq!(med(10, 20, 20 - 15), 15);
+            assert_eq!(med(10, 20, 20 - 5), 20);
+            assert_eq!(med(10, 20, 20 - 30), 10);
+        }
+
+        #[test]
+        fn reciprocal_division_is_exact() {
+            let mut x = RANS_L;
+            for f in (2..PROB_SCALE).step_by(37).chain([2, 3, 4095, 4096]) {
+                let s = EncSym::new(0, f);
+                for _ in 0..2000 {
+                    x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    let v = (x >> 12) % (f as u64 * (1 << 40));
+                    let q = ((v as u128 * s.rcp as u128) >> 64) as u64;
+                    assert_eq!(q, v / f as u64, "{v} / {f}");
+                }
+                let v = f as u64 * (1 << 40) - 1;
+                assert_eq!(((v as u128 * s.rcp as u128) >> 64) as u64, v / f as u64);
+            }
+        }
     }
 }
 
@@ -1482,12 +2233,15 @@ mod tests {
                 }
             }
             let (w, h) = (rng.gen_range(1..100), rng.gen_range(1..100));
+            // Half the rounds take the baseline code path (see `lossless::has_v3`).
+            lossless::tests::BASELINE_ONLY.with(|b| b.set(round % 4 >= 2));
             for codec in CodecId::ALL {
                 let _ = decode(codec, &buf, w, h);
                 let _ = decode(codec, &buf, 64, 48);
             }
             let _ = decode_points(&buf);
         }
+        lossless::tests::BASELINE_ONLY.with(|b| b.set(false));
     }
 
     #[test]

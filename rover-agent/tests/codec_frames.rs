@@ -1,6 +1,7 @@
 //! Depth codecs on real frames (PCL's test clouds as 1 mm depth, `tests/data/pcl-depth`)
 //! and the `rover-agent codec` / PCD source paths end to end.
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -26,6 +27,21 @@ fn real_frames() -> Vec<(String, DepthImage)> {
     v.sort_by(|a, b| a.0.cmp(&b.0));
     assert_eq!(v.len(), 3);
     v
+}
+
+/// Runs `rover-agent codec --json ARGS`, checks it succeeded and returns its JSON report.
+fn codec_json<S: AsRef<OsStr>>(args: impl IntoIterator<Item = S>) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
+        .args(["codec", "--json"])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
 }
 
 fn zstd3_bytes(img: &DepthImage) -> usize {
@@ -80,17 +96,13 @@ fn sensor_precision_meets_its_bound_and_halves_zstd3_on_every_real_frame() {
 fn codec_command_prints_json_measurements() {
     let file = data_dir().join("table_scene_mug_stereo_textured.640x480.u16.zst");
     for codec in ["lossless", "sensor-precision", "zstd-3", "raw16"] {
-        let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
-            .args(["codec", "--json", "--runs", "20", "--codec", codec])
-            .arg(&file)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let v = codec_json([
+            OsStr::new("--runs"),
+            OsStr::new("20"),
+            OsStr::new("--codec"),
+            OsStr::new(codec),
+            file.as_os_str(),
+        ]);
         assert_eq!(v["codec"], codec);
         assert_eq!(v["pixels"], 640 * 480);
         assert_eq!(v["valid"], 209_280);
@@ -104,19 +116,7 @@ fn codec_command_prints_json_measurements() {
             assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
         }
     }
-    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
-        .args([
-            "codec",
-            "--json",
-            "--synthetic",
-            "96x64",
-            "--codec",
-            "lossless",
-        ])
-        .output()
-        .unwrap();
-    assert!(out.status.success());
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = codec_json(["--synthetic", "96x64", "--codec", "lossless"]);
     assert_eq!(v["pixels"], 96 * 64);
     // Bad input: a clear error, not a panic.
     let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
@@ -193,17 +193,12 @@ fn pcd_folder_plays_as_depth_frames_with_estimated_intrinsics() {
     }
     assert!(src.next_frame().unwrap().is_none());
     // The codec command reads PCD too.
-    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
-        .args(["codec", "--json", "--codec", "lossless"])
-        .arg(dir.path().join("f0.pcd"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let f0 = dir.path().join("f0.pcd");
+    let v = codec_json([
+        OsStr::new("--codec"),
+        OsStr::new("lossless"),
+        f0.as_os_str(),
+    ]);
     assert_eq!(v["valid"], imgs[0].data.iter().filter(|&&d| d != 0).count());
     // An unorganized or broken PCD is a clear error.
     std::fs::write(dir.path().join("bad.pcd"), b"VERSION 0.7\nFIELDS x\n").unwrap();

@@ -55,6 +55,16 @@ fn frame_offsets(path: &Path) -> Vec<u64> {
     v
 }
 
+/// The recording the damage tests cut and corrupt: 6 lossless frames in
+/// `dir/full.rvr`; returns the frames, the file's bytes and its frame offsets.
+fn damage_fixture(dir: &Path) -> (Vec<Frame>, Vec<u8>, Vec<u64>) {
+    let path = dir.join("full.rvr");
+    let orig = write(&path, 6, CodecId::DepthLossless);
+    let bytes = std::fs::read(&path).unwrap();
+    let offsets = frame_offsets(&path);
+    (orig, bytes, offsets)
+}
+
 #[test]
 fn frames_round_trip_with_every_depth_codec() {
     let dir = tempfile::tempdir().unwrap();
@@ -107,10 +117,7 @@ fn existing_files_are_never_overwritten() {
 #[test]
 fn truncation_at_any_offset_keeps_the_complete_frames() {
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("full.rvr");
-    let orig = write(&path, 6, CodecId::DepthLossless);
-    let bytes = std::fs::read(&path).unwrap();
-    let offsets = frame_offsets(&path);
+    let (orig, bytes, offsets) = damage_fixture(dir.path());
     let cut_path = dir.path().join("cut.rvr");
     // Every offset inside the frames section, stepping so the test stays quick, plus each boundary ±1.
     let mut cuts: Vec<u64> = (offsets[0]..bytes.len() as u64).step_by(37).collect();
@@ -153,10 +160,7 @@ fn truncation_at_any_offset_keeps_the_complete_frames() {
 #[test]
 fn corrupt_bytes_stop_replay_at_the_damaged_frame() {
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("full.rvr");
-    let orig = write(&path, 6, CodecId::DepthLossless);
-    let bytes = std::fs::read(&path).unwrap();
-    let offsets = frame_offsets(&path);
+    let (orig, bytes, offsets) = damage_fixture(dir.path());
     let bad_path = dir.path().join("bad.rvr");
     for pos in (offsets[0]..bytes.len() as u64).step_by(53) {
         let mut b = bytes.clone();

@@ -86,6 +86,11 @@ pub fn log_lines(path: &Path) -> Vec<LogLine> {
     read_log(path).expect("log drive output parses")
 }
 
+/// The multi-thread runtime (2 workers) the link tests run station and agent on.
+pub fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
+}
+
 /// Polls `f` until it returns Some or `timeout` passes.
 pub fn wait_for<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
     let end = Instant::now() + timeout;

@@ -10,10 +10,6 @@ use protocol::messages::{DriveState, SteerReason};
 use rover_agent::drive::log::LogDrive;
 use rover_agent::link::run_agent;
 
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
-}
-
 /// Commands come back and are applied in order: every Driving line of the log
 /// has a newer command sequence than the one before, answers a frame no older
 /// than the previous one, and carries that frame's speed.

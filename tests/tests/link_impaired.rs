@@ -10,10 +10,6 @@ use protocol::messages::DriveState;
 use rover_agent::drive::log::LogDrive;
 use rover_agent::link::run_agent;
 
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
-}
-
 /// Same checks as the loopback happy path, through a lossy, jittery link:
 /// commands apply in order, the station processes only fresh frames.
 #[test]

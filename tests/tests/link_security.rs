@@ -11,10 +11,6 @@ use rand::{Rng, SeedableRng};
 use rover_agent::drive::log::LogDrive;
 use rover_agent::link::{run_agent, RunSummary};
 
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
-}
-
 async fn run_for(cfg: rover_agent::link::AgentConfig, log: &std::path::Path, d: Duration) -> RunSummary {
     let drive = Box::new(LogDrive::open(log).unwrap());
     run_agent(cfg, synthetic(424, 240, 30.0, None), drive, tokio::time::sleep(d)).await.unwrap()

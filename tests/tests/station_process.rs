@@ -52,7 +52,7 @@ fn frozen_killed_restarted(with_relay: bool) {
     let log = dir.path().join("drive.jsonl");
     let station = StationProcess::spawn(&bin, &write_station_toml(dir.path(), &paired, "127.0.0.1:0"));
     let addr = station.addr;
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt = rt();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let relay = with_relay.then(|| {
         rt.block_on(integration_tests::relay::Relay::start(addr, integration_tests::relay::Impairment::lossy_wifi(), 11)).unwrap()

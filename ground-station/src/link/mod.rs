@@ -21,11 +21,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use bytes::Bytes;
 use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMessage, Telemetry};
 use protocol::session::quic::{TlsFiles, TransportParams};
-// The link I/O edge both ends share (PEM file reading, the clock).
-use rover_agent::link::edge::{read_pem_files, MonotonicClock};
+// The link I/O edge both ends share (PEM files, the clock, the control-stream tasks).
+use rover_agent::link::edge::{
+    read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, MonotonicClock, Record,
+    RecordStream, StreamEnd,
+};
 use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
 use protocol::wire;
 use serde::{Deserialize, Serialize};
@@ -299,19 +301,14 @@ enum Inbound {
     Malformed(String),
 }
 
-async fn read_hello(recv: &mut quinn::RecvStream, reader: &mut wire::FrameReader) -> Result<Hello, String> {
-    let mut buf = [0u8; 4096];
-    loop {
-        if let Some(rec) = reader.next_record().map_err(|e| e.to_string())? {
-            return match wire::decode_rover(&rec).map_err(|e| e.to_string())? {
-                RoverMessage::Hello(h) => Ok(h),
-                _ => Err("first message is not Hello".into()),
-            };
-        }
-        match recv.read(&mut buf).await.map_err(|e| e.to_string())? {
-            Some(n) => reader.push(&buf[..n]),
-            None => return Err("control stream ended before Hello".into()),
-        }
+async fn read_hello(control: &mut RecordStream) -> Result<Hello, String> {
+    let rec = control.next_record().await.map_err(|e| match e {
+        StreamEnd::Finished => "control stream ended before Hello".to_string(),
+        e => e.to_string(),
+    })?;
+    match wire::decode_rover(&rec).map_err(|e| e.to_string())? {
+        RoverMessage::Hello(h) => Ok(h),
+        _ => Err("first message is not Hello".into()),
     }
 }
 
@@ -323,7 +320,7 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
         Ok(Err(e)) => return Err(Refusal(format!("handshake: {e}"))),
         Err(_) => return Err(Refusal("handshake timed out".into())),
     };
-    let (mut send, mut recv) = match tokio::time::timeout(hs, conn.accept_bi()).await {
+    let (mut send, recv) = match tokio::time::timeout(hs, conn.accept_bi()).await {
         Ok(Ok(s)) => s,
         Ok(Err(e)) => return Err(Refusal(format!("control stream: {e}"))),
         Err(_) => {
@@ -331,8 +328,8 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
             return Err(Refusal("no control stream within the handshake timeout".into()));
         }
     };
-    let mut reader = wire::FrameReader::new();
-    let hello = match tokio::time::timeout(hs, read_hello(&mut recv, &mut reader)).await {
+    let mut control = RecordStream::new(recv);
+    let hello = match tokio::time::timeout(hs, read_hello(&mut control)).await {
         Ok(Ok(h)) => h,
         Ok(Err(e)) => {
             conn.close(2u32.into(), b"bad hello");
@@ -365,7 +362,7 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
     tracing::info!(%remote, rover = %rover_id, "rover connected");
     let _ = shared.events.send(ServerEvent::RoverConnected { rover_id: rover_id.clone(), remote });
-    let reason = run_connection(&conn, send, recv, reader, session, hello, shared, &mut stop).await;
+    let reason = run_connection(&conn, send, control, session, hello, shared, &mut stop).await;
     tracing::info!(rover = %rover_id, %reason, "rover disconnected");
     let _ = shared.events.send(ServerEvent::RoverDisconnected { rover_id, reason });
     Ok(())
@@ -378,8 +375,7 @@ type Job = JoinHandle<(Box<dyn FrameProcessor>, CloudFrame, u64, u64, Result<Dec
 async fn run_connection(
     conn: &quinn::Connection,
     control_send: quinn::SendStream,
-    mut control_recv: quinn::RecvStream,
-    mut reader: wire::FrameReader,
+    control_recv: RecordStream,
     mut session: StationSession,
     hello: Hello,
     shared: &Arc<Shared>,
@@ -389,47 +385,14 @@ async fn run_connection(
     let rover_id = hello.rover_id.clone();
     let (in_tx, mut in_rx) = mpsc::channel::<Inbound>(64);
     // Control-stream writer: bounded; a rover that stops reading loses messages, not the server.
-    let (ctl_tx, mut ctl_rx) = mpsc::channel::<Vec<u8>>(64);
-    let writer = tokio::spawn(async move {
-        let mut send = control_send;
-        while let Some(b) = ctl_rx.recv().await {
-            if send.write_all(&wire::length_prefixed(&b)).await.is_err() {
-                break;
-            }
-        }
+    let (ctl_tx, writer) = spawn_control_writer(control_send);
+    let ctl_reader = spawn_record_reader(control_recv, wire::decode_rover, in_tx.clone(), |r| match r {
+        Record::Message(m) => Some(Inbound::Control(m)),
+        Record::Malformed(e) => Some(Inbound::Malformed(format!("control stream: {e}"))),
+        // Framing is lost: nothing after this can be trusted.
+        Record::End(StreamEnd::Framing(e)) => Some(Inbound::Malformed(format!("control stream framing: {e}"))),
+        Record::End(_) => None,
     });
-    // Control-stream reader.
-    let ctl_reader = {
-        let tx = in_tx.clone();
-        tokio::spawn(async move {
-            let mut buf = vec![0u8; 8192];
-            loop {
-                loop {
-                    match reader.next_record() {
-                        Ok(Some(rec)) => {
-                            let m = match wire::decode_rover(&rec) {
-                                Ok(m) => Inbound::Control(m),
-                                Err(e) => Inbound::Malformed(format!("control stream: {e}")),
-                            };
-                            if tx.send(m).await.is_err() {
-                                return;
-                            }
-                        }
-                        Ok(None) => break,
-                        Err(e) => {
-                            // Framing is lost: nothing after this can be trusted.
-                            let _ = tx.send(Inbound::Malformed(format!("control stream framing: {e}"))).await;
-                            return;
-                        }
-                    }
-                }
-                match control_recv.read(&mut buf).await {
-                    Ok(Some(n)) => reader.push(&buf[..n]),
-                    _ => return,
-                }
-            }
-        })
-    };
     // Frame streams: one task per stream (quinn caps concurrent streams at max_frame_streams).
     let frames = {
         let tx = in_tx.clone();
@@ -477,14 +440,7 @@ async fn run_connection(
 
     let send_station = |msg: &StationMessage, prefer_datagram: bool| {
         let bytes = wire::encode_station(msg).expect("station messages are small");
-        // Datagram when the peer takes them and it fits; else the control stream.
-        if prefer_datagram
-            && conn.max_datagram_size().is_some_and(|m| m >= bytes.len())
-            && conn.send_datagram(Bytes::from(bytes.clone())).is_ok()
-        {
-            return;
-        }
-        let _ = ctl_tx.try_send(bytes);
+        send_datagram_or_control(conn, &ctl_tx, bytes, prefer_datagram);
     };
 
     let mut processor: Option<Box<dyn FrameProcessor>> = Some((shared.factory)(&hello));

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::pass_through::{finite, keep, pass_through, Bounds, PassThroughParams};
+use super::pass_through::{finite, keep, pass_through, Axis, Bounds, PassThroughParams};
 use super::PipelineError;
 
 /// Parameters of [`voxel_grid`].
@@ -174,8 +174,14 @@ pub fn pass_through_voxel_grid(
     params.validate()?;
     pass.validate()?;
     out.clear();
-    let (axis, lo, hi) = (pass.axis.index(), pass.min, pass.max);
-    if let Some((n, b)) = accumulate_parallel(points, |p| keep(p, axis, lo, hi), params, scratch) {
+    let (lo, hi) = (pass.min, pass.max);
+    // One loop per axis, so the axis is a constant inside it.
+    let acc = match pass.axis {
+        Axis::X => accumulate_parallel(points, |p| keep(p, 0, lo, hi), params, scratch),
+        Axis::Y => accumulate_parallel(points, |p| keep(p, 1, lo, hi), params, scratch),
+        Axis::Z => accumulate_parallel(points, |p| keep(p, 2, lo, hi), params, scratch),
+    };
+    if let Some((n, b)) = acc {
         if let Some(b) = b {
             emit_in_pcl_order(b, params, scratch, out);
         }
@@ -221,11 +227,39 @@ fn accumulate_parallel(
     Some((n1 + n2, bounds))
 }
 
+/// [`accumulate_cells_body`], compiled for AVX2 when the CPU has it (the
+/// rover's board may not: no build-wide target-cpu). Same results either way:
+/// Rust never contracts multiply-adds on its own.
+fn accumulate_cells(
+    points: &[[f32; 3]],
+    take: impl Fn(&[f32; 3]) -> bool,
+    params: &VoxelGridParams,
+    t: &mut VoxelTable,
+) -> Option<(usize, Option<CellBounds>)> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (and so SSE4.1 and POPCNT), checked just above.
+        return unsafe { accumulate_cells_avx2(points, take, params, t) };
+    }
+    accumulate_cells_body(points, take, params, t)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,sse4.1,popcnt")]
+unsafe fn accumulate_cells_avx2(
+    points: &[[f32; 3]],
+    take: impl Fn(&[f32; 3]) -> bool,
+    params: &VoxelGridParams,
+    t: &mut VoxelTable,
+) -> Option<(usize, Option<CellBounds>)> {
+    accumulate_cells_body(points, take, params, t)
+}
+
 /// Sums the points accepted by `take` per voxel, keyed by absolute cell.
 /// Returns the count taken and the lowest and highest occupied cell per axis
 /// (`None` if none), or `None` when a cell is beyond ±[`HALF_RANGE`].
 #[inline(always)]
-fn accumulate_cells(
+fn accumulate_cells_body(
     points: &[[f32; 3]],
     take: impl Fn(&[f32; 3]) -> bool,
     params: &VoxelGridParams,
@@ -244,6 +278,7 @@ fn accumulate_cells(
     // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
     // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).
     let mut cur_lo = [f32::NAN; 3];
+    let mut cur_hi = [f32::NAN; 3];
     // The run of points in the current voxel is summed in registers and added
     // to the voxel's sums when the run ends (a different float summation order
     // than PCL's sort, which is unspecified too: both agree to ~1e-7).
@@ -254,9 +289,9 @@ fn accumulate_cells(
         }
         n += 1;
         let sc = [p[0] * inv, p[1] * inv, p[2] * inv];
-        let inside = (sc[0] >= cur_lo[0]) & (sc[0] < cur_lo[0] + 1.0)
-            & (sc[1] >= cur_lo[1]) & (sc[1] < cur_lo[1] + 1.0)
-            & (sc[2] >= cur_lo[2]) & (sc[2] < cur_lo[2] + 1.0);
+        let inside = (sc[0] >= cur_lo[0]) & (sc[0] < cur_hi[0])
+            & (sc[1] >= cur_lo[1]) & (sc[1] < cur_hi[1])
+            & (sc[2] >= cur_lo[2]) & (sc[2] < cur_hi[2]);
         if !inside {
             if cur.2 > 0 {
                 flush(&mut t.acc[cur.0], cur.1, cur.2);
@@ -273,6 +308,7 @@ fn accumulate_cells(
             }
             cur = (slot.1 as usize, [0.0; 3], 0);
             cur_lo = [c[0] as f32, c[1] as f32, c[2] as f32];
+            cur_hi = [cur_lo[0] + 1.0, cur_lo[1] + 1.0, cur_lo[2] + 1.0];
         }
         cur.1[0] += p[0];
         cur.1[1] += p[1];
@@ -532,7 +568,6 @@ mod tests {
 
     #[test]
     fn fused_equals_pass_through_then_voxel_grid() {
-        use crate::pipeline::pass_through::Axis;
         let mut x: u32 = 777;
         let mut rnd = move || {
             x ^= x << 13;
@@ -557,6 +592,23 @@ mod tests {
         voxel_grid(&fa, fb, &vp, &mut VoxelScratch::default(), &mut fva).unwrap();
         assert_eq!(pass_through_voxel_grid(&far, &pass, &vp, &mut VoxelScratch::default(), &mut fvb).unwrap(), fa.len());
         assert_eq!(fva, fvb);
+    }
+
+    /// The non-AVX2 build of the hot loop (what a rover board without AVX2 runs) agrees bit for bit.
+    #[test]
+    fn portable_and_dispatched_loops_agree() {
+        let pts: Vec<[f32; 3]> = (0..50_000).map(|i| {
+            let (u, v) = ((i % 250) as f32, (i / 250) as f32);
+            if i % 11 == 0 { [f32::NAN; 3] } else { [u * 0.004 - 0.5, v * 0.004 - 0.4, 1.0 + 0.2 * (u * 0.03).cos()] }
+        }).collect();
+        let vp = VoxelGridParams { leaf: 0.01, min_points_per_voxel: 0 };
+        let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
+        let ra = accumulate_cells(&pts, finite, &vp, &mut a);
+        let rb = accumulate_cells_body(&pts, finite, &vp, &mut b);
+        assert_eq!(ra, rb);
+        assert_eq!(a.cell, b.cell);
+        assert_eq!(a.acc, b.acc);
+        assert!(a.cell.len() > 1000);
     }
 
     #[test]

@@ -294,15 +294,17 @@ impl Default for RoverSessionConfig {
     }
 }
 
+/// Checks one integer setting of a session config; the error names it and its range.
+fn in_range(name: &str, v: u64, lo: u64, hi: u64) -> Result<(), SessionError> {
+    if v < lo || v > hi {
+        Err(SessionError::Config(format!("{name} = {v} must be in {lo}..={hi}")))
+    } else {
+        Ok(())
+    }
+}
+
 impl RoverSessionConfig {
     pub fn validate(&self) -> Result<(), SessionError> {
-        let in_range = |name: &str, v: u64, lo: u64, hi: u64| {
-            if v < lo || v > hi {
-                Err(SessionError::Config(format!("{name} = {v} must be in {lo}..={hi}")))
-            } else {
-                Ok(())
-            }
-        };
         in_range("command_timeout_ms", self.command_timeout_ms, 20, 5000)?;
         in_range("max_command_ttl_ms", self.max_command_ttl_ms, self.command_timeout_ms, 10_000)?;
         in_range("camera_stall_ms", self.camera_stall_ms, 50, 60_000)?;
@@ -841,13 +843,6 @@ impl Default for StationSessionConfig {
 
 impl StationSessionConfig {
     pub fn validate(&self) -> Result<(), SessionError> {
-        let in_range = |name: &str, v: u64, lo: u64, hi: u64| {
-            if v < lo || v > hi {
-                Err(SessionError::Config(format!("{name} = {v} must be in {lo}..={hi}")))
-            } else {
-                Ok(())
-            }
-        };
         // 20 Hz is the floor the rover's 250 ms watchdog is designed around.
         in_range("command_interval_ms", self.command_interval_ms, 5, 50)?;
         in_range("command_ttl_ms", self.command_ttl_ms, self.command_interval_ms, 5000)?;

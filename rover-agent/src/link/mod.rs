@@ -22,7 +22,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use bytes::Bytes;
 use protocol::messages::{
     CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
 };
@@ -33,7 +32,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::drive::{ApplyInfo, DriveBackend};
-use edge::MonotonicClock;
+use edge::{MonotonicClock, Record, RecordStream, StreamEnd};
 use crate::source::{Frame, FrameSource, SourceError};
 
 pub mod edge;
@@ -280,8 +279,7 @@ enum LinkEvent {
 struct Dialed {
     conn: quinn::Connection,
     send: quinn::SendStream,
-    recv: quinn::RecvStream,
-    reader: wire::FrameReader,
+    control: RecordStream,
     reply: HelloReply,
 }
 
@@ -293,22 +291,17 @@ async fn dial(
     hello: Hello,
 ) -> Result<Dialed, String> {
     let conn = endpoint.connect_with(cfg, addr, &server_name).map_err(|e| e.to_string())?.await.map_err(|e| e.to_string())?;
-    let (mut send, mut recv) = conn.open_bi().await.map_err(|e| e.to_string())?;
+    let (mut send, recv) = conn.open_bi().await.map_err(|e| e.to_string())?;
     let hello = wire::encode_rover(&RoverMessage::Hello(hello)).map_err(|e| e.to_string())?;
     send.write_all(&wire::length_prefixed(&hello)).await.map_err(|e| e.to_string())?;
-    let mut reader = wire::FrameReader::new();
-    let mut buf = [0u8; 4096];
-    loop {
-        if let Some(rec) = reader.next_record().map_err(|e| e.to_string())? {
-            return match wire::decode_station(&rec).map_err(|e| e.to_string())? {
-                StationMessage::HelloReply(reply) => Ok(Dialed { conn, send, recv, reader, reply }),
-                _ => Err("station's first message is not a HelloReply".into()),
-            };
-        }
-        match recv.read(&mut buf).await.map_err(|e| e.to_string())? {
-            Some(n) => reader.push(&buf[..n]),
-            None => return Err("station closed the control stream before replying".into()),
-        }
+    let mut control = RecordStream::new(recv);
+    let rec = control.next_record().await.map_err(|e| match e {
+        StreamEnd::Finished => "station closed the control stream before replying".to_string(),
+        e => e.to_string(),
+    })?;
+    match wire::decode_station(&rec).map_err(|e| e.to_string())? {
+        StationMessage::HelloReply(reply) => Ok(Dialed { conn, send, control, reply }),
+        _ => Err("station's first message is not a HelloReply".into()),
     }
 }
 
@@ -327,10 +320,7 @@ struct Live {
 impl Live {
     fn send(&self, msg: &RoverMessage, prefer_datagram: bool) {
         let Ok(bytes) = wire::encode_rover(msg) else { return };
-        if prefer_datagram && self.conn.max_datagram_size().is_some_and(|m| m >= bytes.len()) && self.conn.send_datagram(Bytes::from(bytes.clone())).is_ok() {
-            return;
-        }
-        let _ = self.ctl_tx.try_send(bytes);
+        edge::send_datagram_or_control(&self.conn, &self.ctl_tx, bytes, prefer_datagram);
     }
     fn close(self, why: &str) {
         self.conn.close(0u32.into(), why.as_bytes());
@@ -341,50 +331,18 @@ impl Live {
 }
 
 fn start_live(d: Dialed, generation: u64, codec: CodecId, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) -> Live {
-    let Dialed { conn, mut send, mut recv, mut reader, .. } = d;
-    let (ctl_tx, mut ctl_rx) = mpsc::channel::<Vec<u8>>(64);
-    let writer = tokio::spawn(async move {
-        while let Some(b) = ctl_rx.recv().await {
-            if send.write_all(&wire::length_prefixed(&b)).await.is_err() {
-                return;
-            }
-        }
+    let Dialed { conn, send, control, .. } = d;
+    let (ctl_tx, writer) = edge::spawn_control_writer(send);
+    let reader_task = edge::spawn_record_reader(control, wire::decode_station, ev_tx.clone(), move |r| {
+        let ev = match r {
+            Record::Message(m) => LinkEvent::Station(m),
+            Record::Malformed(e) => LinkEvent::Malformed(format!("control stream: {e}")),
+            Record::End(StreamEnd::Framing(e)) => LinkEvent::Closed(format!("control stream framing: {e}")),
+            Record::End(StreamEnd::Finished) => LinkEvent::Closed("station ended the control stream".into()),
+            Record::End(StreamEnd::Read(e)) => LinkEvent::Closed(e.to_string()),
+        };
+        Some((generation, ev))
     });
-    let reader_task = {
-        let tx = ev_tx.clone();
-        tokio::spawn(async move {
-            let mut buf = vec![0u8; 8192];
-            loop {
-                loop {
-                    match reader.next_record() {
-                        Ok(Some(rec)) => {
-                            let ev = match wire::decode_station(&rec) {
-                                Ok(m) => LinkEvent::Station(m),
-                                Err(e) => LinkEvent::Malformed(format!("control stream: {e}")),
-                            };
-                            let _ = tx.send((generation, ev));
-                        }
-                        Ok(None) => break,
-                        Err(e) => {
-                            let _ = tx.send((generation, LinkEvent::Closed(format!("control stream framing: {e}"))));
-                            return;
-                        }
-                    }
-                }
-                match recv.read(&mut buf).await {
-                    Ok(Some(n)) => reader.push(&buf[..n]),
-                    Ok(None) => {
-                        let _ = tx.send((generation, LinkEvent::Closed("station ended the control stream".into())));
-                        return;
-                    }
-                    Err(e) => {
-                        let _ = tx.send((generation, LinkEvent::Closed(e.to_string())));
-                        return;
-                    }
-                }
-            }
-        })
-    };
     let datagrams = {
         let tx = ev_tx.clone();
         let conn = conn.clone();
