@@ -146,7 +146,14 @@ pub fn ransac_plane(points: &[[f32; 3]], params: &RansacParams) -> Result<PlaneF
     let mut inliers = Vec::new();
     soa.select_within(&model, thr, &mut inliers);
     if params.refine && inliers.len() >= 3 {
-        if let Some(refined) = refit(points, &inliers, model) {
+        // The least-squares refit may tilt out of the prior (facing a wall, the
+        // inliers of a barely-valid plane include a strip of the wall): keep the
+        // sampled model then, so a wall is never returned as the ground.
+        let refined = refit(points, &inliers, model).filter(|r| match axis {
+            Some(a) => (r[0] * a[0] + r[1] * a[1] + r[2] * a[2]).abs() >= cos_tilt,
+            None => true,
+        });
+        if let Some(refined) = refined {
             model = refined;
             soa.select_within(&model, thr, &mut inliers);
         }
@@ -330,6 +337,33 @@ mod tests {
         let floor = ransac_plane(&pts, &RansacParams::default()).unwrap();
         assert!(floor.coefficients[2].abs() > 0.99, "{:?}", floor.coefficients);
         assert_eq!(floor.inliers.len(), 1600);
+    }
+
+    #[test]
+    fn refit_never_leaves_the_prior() {
+        // Facing a wall with a little floor in front of it (the rover's view up
+        // close): whatever the draw, the returned plane keeps within the prior.
+        let mut pts = Vec::new();
+        for i in 0..80 {
+            for j in 0..60 {
+                pts.push([1.0, -0.8 + i as f32 * 0.02, j as f32 * 0.02]);
+            }
+        }
+        for i in 0..15 {
+            for j in 0..40 {
+                pts.push([0.9 - i as f32 * 0.02, -0.4 + j as f32 * 0.02, 0.0]);
+            }
+        }
+        let cos_tilt = RansacParams::default().max_tilt_deg.to_radians().cos();
+        let mut found = 0;
+        for seed in 0..40 {
+            // No plane at all is a fine answer (no ground seen); a tilted one is not.
+            if let Ok(fit) = ransac_plane(&pts, &RansacParams { seed, distance: 0.05, ..Default::default() }) {
+                assert!(fit.coefficients[2].abs() >= cos_tilt, "seed {seed}: {:?}", fit.coefficients);
+                found += 1;
+            }
+        }
+        assert!(found >= 20, "the floor was found on only {found} of 40 seeds");
     }
 
     #[test]
