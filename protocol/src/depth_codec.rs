@@ -1359,7 +1359,7 @@ mod lossless {
         let mut x = [RANS_L; LANES];
         let sym = |k: usize| &syms[ss[k] as usize & (32 * SYMBOLS - 1)];
         let mut k = ss.len();
-        while k % LANES != 0 {
+        while !k.is_multiple_of(LANES) {
             k -= 1;
             sym(k).put(&mut x[k % LANES], words);
         }
