@@ -412,12 +412,15 @@ pub fn decimate(img: &DepthImage, intr: &Intrinsics, n: u32) -> (DepthImage, Int
 
 /// Lossless coder of 16-bit images where 0 means "no value".
 ///
-/// Payload ([`encode_packed`]): `packed:u8 | [value table] | bits_len:u32 | bits | tables | rans`.
+/// Payload ([`encode_packed`]): `packed:u8 | [value table] | mask_len:u32 | mask |
+/// bits_len:u32 | pad:u8 | bits | tables | rans`.
 /// - value table (when packed): the sorted distinct values, as varint deltas;
 ///   the image is then coded as indices into it (histogram packing).
-/// - `bits`: MSB-first bit stream: the hole mask as alternating
-///   valid/hole run lengths (adaptive Golomb-Rice), then, per valid pixel in
-///   raster order, the escape and low bits of its residual.
+/// - `mask`: MSB-first bit stream of the hole mask as alternating valid/hole
+///   run lengths (adaptive Golomb-Rice).
+/// - `bits`: MSB-first bit stream, after `pad` (< 8) zero bits: per valid pixel
+///   in raster order, the escape code (Exp-Golomb) and low bits of its residual.
+///   The encoder writes it back to front, in its one pass over the symbols.
 /// - `tables`: per context, the low-bit shift and the rANS frequencies (varints).
 /// - `rans`: four interleaved rANS states (u64 each, 12-bit probabilities,
 ///   states in [2^20, 2^52)), then the 32-bit little-endian renormalisation
@@ -436,7 +439,9 @@ pub fn decimate(img: &DepthImage, intr: &Intrinsics, n: u32) -> (DepthImage, Int
 /// take each row's contexts from the row above in a pass the compiler
 /// vectorizes, and keep four rANS states in flight; the decoding table is
 /// indexed by context and slot and gives the symbol's frequency, offset and
-/// (when there are no low bits) residual in one load.
+/// (when there are no low bits) residual in one load. The hot loops are also
+/// compiled for x86-64-v3 (AVX2, BMI2) and picked at run time; there the
+/// decoder keeps MED's serial chain in SSE4.1 registers.
 mod lossless {
     use super::CodecError;
 
@@ -488,7 +493,7 @@ mod lossless {
         ms: Vec<u32>,
         cs: Vec<u8>,
         hist: Vec<[[u32; 4]; HIST]>,
-        ss: Vec<u16>,
+        body: Vec<u32>,
         words: Vec<u32>,
         bits: Vec<u8>,
     }
@@ -652,13 +657,6 @@ mod lossless {
                 self.put(1, LIMIT + 1);
                 self.put(m, raw);
             }
-        }
-        /// Exp-Golomb (order 0) code of `v` (< 2^31).
-        #[inline(always)]
-        fn exp_golomb(&mut self, v: u32) {
-            let n = 32 - (v + 1).leading_zeros();
-            self.put(0, n - 1);
-            self.put(v + 1, n);
         }
         fn finish(mut self) -> Vec<u8> {
             while self.n >= 8 {
@@ -1057,12 +1055,13 @@ mod lossless {
                 cmpl,
             }
         }
-        /// Renormalises `x` into `words` if needed, then codes the symbol.
+        /// Renormalises `x` into `words[*p]` if needed, then codes the symbol.
         #[inline(always)]
-        fn put(&self, x: &mut u64, words: &mut Vec<u32>) {
+        fn put(&self, x: &mut u64, words: &mut [u32], p: &mut usize) {
             let mut v = *x;
             if v >= self.x_max {
-                words.push(v as u32);
+                words[*p] = v as u32;
+                *p += 1;
                 v >>= 32;
             }
             // x' = (x / f) · 2^PROB_BITS + x mod f + start, with the division by a reciprocal.
@@ -1251,14 +1250,15 @@ mod lossless {
                 let mut from = y * w;
                 while let Some((x0, x1)) = next_run(&s.runs, &mut j, &mut from, y * w + w, y * w) {
                     let (pred, ctx) = first_prediction(up, x0, last);
-                    ms[k] = zigzag(cur[x0] as i32 - pred);
-                    cs[k] = ctx as u8;
-                    let (k0, k1) = (k + 1, k + x1 - x0);
-                    ms[k0..k1].copy_from_slice(&mrow[x0 + 1..x1]);
-                    cs[k0..k1].copy_from_slice(&crow[x0 + 1..x1]);
+                    mrow[x0] = zigzag(cur[x0] as i32 - pred);
+                    crow[x0] = ctx as u8;
+                    let k1 = k + x1 - x0;
+                    let ins = mrow[x0..x1].iter().zip(&crow[x0..x1]);
+                    let outs = ms[k..k1].iter_mut().zip(&mut cs[k..k1]);
                     // Four interleaved copies of each bin: runs of equal residuals
                     // would otherwise wait on each other's increments.
-                    for (i, (&m, &c)) in ms[k..k1].iter().zip(&cs[k..k1]).enumerate() {
+                    for (i, ((&m, &c), (mo, co))) in ins.zip(outs).enumerate() {
+                        (*mo, *co) = (m, c);
                         let h = &mut hist[c as usize];
                         let bin = if m < EXACT as u32 {
                             m as usize
@@ -1315,33 +1315,92 @@ mod lossless {
                 acc += freq[c][s];
             }
         }
-        // Pass 2: escapes and low bits, in decoding order (nothing to write when
-        // no context shifts and none escapes, the common case for real depth).
-        // Each symbol's index into `syms`.
+        let mask = bw.finish();
+        out.extend_from_slice(&(mask.len() as u32).to_le_bytes());
+        out.extend_from_slice(&mask);
+        s.bits = mask;
+        // Pass 2, backwards over the symbols (so the decoder reads forwards): rANS,
+        // symbol k on state k mod LANES so consecutive symbols' arithmetic overlaps
+        // in the CPU, and the escapes and low bits, prepended to the body bit
+        // stream (nothing to write when no context shifts and none escapes, the
+        // common case for real depth).
         let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || counts[c][ESC as usize] > 0);
-        s.ss.clear();
-        s.ss.resize(ms.len(), 0);
-        if any_bits {
-            for ((&m, &c), o) in ms.iter().zip(cs).zip(&mut s.ss) {
-                let sh = shift[c as usize & 31];
-                let q = m >> sh;
-                if q >= ESC {
-                    bw.exp_golomb(q - ESC);
+        // Both outputs grow ahead in chunks, so the loop writes by index (and
+        // keeps its positions in registers).
+        let (words, body) = (&mut s.words, &mut s.body);
+        words.clear();
+        body.clear();
+        let (mut pw, mut pb) = (0usize, 0usize);
+        macro_rules! room {
+            () => {
+                // A symbol adds at most one word to each (≤ 49 body bits: two).
+                if words.len() < pw + LANES {
+                    words.resize(pw + 4096, 0);
                 }
-                bw.put(m & ((1 << sh) - 1), sh);
-                *o = (c as u16) << 4 | q.min(ESC) as u16;
-            }
-        } else {
-            // Every residual is a symbol (< ESC).
-            for ((&m, &c), o) in ms.iter().zip(cs).zip(&mut s.ss) {
-                *o = (c as u16) << 4 | m as u16;
-            }
+                if body.len() < pb + 2 * LANES {
+                    body.resize(pb + 4096, 0);
+                }
+            };
         }
-        let ss = &s.ss[..];
-        let bits = bw.finish();
-        out.extend_from_slice(&(bits.len() as u32).to_le_bytes());
-        out.extend_from_slice(&bits);
-        s.bits = bits;
+        // The body's first `nb` bits not yet in `body`, in the low bits of `acc`.
+        let (mut acc, mut nb) = (0u64, 0u32);
+        macro_rules! prepend {
+            ($v:expr, $len:expr) => {{
+                acc |= ($v as u64) << nb;
+                nb += $len;
+                if nb >= 32 {
+                    body[pb] = acc as u32;
+                    pb += 1;
+                    acc >>= 32;
+                    nb -= 32;
+                }
+            }};
+        }
+        macro_rules! code {
+            ($k:expr, $x:expr) => {{
+                let k = $k;
+                let (m, c) = (ms[k], cs[k] as usize & 31);
+                let sh = shift[c];
+                let q = m >> sh;
+                if any_bits {
+                    // Decoding order: escape code, then low bits; prepended in reverse.
+                    prepend!(m & ((1 << sh) - 1), sh);
+                    if q >= ESC {
+                        let v = q - ESC + 1;
+                        let len = 32 - v.leading_zeros();
+                        prepend!(v, len);
+                        prepend!(0, len - 1);
+                    }
+                }
+                syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words, &mut pw);
+            }};
+        }
+        let mut x = [RANS_L; LANES];
+        let mut k = ms.len();
+        room!();
+        while !k.is_multiple_of(LANES) {
+            k -= 1;
+            code!(k, x[k % LANES]);
+        }
+        let [mut x0, mut x1, mut x2, mut x3] = x;
+        while k > 0 {
+            k -= LANES;
+            room!();
+            code!(k + 3, x3);
+            code!(k + 2, x2);
+            code!(k + 1, x1);
+            code!(k, x0);
+        }
+        words.truncate(pw);
+        body.truncate(pb);
+        // Body: its length, the zero bits padding its front to whole bytes, then the bits.
+        let front = nb.div_ceil(8);
+        out.extend_from_slice(&(front + 4 * body.len() as u32).to_le_bytes());
+        out.push((8 * front - nb) as u8);
+        out.extend_from_slice(&acc.to_be_bytes()[8 - front as usize..]);
+        for wd in body.iter().rev() {
+            out.extend_from_slice(&wd.to_be_bytes());
+        }
         for c in 0..CONTEXTS {
             if !used[c] {
                 out.push(0xff);
@@ -1351,25 +1410,6 @@ mod lossless {
             for &f in &freq[c] {
                 put_varint(out, f);
             }
-        }
-        // Pass 3: rANS, backwards, so the decoder reads forwards. Symbol k goes to
-        // state k mod LANES, so consecutive symbols' arithmetic overlaps in the CPU.
-        let words = &mut s.words;
-        words.clear();
-        let mut x = [RANS_L; LANES];
-        let sym = |k: usize| &syms[ss[k] as usize & (32 * SYMBOLS - 1)];
-        let mut k = ss.len();
-        while !k.is_multiple_of(LANES) {
-            k -= 1;
-            sym(k).put(&mut x[k % LANES], words);
-        }
-        let [mut x0, mut x1, mut x2, mut x3] = x;
-        while k > 0 {
-            k -= LANES;
-            sym(k + 3).put(&mut x3, words);
-            sym(k + 2).put(&mut x2, words);
-            sym(k + 1).put(&mut x1, words);
-            sym(k).put(&mut x0, words);
         }
         for st in [x0, x1, x2, x3] {
             out.extend_from_slice(&st.to_le_bytes());
@@ -1392,15 +1432,34 @@ mod lossless {
         if data.len() < 4 {
             return Err(CodecError::Truncated("lossless header"));
         }
-        let bits_len = u32::from_le_bytes(data[..4].try_into().unwrap()) as usize;
-        let bits = data
+        let mask_len = u32::from_le_bytes(data[..4].try_into().unwrap()) as usize;
+        let mask = data
             .get(4..)
-            .and_then(|d| d.get(..bits_len))
+            .and_then(|d| d.get(..mask_len))
+            .ok_or(CodecError::Truncated("lossless hole mask"))?;
+        let mut mr = BitReader::new(mask);
+        read_mask(&mut mr, n, &mut s.runs)?;
+        if mr.pos().div_ceil(8) as usize != mask.len() {
+            return Err(CodecError::Corrupt("hole mask longer than its content"));
+        }
+        let mut pos = 4 + mask_len;
+        let head = data
+            .get(pos..pos + 5)
+            .ok_or(CodecError::Truncated("lossless bit stream header"))?;
+        let body_len = u32::from_le_bytes(head[..4].try_into().unwrap()) as usize;
+        let pad = head[4] as u32;
+        pos += 5;
+        let bits = data
+            .get(pos..)
+            .and_then(|d| d.get(..body_len))
             .ok_or(CodecError::Truncated("lossless bit stream"))?;
+        if pad > 7 || (bits.is_empty() && pad > 0) {
+            return Err(CodecError::Corrupt("bit stream padding out of range"));
+        }
         let mut br = BitReader::new(bits);
-        read_mask(&mut br, n, &mut s.runs)?;
+        br.skip(pad);
+        pos += body_len;
         // Tables.
-        let mut pos = 4 + bits_len;
         let mut shift = [0u32; 32];
         let mut freq = [[0u32; SYMBOLS]; CONTEXTS];
         let mut used = [false; CONTEXTS];
@@ -1495,7 +1554,7 @@ mod lossless {
         if br.overrun() {
             return Err(CodecError::Truncated("bit stream ends early"));
         }
-        if br.pos().div_ceil(8) as usize != bits.len() {
+        if br.pos() != bits.len() as u64 * 8 {
             return Err(CodecError::Corrupt("bit stream longer than its content"));
         }
         if d.x.iter().any(|&st| st != RANS_L) {
@@ -1600,7 +1659,7 @@ mod lossless {
                 let cur = &mut rest[..w];
                 let up: &[u16] = if y == 0 { self.zero } else { &done[(y - 1) * w..] };
                 row.fill(up);
-                let mut bad = false;
+                let mut valid = 0usize;
                 let mut from = y * w;
                 while let Some((xs, xe)) = next_run(runs, &mut j, &mut from, y * w + w, y * w) {
                     let (pred, ctx) = first_prediction(up, xs, last);
@@ -1628,9 +1687,7 @@ mod lossless {
                             a = _mm_cvtsi128_si32(av);
                         }
                         last = a;
-                        bad |= cur[xs..xe]
-                            .iter()
-                            .fold(false, |bad, &v| bad | (v == 0) | (v as u32 > max));
+                        valid += xe - xs;
                         continue;
                     }
                     for (o, t) in it {
@@ -1639,11 +1696,13 @@ mod lossless {
                         *o = a as u16;
                     }
                     last = a;
-                    bad |= cur[xs..xe]
-                        .iter()
-                        .fold(false, |bad, &v| bad | (v == 0) | (v as u32 > max));
+                    valid += xe - xs;
                 }
-                if bad {
+                // Every valid pixel in 1..=max: the row's zeros are its holes.
+                let (zeros, over) = cur
+                    .iter()
+                    .fold((0usize, false), |(z, o), &v| (z + (v == 0) as usize, o | (v as u32 > max)));
+                if over || zeros != w - valid {
                     return Err(CodecError::Corrupt("decoded depth out of range"));
                 }
                 if BITS && br.overrun() {

@@ -833,7 +833,7 @@ impl Default for StationSessionConfig {
             command_timeout_ms: 250,
             frame_fresh_ms: 500,
             stale_stop_ms: 2000,
-            max_frame_age_ms: 1000,
+            max_frame_age_ms: 150,
             ping_interval_ms: 250,
             max_malformed_per_s: 50,
             codecs: vec![CodecId::DepthLossless, CodecId::DepthSensorPrecision, CodecId::Raw16],
