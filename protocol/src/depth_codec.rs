@@ -1055,13 +1055,12 @@ mod lossless {
                 cmpl,
             }
         }
-        /// Renormalises `x` into `words[*p]` if needed, then codes the symbol.
+        /// Renormalises `x` into `words` if needed, then codes the symbol.
         #[inline(always)]
-        fn put(&self, x: &mut u64, words: &mut [u32], p: &mut usize) {
+        fn put(&self, x: &mut u64, words: &mut Vec<u32>) {
             let mut v = *x;
             if v >= self.x_max {
-                words[*p] = v as u32;
-                *p += 1;
+                words.push(v as u32);
                 v >>= 32;
             }
             // x' = (x / f) · 2^PROB_BITS + x mod f + start, with the division by a reciprocal.
@@ -1325,23 +1324,9 @@ mod lossless {
         // stream (nothing to write when no context shifts and none escapes, the
         // common case for real depth).
         let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || counts[c][ESC as usize] > 0);
-        // Both outputs grow ahead in chunks, so the loop writes by index (and
-        // keeps its positions in registers).
         let (words, body) = (&mut s.words, &mut s.body);
         words.clear();
         body.clear();
-        let (mut pw, mut pb) = (0usize, 0usize);
-        macro_rules! room {
-            () => {
-                // A symbol adds at most one word to each (≤ 49 body bits: two).
-                if words.len() < pw + LANES {
-                    words.resize(pw + 4096, 0);
-                }
-                if body.len() < pb + 2 * LANES {
-                    body.resize(pb + 4096, 0);
-                }
-            };
-        }
         // The body's first `nb` bits not yet in `body`, in the low bits of `acc`.
         let (mut acc, mut nb) = (0u64, 0u32);
         macro_rules! prepend {
@@ -1349,17 +1334,15 @@ mod lossless {
                 acc |= ($v as u64) << nb;
                 nb += $len;
                 if nb >= 32 {
-                    body[pb] = acc as u32;
-                    pb += 1;
+                    body.push(acc as u32);
                     acc >>= 32;
                     nb -= 32;
                 }
             }};
         }
         macro_rules! code {
-            ($k:expr, $x:expr) => {{
-                let k = $k;
-                let (m, c) = (ms[k], cs[k] as usize & 31);
+            ($m:expr, $c:expr, $x:expr) => {{
+                let (m, c) = ($m, $c as usize & 31);
                 let sh = shift[c];
                 let q = m >> sh;
                 if any_bits {
@@ -1372,27 +1355,23 @@ mod lossless {
                         prepend!(0, len - 1);
                     }
                 }
-                syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words, &mut pw);
+                syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words);
             }};
         }
         let mut x = [RANS_L; LANES];
-        let mut k = ms.len();
-        room!();
-        while !k.is_multiple_of(LANES) {
-            k -= 1;
-            code!(k, x[k % LANES]);
+        // The last len mod LANES symbols first, then whole groups (symbol k on state k mod LANES).
+        let whole = ms.len() - ms.len() % LANES;
+        for (i, (&m, &c)) in ms[whole..].iter().zip(&cs[whole..]).enumerate().rev() {
+            code!(m, c, x[i % LANES]);
         }
         let [mut x0, mut x1, mut x2, mut x3] = x;
-        while k > 0 {
-            k -= LANES;
-            room!();
-            code!(k + 3, x3);
-            code!(k + 2, x2);
-            code!(k + 1, x1);
-            code!(k, x0);
+        let groups = ms[..whole].chunks_exact(LANES).zip(cs[..whole].chunks_exact(LANES));
+        for (m, c) in groups.rev() {
+            code!(m[3], c[3], x3);
+            code!(m[2], c[2], x2);
+            code!(m[1], c[1], x1);
+            code!(m[0], c[0], x0);
         }
-        words.truncate(pw);
-        body.truncate(pb);
         // Body: its length, the zero bits padding its front to whole bytes, then the bits.
         let front = nb.div_ceil(8);
         out.extend_from_slice(&(front + 4 * body.len() as u32).to_le_bytes());
@@ -1621,7 +1600,10 @@ mod lossless {
             let mut br = *bits;
             let w = self.w;
             let h = self.out.len() / w;
-            let (tab, shift, rans, max, runs) = (self.tab, self.shift, self.rans, self.max, self.runs);
+            let (rans, max, runs) = (self.rans, self.max, self.runs);
+            // Fixed sizes: constant bounds checks, and the shifts on the stack.
+            let tab: &[u32; CONTEXTS << PROB_BITS] = self.tab.try_into().unwrap();
+            let shift: [u32; 32] = *self.shift;
             let mut rp = self.rp;
             let [mut x0, mut x1, mut x2, mut x3] = self.x;
             let (mut last, mut j) = (0i32, 0usize);
