@@ -146,6 +146,56 @@ fn hostile_peers_change_nothing() {
     });
 }
 
+/// A paired peer whose Hello carries a huge, quote-filled rover id (its quoted
+/// form no longer fits a control message) is refused cleanly, and its
+/// connection slot is freed: after more such peers than `max_rovers`, a good
+/// rover still connects and drives.
+#[test]
+fn oversized_rover_id_is_refused_and_frees_its_slot() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = pair_in(dir.path(), "rover-1");
+    let evil = pair_in(dir.path(), "evil");
+    let log = dir.path().join("drive.jsonl");
+    rt().block_on(async {
+        let mut sc = station_config(&good);
+        sc.max_rovers = 2;
+        let server = Server::start(sc, decode_factory(Duration::ZERO)).await.unwrap();
+        let addr = server.local_addr();
+        for round in 0..4u64 {
+            let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(&evil.rover).unwrap(), &Default::default()).unwrap();
+            let ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
+            let conn = ep.connect_with(ccfg, addr, "station").unwrap().await.unwrap_or_else(|e| panic!("round {round}: a paired client was refused ({e}): a slot leaked"));
+            let (mut send, recv) = conn.open_bi().await.unwrap();
+            let hello = protocol::messages::Hello {
+                protocol_version: protocol::messages::PROTOCOL_VERSION,
+                rover_id: "\"".repeat(40_000),
+                camera_model: "x".into(),
+                intrinsics: protocol::camera::Intrinsics::from_fov(424, 240, 1.5, 1.0),
+                extrinsics: Default::default(),
+                depth_unit_m: 0.001,
+                codecs: vec![protocol::messages::CodecId::Raw16],
+            };
+            let b = protocol::wire::encode_rover(&RoverMessage::Hello(hello)).unwrap();
+            send.write_all(&protocol::wire::length_prefixed(&b)).await.unwrap();
+            // The station refuses it (and must free the slot: a panicking connection
+            // task used to leak it, and after max_rovers of them every rover was refused).
+            let refused = |n| server.stats().refused.load(Ordering::Relaxed) > n;
+            let t0 = std::time::Instant::now();
+            while !refused(round) && t0.elapsed() < Duration::from_secs(3) {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            drop(recv);
+            conn.close(0u32.into(), b"done");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let s = run_for(agent_config(&good, "rover-1", addr), &log, Duration::from_millis(1500)).await;
+        assert_eq!(s.connections, 1, "good rover refused after oversized hellos: {s:?}");
+        assert!(server.stats().refused.load(Ordering::Relaxed) >= 4, "oversized hellos not refused");
+        server.shutdown().await;
+    });
+    assert!(log_lines(&log).iter().any(|l| l.state == Some(DriveState::Driving)), "good rover never drove");
+}
+
 /// Connects with a paired identity, floods malformed input; true if any command came back.
 async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, valid_hello: bool, seed: u64) -> bool {
     let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(files).unwrap(), &Default::default()).unwrap();

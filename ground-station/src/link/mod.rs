@@ -262,14 +262,32 @@ async fn accept_loop(endpoint: quinn::Endpoint, shared: Arc<Shared>, mut stop: w
         let stop = stop.clone();
         tokio::spawn(async move {
             shared.active.fetch_add(1, Ordering::Relaxed);
+            // Released on drop, so even a panicking connection task frees its slot.
+            let _slot = ActiveSlot(&shared.active);
             let r = handle_connection(incoming, &shared, stop).await;
-            shared.active.fetch_sub(1, Ordering::Relaxed);
             match r {
                 Ok(()) => {}
                 Err(Refusal(reason)) => refuse(&shared, remote, reason),
             }
         });
     }
+}
+
+/// One connection's share of `max_rovers`, given back when dropped.
+struct ActiveSlot<'a>(&'a AtomicU64);
+
+impl Drop for ActiveSlot<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// Peer-supplied text quoted in a refusal is cut to this many characters, so a
+/// hostile Hello cannot inflate the HelloReply past the message size limit.
+const QUOTE_MAX_CHARS: usize = 64;
+
+fn clip(s: &str) -> String {
+    s.chars().take(QUOTE_MAX_CHARS).collect()
 }
 
 fn refuse(shared: &Shared, remote: SocketAddr, reason: String) {
@@ -289,7 +307,7 @@ fn cert_names_rover(conn: &quinn::Connection, rover_id: &str) -> Result<(), Stri
         .ok_or("no client certificate")?;
     let leaf = certs.first().ok_or("empty client certificate chain")?;
     let ee = webpki::EndEntityCert::try_from(leaf).map_err(|e| format!("client certificate: {e}"))?;
-    let name = rustls::pki_types::ServerName::try_from(rover_id).map_err(|_| format!("rover id {rover_id:?} is not a DNS name"))?;
+    let name = rustls::pki_types::ServerName::try_from(rover_id).map_err(|_| format!("rover id {:?} is not a DNS name", clip(rover_id)))?;
     ee.verify_is_valid_for_subject_name(&name)
         .map_err(|_| format!("client certificate is not issued to rover {rover_id:?}"))
 }
@@ -349,14 +367,15 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
     if let HelloReply::Accepted { station_id, .. } = &mut reply {
         station_id.clone_from(&shared.config.station_id);
     }
-    let reply_bytes = wire::encode_station(&StationMessage::HelloReply(reply.clone())).expect("small message");
+    let reply_bytes = wire::encode_station(&StationMessage::HelloReply(reply.clone()))
+        .map_err(|e| Refusal(format!("hello from {:?}: reply not encodable: {e}", clip(&hello.rover_id))))?;
     let _ = send.write_all(&wire::length_prefixed(&reply_bytes)).await;
     if let HelloReply::Rejected { reason } = reply {
         let _ = send.finish();
         // Give the reply a moment to reach the rover before closing.
         tokio::time::sleep(Duration::from_millis(100)).await;
         conn.close(3u32.into(), b"rejected");
-        return Err(Refusal(format!("hello from {:?}: {reason}", hello.rover_id)));
+        return Err(Refusal(format!("hello from {:?}: {reason}", clip(&hello.rover_id))));
     }
     let rover_id = hello.rover_id.clone();
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
@@ -397,7 +416,10 @@ async fn run_connection(
     let frames = {
         let tx = in_tx.clone();
         let conn = conn.clone();
-        let read_timeout = Duration::from_millis(shared.config.session.max_frame_age_ms);
+        // A stream that is still arriving this long after it opened is abandoned; a
+        // frame that completes but is older than max_frame_age_ms is skipped by
+        // the session, so this only bounds resources, never freshness.
+        let read_timeout = Duration::from_millis(shared.config.session.max_frame_age_ms.max(1000));
         tokio::spawn(async move {
             while let Ok(mut s) = conn.accept_uni().await {
                 let tx = tx.clone();

@@ -103,7 +103,8 @@ impl ClockSync {
         if rtt > CLOCK_MAX_RTT_US {
             return Err(SessionError::BadPong("round trip too long to be useful"));
         }
-        let offset = pong.reply_us as i64 - (pong.ping_sent_us + rtt / 2) as i64;
+        // i128: a hostile peer's reply_us may be anything; clamp rather than overflow.
+        let offset = (pong.reply_us as i128 - (pong.ping_sent_us + rtt / 2) as i128).clamp(i64::MIN as i128, i64::MAX as i128) as i64;
         self.samples.push_back((rtt, offset));
         if self.samples.len() > CLOCK_WINDOW {
             self.samples.pop_front();
@@ -689,14 +690,14 @@ impl RoverSession {
 
     /// True if a frame may start now: connected, nothing in flight, rate cap respected.
     /// The I/O layer keeps only the newest frame in its slot; whatever it replaced
-    /// before this returns true is dropped (see [`Self::on_frame_dropped`]).
+    /// before this returns true is dropped (see [`Self::on_frames_dropped`]).
     pub fn can_send_frame(&self, now_us: u64) -> bool {
         self.state == RoverLinkState::Connected && self.in_flight.is_none() && now_us >= self.next_send_at_us
     }
 
     /// A frame not yet sent was replaced by a newer one.
-    pub fn on_frame_dropped(&mut self) {
-        self.stats.frames_dropped += 1;
+    pub fn on_frames_dropped(&mut self, n: u64) {
+        self.stats.frames_dropped = self.stats.frames_dropped.saturating_add(n);
     }
 
     /// The I/O layer starts sending frame `sequence`, captured at `capture_us`.
@@ -1125,6 +1126,18 @@ mod tests {
         assert_eq!(c.offset_us(), Some(5_000_000));
         assert_eq!(c.to_peer(1_000), Some(5_001_000));
         assert_eq!(c.to_local(5_001_000), Some(1_000));
+    }
+
+    #[test]
+    fn hostile_pong_times_do_not_overflow() {
+        // A peer may put any reply time in a Pong that echoes our ping.
+        for reply_us in [u64::MAX, 1 << 63, 0] {
+            let mut c = ClockSync::new(100 * MS, 0);
+            let p = c.poll_ping(10 * MS).unwrap();
+            c.on_pong(answer_ping(p, reply_us), 20 * MS).unwrap();
+            let o = c.offset_us().unwrap();
+            assert!(c.to_local(reply_us).is_some() && c.to_peer(0).is_some(), "offset {o}");
+        }
     }
 
     #[test]

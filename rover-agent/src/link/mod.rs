@@ -560,10 +560,9 @@ pub async fn run_agent(
                 let Some(c) = frame_rx.borrow_and_update().clone() else { continue };
                 session.on_frame_captured(clock.now_us());
                 // Frames the watch slot overwrote before we looked, and the one we replace now.
-                let gap = last_seq.map_or(0, |l| c.frame.sequence.saturating_sub(l + 1));
-                for _ in 0..gap + pending.is_some() as u64 {
-                    session.on_frame_dropped();
-                }
+                // Sequences come from the source (a replayed file may hold anything): saturate.
+                let gap = last_seq.map_or(0, |l| c.frame.sequence.saturating_sub(l.saturating_add(1)));
+                session.on_frames_dropped(gap.saturating_add(pending.is_some() as u64));
                 last_seq = Some(c.frame.sequence);
                 pending = if live.is_some() { Some(c) } else { None };
             }
