@@ -488,10 +488,8 @@ mod lossless {
         idx: Vec<u16>,
         runs: Vec<(u32, u32)>,
         mrow: Vec<u32>,
-        crow: Vec<u8>,
         zero: Vec<u16>,
         ms: Vec<u32>,
-        cs: Vec<u8>,
         hist: Vec<[[u32; 4]; HIST]>,
         body: Vec<u32>,
         words: Vec<u32>,
@@ -568,14 +566,29 @@ mod lossless {
         }
     }
 
-    /// The encoder's residuals and contexts of row `cur` below `up`, for every
-    /// pixel as if its left neighbour were valid (the caller redoes run starts),
-    /// in one pass the compiler vectorizes.
+    /// Bits of a context in a [`pack`]ed residual.
+    const CTX_BITS: u32 = 5;
+
+    /// A mapped residual (< 2^17) and its context (< 2^CTX_BITS) in one word, so
+    /// the encoder's passes load, store and keep live one value per symbol.
     #[inline(always)]
-    fn residual_row(up: &[u16], cur: &[u16], m: &mut Vec<u32>, c: &mut Vec<u8>) {
+    fn pack(m: u32, c: u32) -> u32 {
+        (m << CTX_BITS) | c
+    }
+
+    /// The mapped residual and context of a [`pack`]ed word.
+    #[inline(always)]
+    fn unpack(mc: u32) -> (u32, usize) {
+        (mc >> CTX_BITS, (mc & ((1 << CTX_BITS) - 1)) as usize)
+    }
+
+    /// The encoder's [`pack`]ed residuals and contexts of row `cur` below `up`,
+    /// for every pixel as if its left neighbour were valid (the caller redoes
+    /// run starts), in one pass the compiler vectorizes.
+    #[inline(always)]
+    fn residual_row(up: &[u16], cur: &[u16], mc: &mut Vec<u32>) {
         let w = up.len();
-        m.resize(w, 0);
-        c.resize(w, 0);
+        mc.resize(w, 0);
         if w == 1 {
             return;
         }
@@ -586,15 +599,13 @@ mod lossless {
             .zip(&up[2..])
             .zip(&cur[..n])
             .zip(&cur[1..n + 1]);
-        let outs = m[1..n + 1].iter_mut().zip(&mut c[1..n + 1]);
-        for (((((&uc, &ub), &ud), &a), &v), (mo, co)) in ins.zip(outs) {
+        for (((((&uc, &ub), &ud), &a), &v), o) in ins.zip(&mut mc[1..n + 1]) {
             let t = RowCtx::terms(ub, uc, ud);
-            *mo = zigzag(v as i32 - med(a as i32, t.b, t.bc));
-            *co = (t.off >> PROB_BITS) as u8;
+            *o = pack(zigzag(v as i32 - med(a as i32, t.b, t.bc)), t.off >> PROB_BITS);
         }
         let t = RowCtx::terms(up[w - 1], up[w - 2], 0);
-        m[w - 1] = zigzag(cur[w - 1] as i32 - med(cur[w - 2] as i32, t.b, t.bc));
-        c[w - 1] = (t.off >> PROB_BITS) as u8;
+        let m = zigzag(cur[w - 1] as i32 - med(cur[w - 2] as i32, t.b, t.bc));
+        mc[w - 1] = pack(m, t.off >> PROB_BITS);
     }
 
     /// Running-mean Rice parameter for run lengths.
@@ -803,6 +814,23 @@ mod lossless {
         ((m >> 1) as i32) ^ -((m & 1) as i32)
     }
 
+    /// Bit i set where `chunk[i]` (≤ 64 values) is non-zero: the compares
+    /// vectorize into bytes of 0/1, and a multiply gathers each 8 of them into a
+    /// byte (bit 8j + 7 − j of 0x0102040810204080 moves byte j's bit to bit 56 + j).
+    #[inline(always)]
+    fn valid_bits(chunk: &[u16]) -> u64 {
+        let mut b = [0u8; 64];
+        for (o, &v) in b.iter_mut().zip(chunk) {
+            *o = (v != 0) as u8;
+        }
+        let mut m = 0u64;
+        for (g, bytes) in b.chunks_exact(8).enumerate() {
+            let x = u64::from_le_bytes(bytes.try_into().unwrap());
+            m |= (x.wrapping_mul(0x0102_0408_1020_4080) >> 56) << (8 * g);
+        }
+        m
+    }
+
     /// The valid runs of `img`, as `[start, end)`, from a validity bit mask per
     /// 64 pixels (its changes are the run boundaries).
     #[inline(always)]
@@ -810,10 +838,7 @@ mod lossless {
         runs.clear();
         let (mut start, mut prev) = (0usize, 0u64);
         for (ci, chunk) in img.chunks(64).enumerate() {
-            let mut m = 0u64;
-            for (i, &v) in chunk.iter().enumerate() {
-                m |= ((v != 0) as u64) << i;
-            }
+            let m = valid_bits(chunk);
             let base = ci * 64;
             let mut t = m ^ ((m << 1) | prev);
             if chunk.len() < 64 {
@@ -1055,14 +1080,15 @@ mod lossless {
                 cmpl,
             }
         }
-        /// Renormalises `x` into `words` if needed, then codes the symbol.
+        /// Renormalises `x` into `words` at cursor `nw` if needed (the word is
+        /// stored either way; `words` has room), then codes the symbol.
         #[inline(always)]
-        fn put(&self, x: &mut u64, words: &mut Vec<u32>) {
+        fn put(&self, x: &mut u64, words: &mut [u32], nw: &mut usize) {
             let mut v = *x;
-            if v >= self.x_max {
-                words.push(v as u32);
-                v >>= 32;
-            }
+            words[*nw] = v as u32;
+            let out = v >= self.x_max;
+            *nw += out as usize;
+            v = if out { v >> 32 } else { v };
             // x' = (x / f) · 2^PROB_BITS + x mod f + start, with the division by a reciprocal.
             let q = ((v as u128 * self.rcp as u128) >> 64) as u64;
             *x = v + self.bias + q * self.cmpl;
@@ -1229,36 +1255,35 @@ mod lossless {
         };
         write_mask(&s.runs, n, &mut bw);
         let nvalid: usize = s.runs.iter().map(|&(a, b)| (b - a) as usize).sum();
-        s.ms.clear();
+        // Pass 1 writes every element: no need to zero what is kept from the last frame.
         s.ms.resize(nvalid, 0);
-        s.cs.clear();
-        s.cs.resize(nvalid, 0);
-        s.hist.clear();
-        s.hist.resize(CONTEXTS, [[0; 4]; HIST]);
+        // One histogram per packable context, so a context index needs no bounds
+        // check; only the CONTEXTS used are cleared and read.
+        s.hist.resize(1 << CTX_BITS, [[0; 4]; HIST]);
+        s.hist[..CONTEXTS].fill([[0; 4]; HIST]);
         s.zero.clear();
         s.zero.resize(w, 0);
         // Pass 1: residuals, contexts and per-context histograms.
         {
-            let (ms, cs, hist) = (&mut s.ms[..], &mut s.cs[..], &mut s.hist[..]);
-            let (mrow, crow) = (&mut s.mrow, &mut s.crow);
+            let ms = &mut s.ms[..];
+            let hist: &mut [_; 1 << CTX_BITS] = (&mut s.hist[..]).try_into().unwrap();
+            let mrow = &mut s.mrow;
             let (mut k, mut last, mut j) = (0usize, 0i32, 0usize);
             for y in 0..h {
                 let cur = &img[y * w..(y + 1) * w];
                 let up = if y == 0 { &s.zero[..] } else { &img[(y - 1) * w..y * w] };
-                residual_row(up, cur, mrow, crow);
+                residual_row(up, cur, mrow);
                 let mut from = y * w;
                 while let Some((x0, x1)) = next_run(&s.runs, &mut j, &mut from, y * w + w, y * w) {
                     let (pred, ctx) = first_prediction(up, x0, last);
-                    mrow[x0] = zigzag(cur[x0] as i32 - pred);
-                    crow[x0] = ctx as u8;
+                    mrow[x0] = pack(zigzag(cur[x0] as i32 - pred), ctx as u32);
                     let k1 = k + x1 - x0;
-                    let ins = mrow[x0..x1].iter().zip(&crow[x0..x1]);
-                    let outs = ms[k..k1].iter_mut().zip(&mut cs[k..k1]);
                     // Four interleaved copies of each bin: runs of equal residuals
                     // would otherwise wait on each other's increments.
-                    for (i, ((&m, &c), (mo, co))) in ins.zip(outs).enumerate() {
-                        (*mo, *co) = (m, c);
-                        let h = &mut hist[c as usize];
+                    for (i, (&mc, o)) in mrow[x0..x1].iter().zip(&mut ms[k..k1]).enumerate() {
+                        *o = mc;
+                        let (m, c) = unpack(mc);
+                        let h = &mut hist[c];
                         let bin = if m < EXACT as u32 {
                             m as usize
                         } else {
@@ -1271,9 +1296,8 @@ mod lossless {
                 }
             }
         }
-        let (ms, cs) = (&s.ms[..], &s.cs[..]);
-        let hist: Vec<[u32; HIST]> = s
-            .hist
+        let ms = &s.ms[..];
+        let hist: Vec<[u32; HIST]> = s.hist[..CONTEXTS]
             .iter()
             .map(|h| std::array::from_fn(|m| h[m].iter().sum()))
             .collect();
@@ -1297,8 +1321,8 @@ mod lossless {
         }
         // Larger shifts: the octave bins are too coarse, count from the data.
         if shift.iter().any(|&s| s > MAX_HIST_SHIFT) {
-            for (&m, &c) in ms.iter().zip(cs) {
-                let c = c as usize;
+            for &mc in ms {
+                let (m, c) = unpack(mc);
                 if shift[c] > MAX_HIST_SHIFT {
                     counts[c][(m >> shift[c]).min(ESC) as usize] += 1;
                 }
@@ -1324,25 +1348,39 @@ mod lossless {
         // stream (nothing to write when no context shifts and none escapes, the
         // common case for real depth).
         let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || counts[c][ESC as usize] > 0);
+        // Output words are stored unconditionally at a cursor that advances only
+        // when a word is complete: renormalisation then costs no branch (it is
+        // taken every few symbols, unpredictably). The buffers keep their
+        // contents between frames (only the cursor's prefix is meaningful), and
+        // are sized for the worst case: one rANS word per symbol, one body word
+        // for its low bits and two for an escape.
+        let escapes: usize = (0..CONTEXTS).map(|c| counts[c][ESC as usize] as usize).sum();
         let (words, body) = (&mut s.words, &mut s.body);
-        words.clear();
-        body.clear();
+        if words.len() < ms.len() + 1 {
+            words.resize(ms.len() + 1, 0);
+        }
+        if body.len() < ms.len() + 2 * escapes + 1 {
+            body.resize(ms.len() + 2 * escapes + 1, 0);
+        }
+        // Plain slices, so their pointers and lengths stay in registers.
+        let (words, body) = (&mut words[..], &mut body[..]);
+        let (mut nw, mut nbw) = (0usize, 0usize);
         // The body's first `nb` bits not yet in `body`, in the low bits of `acc`.
         let (mut acc, mut nb) = (0u64, 0u32);
         macro_rules! prepend {
             ($v:expr, $len:expr) => {{
                 acc |= ($v as u64) << nb;
                 nb += $len;
-                if nb >= 32 {
-                    body.push(acc as u32);
-                    acc >>= 32;
-                    nb -= 32;
-                }
+                body[nbw] = acc as u32;
+                let full = nb >= 32;
+                nbw += full as usize;
+                acc = if full { acc >> 32 } else { acc };
+                nb -= 32 * full as u32;
             }};
         }
         macro_rules! code {
-            ($m:expr, $c:expr, $x:expr) => {{
-                let (m, c) = ($m, $c as usize & 31);
+            ($mc:expr, $x:expr) => {{
+                let (m, c) = unpack($mc);
                 let sh = shift[c];
                 let q = m >> sh;
                 if any_bits {
@@ -1355,23 +1393,23 @@ mod lossless {
                         prepend!(0, len - 1);
                     }
                 }
-                syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words);
+                syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words, &mut nw);
             }};
         }
         let mut x = [RANS_L; LANES];
         // The last len mod LANES symbols first, then whole groups (symbol k on state k mod LANES).
         let whole = ms.len() - ms.len() % LANES;
-        for (i, (&m, &c)) in ms[whole..].iter().zip(&cs[whole..]).enumerate().rev() {
-            code!(m, c, x[i % LANES]);
+        for (i, &mc) in ms[whole..].iter().enumerate().rev() {
+            code!(mc, x[i % LANES]);
         }
         let [mut x0, mut x1, mut x2, mut x3] = x;
-        let groups = ms[..whole].chunks_exact(LANES).zip(cs[..whole].chunks_exact(LANES));
-        for (m, c) in groups.rev() {
-            code!(m[3], c[3], x3);
-            code!(m[2], c[2], x2);
-            code!(m[1], c[1], x1);
-            code!(m[0], c[0], x0);
+        for mc in ms[..whole].chunks_exact(LANES).rev() {
+            code!(mc[3], x3);
+            code!(mc[2], x2);
+            code!(mc[1], x1);
+            code!(mc[0], x0);
         }
+        let (words, body) = (&words[..nw], &body[..nbw]);
         // Body: its length, the zero bits padding its front to whole bytes, then the bits.
         let front = nb.div_ceil(8);
         out.extend_from_slice(&(front + 4 * body.len() as u32).to_le_bytes());
