@@ -661,7 +661,10 @@ mod lossless {
         /// Golomb-Rice code of `m` with parameter `k`, escaping large quotients to `raw` bits.
         fn rice(&mut self, m: u32, k: u32, raw: u32) {
             let q = m >> k;
-            if q < LIMIT {
+            if q < LIMIT && q + 1 + k <= 32 {
+                // The unary part's closing 1 and the low bits in one write.
+                self.put((1 << k) | (m & ((1 << k) - 1)), q + 1 + k);
+            } else if q < LIMIT {
                 self.put(1, q + 1);
                 self.put(m & ((1 << k) - 1), k);
             } else {
@@ -814,11 +817,34 @@ mod lossless {
         ((m >> 1) as i32) ^ -((m & 1) as i32)
     }
 
-    /// Bit i set where `chunk[i]` (≤ 64 values) is non-zero: the compares
-    /// vectorize into bytes of 0/1, and a multiply gathers each 8 of them into a
-    /// byte (bit 8j + 7 − j of 0x0102040810204080 moves byte j's bit to bit 56 + j).
+    /// Bit i set where `chunk[i]` (≤ 64 values) is non-zero.
     #[inline(always)]
     fn valid_bits(chunk: &[u16]) -> u64 {
+        // SSE2 (part of every x86-64): compare 16 values with zero, pack to bytes, and
+        // take their sign bits.
+        #[cfg(target_arch = "x86_64")]
+        if let Ok(chunk) = <&[u16; 64]>::try_from(chunk) {
+            use std::arch::x86_64::{
+                __m128i, _mm_cmpeq_epi16, _mm_loadu_si128, _mm_movemask_epi8, _mm_packs_epi16,
+                _mm_setzero_si128,
+            };
+            let mut m = 0u64;
+            for (g, v) in chunk.chunks_exact(16).enumerate() {
+                // SAFETY: `v` has 16 u16s, so both unaligned 16-byte loads are in
+                // bounds; the other calls need SSE2, which every x86-64 has.
+                let holes = unsafe {
+                    let a = _mm_loadu_si128(v.as_ptr() as *const __m128i);
+                    let b = _mm_loadu_si128(v.as_ptr().add(8) as *const __m128i);
+                    let z = _mm_setzero_si128();
+                    _mm_movemask_epi8(_mm_packs_epi16(_mm_cmpeq_epi16(a, z), _mm_cmpeq_epi16(b, z)))
+                };
+                m |= ((!(holes as u32) & 0xffff) as u64) << (16 * g);
+            }
+            return m;
+        }
+        // Elsewhere, the compares vectorize into bytes of 0/1, and a multiply gathers
+        // each 8 of them into a byte (bit 8j + 7 − j of 0x0102040810204080 moves byte
+        // j's bit to bit 56 + j).
         let mut b = [0u8; 64];
         for (o, &v) in b.iter_mut().zip(chunk) {
             *o = (v != 0) as u8;
