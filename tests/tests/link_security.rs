@@ -162,21 +162,11 @@ fn oversized_rover_id_is_refused_and_frees_its_slot() {
         let server = Server::start(sc, decode_factory(Duration::ZERO)).await.unwrap();
         let addr = server.local_addr();
         for round in 0..4u64 {
-            let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(&evil.rover).unwrap(), &Default::default()).unwrap();
-            let ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
-            let conn = ep.connect_with(ccfg, addr, "station").unwrap().await.unwrap_or_else(|e| panic!("round {round}: a paired client was refused ({e}): a slot leaked"));
+            let (_ep, conn) = paired_connection(addr, &evil.rover)
+                .await
+                .unwrap_or_else(|e| panic!("round {round}: a paired client was refused ({e}): a slot leaked"));
             let (mut send, recv) = conn.open_bi().await.unwrap();
-            let hello = protocol::messages::Hello {
-                protocol_version: protocol::messages::PROTOCOL_VERSION,
-                rover_id: "\"".repeat(40_000),
-                camera_model: "x".into(),
-                intrinsics: protocol::camera::Intrinsics::from_fov(424, 240, 1.5, 1.0),
-                extrinsics: Default::default(),
-                depth_unit_m: 0.001,
-                codecs: vec![protocol::messages::CodecId::Raw16],
-            };
-            let b = protocol::wire::encode_rover(&RoverMessage::Hello(hello)).unwrap();
-            send.write_all(&protocol::wire::length_prefixed(&b)).await.unwrap();
+            send.write_all(&hello_record("\"".repeat(40_000))).await.unwrap();
             // The station refuses it (and must free the slot: a panicking connection
             // task used to leak it, and after max_rovers of them every rover was refused).
             let refused = |n| server.stats().refused.load(Ordering::Relaxed) > n;
@@ -196,25 +186,36 @@ fn oversized_rover_id_is_refused_and_frees_its_slot() {
     assert!(log_lines(&log).iter().any(|l| l.state == Some(DriveState::Driving)), "good rover never drove");
 }
 
-/// Connects with a paired identity, floods malformed input; true if any command came back.
-async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, valid_hello: bool, seed: u64) -> bool {
+/// A QUIC connection to the station with a paired identity (the TLS handshake
+/// succeeds; what the peer then says is up to the test).
+async fn paired_connection(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles) -> Result<(quinn::Endpoint, quinn::Connection), quinn::ConnectionError> {
     let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(files).unwrap(), &Default::default()).unwrap();
     let ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
-    let conn = ep.connect_with(ccfg, addr, "station").unwrap().await.expect("paired client connects");
+    let conn = ep.connect_with(ccfg, addr, "station").unwrap().await?;
+    Ok((ep, conn))
+}
+
+/// A length-prefixed Hello record claiming `rover_id`.
+fn hello_record(rover_id: String) -> Vec<u8> {
+    let hello = protocol::messages::Hello {
+        protocol_version: protocol::messages::PROTOCOL_VERSION,
+        rover_id,
+        camera_model: "x".into(),
+        intrinsics: protocol::camera::Intrinsics::from_fov(424, 240, 1.5, 1.0),
+        extrinsics: Default::default(),
+        depth_unit_m: 0.001,
+        codecs: vec![protocol::messages::CodecId::Raw16],
+    };
+    protocol::wire::length_prefixed(&protocol::wire::encode_rover(&RoverMessage::Hello(hello)).unwrap())
+}
+
+/// Connects with a paired identity, floods malformed input; true if any command came back.
+async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, valid_hello: bool, seed: u64) -> bool {
+    let (_ep, conn) = paired_connection(addr, files).await.expect("paired client connects");
     let (mut send, mut recv) = conn.open_bi().await.unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     if valid_hello {
-        let hello = protocol::messages::Hello {
-            protocol_version: protocol::messages::PROTOCOL_VERSION,
-            rover_id: "evil".into(),
-            camera_model: "x".into(),
-            intrinsics: protocol::camera::Intrinsics::from_fov(424, 240, 1.5, 1.0),
-            extrinsics: Default::default(),
-            depth_unit_m: 0.001,
-            codecs: vec![protocol::messages::CodecId::Raw16],
-        };
-        let b = protocol::wire::encode_rover(&RoverMessage::Hello(hello)).unwrap();
-        send.write_all(&protocol::wire::length_prefixed(&b)).await.unwrap();
+        send.write_all(&hello_record("evil".into())).await.unwrap();
     }
     // Well-framed garbage records, then a well-formed message of the wrong kind.
     for _ in 0..20 {
