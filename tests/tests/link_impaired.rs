@@ -81,7 +81,12 @@ fn blackouts_stop_then_recover() {
             let lines = log_lines(&log);
             let stop = lines.iter().find(|l| l.unix_us >= t && l.state != Some(DriveState::Driving)).expect("no stop in blackout");
             let dt = stop.unix_us - t;
-            assert!(dt <= 350_000, "stopped {} ms into a blackout", dt / 1000);
+            // 250 ms watchdog from the last command, which may still have been in the
+            // relay (one impaired one-way delay) when the blackout began, plus the
+            // 100 ms scheduling tolerance of tests/tests/station_process.rs.
+            let i = Impairment::lossy_wifi();
+            let budget = 250_000 + (i.delay + i.jitter).as_micros() as u64 + 100_000;
+            assert!(dt <= budget, "stopped {} ms into a blackout", dt / 1000);
             assert!(lines.iter().filter(|l| l.unix_us > stop.unix_us).all(|l| l.linear_mps == 0.0), "moved during blackout");
             relay.set_blackout(false);
             let t_back = unix_us();

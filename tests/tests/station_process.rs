@@ -6,7 +6,9 @@
 //! 250 ms of it. The tolerance covers the agent loop's 5 ms wake-up, the hand-off
 //! to the drive thread and the log write (< 10 ms together when idle) plus OS
 //! scheduling on a loaded 2-core CI runner shared with the station, agent and
-//! compiler jobs: 100 ms. The measured figure is printed.
+//! compiler jobs: 100 ms. Through the impairment relay, add one impaired one-way
+//! delay (20 + 10 ms): a command issued just before the signal lands that much
+//! later and restarts the watchdog. The measured figure is printed.
 
 use std::time::Duration;
 
@@ -88,7 +90,17 @@ fn frozen_killed_restarted(with_relay: bool) {
     drop(station2);
     drop(relay);
     println!("relay {with_relay}: stop after SIGSTOP: {} ms, after SIGKILL: {} ms; {summary:?}", frozen / 1000, killed / 1000);
-    assert!(frozen <= 250_000 + TOLERANCE_US, "stop {} ms after SIGSTOP", frozen / 1000);
-    assert!(killed <= 250_000 + TOLERANCE_US, "stop {} ms after SIGKILL", killed / 1000);
+    // Through the relay a command issued just before the signal is still in
+    // flight for up to one impaired one-way delay, and it is valid when it
+    // lands: the watchdog's 250 ms start from its arrival.
+    let in_flight_us = if with_relay {
+        let i = integration_tests::relay::Impairment::lossy_wifi();
+        (i.delay + i.jitter).as_micros() as u64
+    } else {
+        0
+    };
+    let budget = 250_000 + in_flight_us + TOLERANCE_US;
+    assert!(frozen <= budget, "stop {} ms after SIGSTOP", frozen / 1000);
+    assert!(killed <= budget, "stop {} ms after SIGKILL", killed / 1000);
     assert!(summary.connections >= 2, "{summary:?}");
 }
