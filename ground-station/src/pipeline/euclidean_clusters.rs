@@ -194,31 +194,28 @@ fn grid_components(points: &[[f32; 3]], tol: f32, r2: f32, s: &mut ClusterScratc
             range(a).all(|p| find(parent, p as u32) == r)
         })
         .collect();
-    let pair = |parent: &mut Vec<u32>, uniform: &mut Vec<bool>, a: usize, b: usize| {
-        let (ra, rb) = (range(a), range(b));
-        if uniform[a] && uniform[b] {
-            if find(parent, ra.start as u32) == find(parent, rb.start as u32) {
-                return;
-            }
-            for p in ra.clone() {
-                let pp = sorted[p];
-                for q in rb.clone() {
-                    if d2(&pp, &sorted[q]) < r2 {
-                        union(parent, p as u32, q as u32);
+    // Unions the close pairs between cells a and b; with `first_only`, just the first.
+    let join = |parent: &mut Vec<u32>, a: usize, b: usize, first_only: bool| {
+        for p in range(a) {
+            let pp = sorted[p];
+            for q in range(b) {
+                if d2(&pp, &sorted[q]) < r2 {
+                    union(parent, p as u32, q as u32);
+                    if first_only {
                         return;
                     }
                 }
             }
+        }
+    };
+    let pair = |parent: &mut Vec<u32>, uniform: &mut Vec<bool>, a: usize, b: usize| {
+        if uniform[a] && uniform[b] {
+            if find(parent, start[a]) != find(parent, start[b]) {
+                join(parent, a, b, true);
+            }
             return;
         }
-        for p in ra.clone() {
-            let pp = sorted[p];
-            for q in rb.clone() {
-                if d2(&pp, &sorted[q]) < r2 {
-                    union(parent, p as u32, q as u32);
-                }
-            }
-        }
+        join(parent, a, b, false);
         for c in [a, b] {
             if !uniform[c] {
                 let r = find(parent, start[c]);
