@@ -4,8 +4,8 @@
 
 use std::time::Instant;
 
-use protocol::camera::{deproject, RangeLimits};
-use protocol::depth_codec::{decode_frame, decode_points};
+use protocol::camera::{deproject, DepthImage, RangeLimits};
+use protocol::depth_codec::{decode_points, CodecError, DepthDecoder};
 use protocol::messages::{CloudFrame, CodecId};
 use serde::{Deserialize, Serialize};
 
@@ -91,6 +91,9 @@ pub struct DetectAndPlan {
     cfg: DetectAndPlanConfig,
     pipeline: Pipeline,
     planner: Planner,
+    /// Depth decoder (its scratch) and the decoded image, reused frame to frame.
+    decoder: DepthDecoder,
+    depth: DepthImage,
     points: Vec<[f32; 3]>,
     obstacle_points: Vec<[f32; 3]>,
     report: FrameReport,
@@ -103,6 +106,8 @@ impl DetectAndPlan {
             planner: Planner::new(cfg.planner)?,
             cfg,
             pipeline: Pipeline::new(),
+            decoder: DepthDecoder::new(),
+            depth: DepthImage { width: 0, height: 0, depth_unit_m: 0.0, data: Vec::new() },
             points: Vec::new(),
             obstacle_points: Vec::new(),
             report: FrameReport::default(),
@@ -112,6 +117,26 @@ impl DetectAndPlan {
     /// The last frame's details.
     pub fn report(&self) -> &FrameReport {
         &self.report
+    }
+
+    /// Decodes `frame`'s depth into `self.depth`, reusing its buffer and the
+    /// decoder's scratch. Same checks, in the same order and with the same
+    /// errors, as [`protocol::depth_codec::decode_frame`].
+    fn decode_depth(&mut self, frame: &CloudFrame, depth_unit_m: f32) -> Result<(), CodecError> {
+        if frame.intrinsics.width != frame.width || frame.intrinsics.height != frame.height {
+            return Err(CodecError::Invalid("frame size differs from its intrinsics"));
+        }
+        if !(depth_unit_m.is_finite() && depth_unit_m > 0.0) {
+            return Err(CodecError::Invalid("depth unit must be a positive number of metres"));
+        }
+        // Mark the image empty first so a failed decode never leaves a stale size behind.
+        self.depth.width = 0;
+        self.depth.height = 0;
+        self.decoder.decode_into(frame.codec, &frame.payload, frame.width, frame.height, &mut self.depth.data)?;
+        self.depth.width = frame.width;
+        self.depth.height = frame.height;
+        self.depth.depth_unit_m = depth_unit_m;
+        Ok(())
     }
 
     /// Processes one frame into a plan (the [`FrameProcessor`] impl wraps this).
@@ -124,8 +149,8 @@ impl DetectAndPlan {
                 self.points = decode_points(&frame.payload).map_err(|e| bad(e.to_string()))?;
             }
             _ => {
-                let depth = decode_frame(frame, ctx.hello.depth_unit_m).map_err(|e| bad(e.to_string()))?;
-                deproject(&depth, &frame.intrinsics, self.cfg.range, self.cfg.decimation, &mut self.points)
+                self.decode_depth(frame, ctx.hello.depth_unit_m).map_err(|e| bad(e.to_string()))?;
+                deproject(&self.depth, &frame.intrinsics, self.cfg.range, self.cfg.decimation, &mut self.points)
                     .map_err(|e| bad(e.to_string()))?;
             }
         }
@@ -278,6 +303,44 @@ mod tests {
         f.payload.truncate(10);
         let e = p.process(&f, &ctx).unwrap_err();
         assert!(matches!(e, ProcessError::BadFrame { sequence: 1, .. }), "{e}");
+    }
+
+    #[test]
+    fn reused_decoder_gives_decode_frame_errors_and_recovers() {
+        use protocol::depth_codec::decode_frame;
+        let intr = small();
+        let ctx = FrameContext { hello: hello(intr), latency_s: 0.1 };
+        let good = frame(&scene(&intr, None), intr, CodecId::DepthLossless);
+        let mut truncated = good.clone();
+        truncated.payload.truncate(truncated.payload.len() / 2);
+        let mut wrong_size = good.clone();
+        wrong_size.width -= 1;
+        let mut wrong_codec = good.clone();
+        wrong_codec.codec = CodecId::Raw16;
+        let mut p = DetectAndPlan::new(DetectAndPlanConfig::default()).unwrap();
+        let first = p.process(&good, &ctx).unwrap();
+        for f in [&truncated, &wrong_size, &wrong_codec] {
+            let want = decode_frame(f, ctx.hello.depth_unit_m).unwrap_err().to_string();
+            match p.process(f, &ctx) {
+                Err(ProcessError::BadFrame { sequence: 1, detail }) => assert_eq!(detail, want),
+                other => panic!("expected BadFrame({want}), got {other:?}"),
+            }
+        }
+        let mut bad_unit = ctx.clone();
+        bad_unit.hello.depth_unit_m = f32::NAN;
+        let want = decode_frame(&good, f32::NAN).unwrap_err().to_string();
+        assert!(matches!(p.process(&good, &bad_unit), Err(ProcessError::BadFrame { detail, .. }) if detail == want));
+        // After errors, and after a frame of another size, a good frame decodes as before.
+        let big = Intrinsics::from_fov(424, 240, 87f32.to_radians(), 58f32.to_radians());
+        let ctx_big = FrameContext { hello: hello(big), latency_s: 0.1 };
+        p.process(&frame(&scene(&big, None), big, CodecId::Raw16), &ctx_big).unwrap();
+        let points_big = p.report().points;
+        let again = p.process(&good, &ctx).unwrap();
+        assert_eq!((again.twist, again.reason), (first.twist, first.reason));
+        let mut fresh = DetectAndPlan::new(DetectAndPlanConfig::default()).unwrap();
+        fresh.process(&good, &ctx).unwrap();
+        assert_eq!(p.report().points, fresh.report().points);
+        assert!(points_big > p.report().points);
     }
 
     #[test]

@@ -115,6 +115,45 @@ impl Default for Extrinsics {
 }
 
 impl Extrinsics {
+    /// Largest accepted offset of the camera from the rover origin, forward or sideways (m).
+    pub const MAX_OFFSET_M: f32 = 10.0;
+    /// Accepted camera height above the ground (m): a little below it (a mount
+    /// under a bumper) up to a mast.
+    pub const HEIGHT_RANGE_M: std::ops::RangeInclusive<f32> = -1.0..=5.0;
+
+    /// Checks the values make sense: all finite, the position within ±10 m
+    /// (height within -1..=5 m) and every angle within ±π.
+    pub fn validate(&self) -> Result<(), CameraError> {
+        let fields = [
+            ("x_m", self.x_m),
+            ("y_m", self.y_m),
+            ("height_m", self.height_m),
+            ("pitch_rad", self.pitch_rad),
+            ("roll_rad", self.roll_rad),
+            ("yaw_rad", self.yaw_rad),
+        ];
+        for (field, value) in fields {
+            if !value.is_finite() {
+                return Err(CameraError::Extrinsic { field, value, problem: "must be finite" });
+            }
+        }
+        let pi = std::f32::consts::PI;
+        let checks: [(&'static str, f32, bool, &'static str); 6] = [
+            ("x_m", self.x_m, self.x_m.abs() <= Self::MAX_OFFSET_M, "must be within ±10 m"),
+            ("y_m", self.y_m, self.y_m.abs() <= Self::MAX_OFFSET_M, "must be within ±10 m"),
+            ("height_m", self.height_m, Self::HEIGHT_RANGE_M.contains(&self.height_m), "must be within -1..=5 m"),
+            ("pitch_rad", self.pitch_rad, self.pitch_rad.abs() <= pi, "must be within ±π rad"),
+            ("roll_rad", self.roll_rad, self.roll_rad.abs() <= pi, "must be within ±π rad"),
+            ("yaw_rad", self.yaw_rad, self.yaw_rad.abs() <= pi, "must be within ±π rad"),
+        ];
+        for (field, value, ok, problem) in checks {
+            if !ok {
+                return Err(CameraError::Extrinsic { field, value, problem });
+            }
+        }
+        Ok(())
+    }
+
     /// Rotation (row-major 3×3) and translation taking a camera-frame point
     /// (x right, y down, z forward) to the rover frame (x forward, y left, z up).
     pub fn camera_to_rover(&self) -> ([[f32; 3]; 3], [f32; 3]) {
@@ -162,6 +201,9 @@ pub enum CameraError {
     Invalid(&'static str),
     #[error("depth image has {got} pixels but the intrinsics say {width}×{height}")]
     SizeMismatch { got: usize, width: u32, height: u32 },
+    /// An extrinsics field is non-finite or out of range.
+    #[error("{field} = {value}: {problem}")]
+    Extrinsic { field: &'static str, value: f32, problem: &'static str },
 }
 
 /// A 16-bit depth image with its scale: `depth[i] as f32 * depth_unit_m` metres, 0 = no data.
@@ -316,5 +358,82 @@ mod tests {
         let mut p = [[0.0, 0.0, d]];
         ex.to_rover_frame(&mut p);
         assert!(p[0][2].abs() < 1e-5, "{:?}", p);
+    }
+
+    fn set(ex: &mut Extrinsics, field: &str, v: f32) {
+        match field {
+            "x_m" => ex.x_m = v,
+            "y_m" => ex.y_m = v,
+            "height_m" => ex.height_m = v,
+            "pitch_rad" => ex.pitch_rad = v,
+            "roll_rad" => ex.roll_rad = v,
+            "yaw_rad" => ex.yaw_rad = v,
+            _ => unreachable!("{field}"),
+        }
+    }
+
+    const FIELDS: [&str; 6] = ["x_m", "y_m", "height_m", "pitch_rad", "roll_rad", "yaw_rad"];
+
+    fn assert_fails(ex: &Extrinsics, field: &str) {
+        match ex.validate() {
+            Err(e @ CameraError::Extrinsic { field: f, .. }) => {
+                assert_eq!(f, field);
+                assert!(e.to_string().contains(field), "{e}");
+            }
+            other => panic!("{field}: expected an extrinsics error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn default_extrinsics_validate() {
+        Extrinsics::default().validate().unwrap();
+    }
+
+    #[test]
+    fn non_finite_extrinsics_fail_naming_the_field() {
+        for field in FIELDS {
+            for v in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                let mut ex = Extrinsics::default();
+                set(&mut ex, field, v);
+                assert_fails(&ex, field);
+                assert!(ex.validate().unwrap_err().to_string().contains("finite"));
+            }
+        }
+    }
+
+    #[test]
+    fn out_of_range_extrinsics_fail_naming_the_field() {
+        let pi = std::f32::consts::PI;
+        let bad: [(&str, &[f32]); 6] = [
+            ("x_m", &[10.01, -10.01, 1e6]),
+            ("y_m", &[10.01, -10.01]),
+            ("height_m", &[-1.01, 5.01, 100.0]),
+            ("pitch_rad", &[3.1416, -3.1416, 2.0 * pi]),
+            ("roll_rad", &[3.1416, -3.1416]),
+            ("yaw_rad", &[3.1416, -3.1416]),
+        ];
+        for (field, values) in bad {
+            for &v in values {
+                let mut ex = Extrinsics::default();
+                set(&mut ex, field, v);
+                assert_fails(&ex, field);
+            }
+        }
+        // The bounds themselves are accepted.
+        let good: [(&str, &[f32]); 6] = [
+            ("x_m", &[10.0, -10.0]),
+            ("y_m", &[10.0, -10.0]),
+            ("height_m", &[-1.0, 5.0, 0.0]),
+            ("pitch_rad", &[pi, -pi]),
+            ("roll_rad", &[pi, -pi]),
+            ("yaw_rad", &[pi, -pi]),
+        ];
+        for (field, values) in good {
+            for &v in values {
+                let mut ex = Extrinsics::default();
+                set(&mut ex, field, v);
+                assert_eq!(ex.validate(), Ok(()), "{field} = {v}");
+            }
+        }
     }
 }

@@ -7,6 +7,7 @@
 
 pub mod camera;
 pub mod depth_codec;
+pub mod frame_fec;
 pub mod messages;
 pub mod pcd;
 pub mod session;

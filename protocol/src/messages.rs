@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{Extrinsics, Intrinsics};
 
 /// Version of the message set; a peer with another version is refused.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 
 /// Identifies a depth/point codec on the wire and in recordings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -70,6 +70,8 @@ pub struct CloudFrame {
     pub intrinsics: Intrinsics,
     /// The rover's odometry pose at capture, if it has odometry.
     pub odometry: Option<Pose2D>,
+    // serde_bytes: the same bytes on the wire as a plain Vec<u8>, copied in one go.
+    #[serde(with = "serde_bytes")]
     pub payload: Vec<u8>,
 }
 
@@ -205,6 +207,27 @@ pub enum RoverMessage {
     Telemetry(Telemetry),
     Ping(Ping),
     Pong(Pong),
+    /// One shard of a frame sent as datagrams ([`crate::frame_fec`]).
+    FrameChunk(FrameChunk),
+}
+
+/// One Reed–Solomon shard of a frame sent as QUIC datagrams, rover → station.
+///
+/// The frame's bytes (a whole [`crate::wire::encode_frame_stream`] message)
+/// are cut into `originals` shards of equal size (the last zero-padded);
+/// `recoveries` more shards are computed from them. Any `originals` of the
+/// `originals + recoveries` rebuild the frame ([`crate::frame_fec`]).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FrameChunk {
+    pub frame_sequence: u64,
+    /// Length of the frame's bytes before padding.
+    pub frame_bytes: u32,
+    pub originals: u16,
+    pub recoveries: u16,
+    /// `0..originals` are original shards, `originals..originals + recoveries` recovery shards.
+    pub index: u16,
+    #[serde(with = "serde_bytes")]
+    pub shard: Vec<u8>,
 }
 
 /// When the station received and finished processing a frame, converted to

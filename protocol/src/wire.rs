@@ -22,7 +22,7 @@ use crate::messages::{CloudFrame, RoverMessage, StationMessage};
 /// First byte of every encoded message: cheaply rejects stray bytes.
 pub const WIRE_TAG: u8 = 0xD4;
 /// Second byte: the wire layout version (bumped with [`crate::messages::PROTOCOL_VERSION`]).
-pub const WIRE_VERSION: u8 = 1;
+pub const WIRE_VERSION: u8 = 2;
 
 /// Largest control message (Hello, command, telemetry, ping) in bytes.
 pub const MAX_CONTROL_MESSAGE: usize = 64 * 1024;

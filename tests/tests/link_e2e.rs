@@ -8,13 +8,25 @@ use ground_station::link::{Server, ServerEvent};
 use integration_tests::*;
 use protocol::messages::{DriveState, SteerReason};
 use rover_agent::drive::log::LogDrive;
-use rover_agent::link::run_agent;
+use rover_agent::link::{run_agent, FrameTransport};
 
 /// Commands come back and are applied in order: every Driving line of the log
 /// has a newer command sequence than the one before, answers a frame no older
 /// than the previous one, and carries that frame's speed.
 #[test]
-fn frames_stream_and_commands_apply_in_order() {
+fn datagram_frames_and_commands_apply_in_order() {
+    let summary = frames_and_commands_apply_in_order(FrameTransport::Datagrams);
+    assert_eq!(summary.frames_as_datagrams, summary.frames_sent, "{summary:?}");
+}
+
+/// The same over the stream transport (one reliable uni stream per frame).
+#[test]
+fn stream_frames_and_commands_apply_in_order() {
+    let summary = frames_and_commands_apply_in_order(FrameTransport::Stream);
+    assert_eq!(summary.frames_as_datagrams, 0, "{summary:?}");
+}
+
+fn frames_and_commands_apply_in_order(transport: FrameTransport) -> rover_agent::link::RunSummary {
     let dir = tempfile::tempdir().unwrap();
     let paired = pair_in(dir.path(), "rover-1");
     let log = dir.path().join("drive.jsonl");
@@ -22,7 +34,8 @@ fn frames_stream_and_commands_apply_in_order() {
     let (summary, processed) = rt.block_on(async {
         let server = Server::start(station_config(&paired), decode_factory(Duration::ZERO)).await.unwrap();
         let mut events = server.subscribe();
-        let cfg = agent_config(&paired, "rover-1", server.local_addr());
+        let mut cfg = agent_config(&paired, "rover-1", server.local_addr());
+        cfg.frame_transport = transport;
         let drive = Box::new(LogDrive::open(&log).unwrap());
         // A captured stream (3 s of 424×240 at 30 fps) replayed in real time; the run ends with it.
         let source = recorded_stream(dir.path(), 424, 240, 90);
@@ -67,6 +80,7 @@ fn frames_stream_and_commands_apply_in_order() {
     assert!(l.capture_us <= l.received_us && l.received_us <= l.processed_us, "{l:?}");
     assert!(l.processed_us <= l.command_applied_us + 2_000, "{l:?}"); // clock-offset estimate error
     assert!(l.command_applied_us - l.capture_us < 500_000, "{l:?}");
+    summary
 }
 
 /// Link loss (station shut down) stops the rover at once; the agent keeps
@@ -128,6 +142,8 @@ fn commands_fall_back_to_the_stream_without_datagrams() {
     });
     let driving = log_lines(&log).iter().filter(|l| l.state == Some(DriveState::Driving)).count();
     assert!(driving >= 20 && summary.commands_applied >= 20, "{driving} driving lines, {summary:?}");
+    // Frames fall back to streams as well.
+    assert_eq!(summary.frames_as_datagrams, 0, "{summary:?}");
 }
 
 /// Several rovers at once, each with its own processor: all of them drive.

@@ -17,7 +17,7 @@ fn lossy_link_still_drives_in_order() {
     let dir = tempfile::tempdir().unwrap();
     let paired = pair_in(dir.path(), "rover-1");
     let log = dir.path().join("drive.jsonl");
-    let (summary, processed, relay_stats) = rt().block_on(async {
+    let (summary, processed, relay_stats, recovered) = rt().block_on(async {
         let server = Server::start(station_config(&paired), decode_factory(Duration::ZERO)).await.unwrap();
         let relay = Relay::start(server.local_addr(), Impairment::lossy_wifi(), 42).await.unwrap();
         let mut events = server.subscribe();
@@ -30,13 +30,16 @@ fn lossy_link_still_drives_in_order() {
                 processed.push(r);
             }
         }
+        let recovered = server.stats().frames_recovered.load(std::sync::atomic::Ordering::Relaxed);
         server.shutdown().await;
-        (summary, processed, relay.stats())
+        (summary, processed, relay.stats(), recovered)
     });
     assert!(relay_stats.0.lost > 0 && relay_stats.1.lost > 0, "relay lost nothing: {relay_stats:?}");
     assert_eq!(summary.connections, 1, "{summary:?}");
     assert!(processed.len() >= 20, "only {} frames processed: {summary:?}", processed.len());
     assert!(processed.windows(2).all(|w| w[0].frame_sequence < w[1].frame_sequence));
+    // Frames went as datagrams, and lost shards were made up by recovery shards, not waited for.
+    assert!(summary.frames_as_datagrams > 0 && recovered > 0, "{recovered} frames recovered: {summary:?}");
     // No stale frame processed: capture → command stays under the station's 1 s frame-age limit.
     let max_age = processed.iter().filter_map(|r| r.capture_to_command_ms).fold(0.0, f64::max);
     assert!(max_age < 1000.0, "processed a frame {max_age} ms old");

@@ -6,7 +6,7 @@ use std::time::Duration;
 use bytes::Bytes;
 use ground_station::link::{Server, ServerEvent};
 use integration_tests::*;
-use protocol::messages::{DriveState, RoverMessage};
+use protocol::messages::{DriveState, FrameChunk, RoverMessage};
 use rand::{Rng, SeedableRng};
 use rover_agent::drive::log::LogDrive;
 use rover_agent::link::{run_agent, RunSummary};
@@ -227,6 +227,16 @@ async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::q
     for _ in 0..500 {
         let d: Vec<u8> = (0..rng.gen_range(1..1000)).map(|_| rng.gen()).collect();
         let _ = conn.send_datagram(Bytes::from(d));
+    }
+    // Well-formed frame chunks: shard sets that rebuild into garbage, and headers that lie.
+    let chunk = |c: FrameChunk| Bytes::from(protocol::wire::encode_rover(&RoverMessage::FrameChunk(c)).unwrap());
+    for i in 0..40u64 {
+        let garbage: Vec<u8> = (0..600).map(|_| rng.gen()).collect();
+        for c in protocol::frame_fec::shard_frame(i, &garbage, 256, 1).unwrap() {
+            let _ = conn.send_datagram(chunk(c));
+        }
+        let lie = FrameChunk { frame_sequence: 1000 + i, frame_bytes: u32::MAX, originals: 3, recoveries: 1, index: 0, shard: vec![0; 256] };
+        let _ = conn.send_datagram(chunk(lie));
     }
     for _ in 0..8 {
         if let Ok(mut s) = conn.open_uni().await {

@@ -3,9 +3,10 @@
 //! One [`Server`] accepts any number of rovers. Each connection gets:
 //! - a control bi-stream the rover opens first (Hello → HelloReply, then
 //!   telemetry, pings and the command fallback), length-prefixed via `protocol::wire`;
-//! - frames on uni streams, one frame per stream; only the newest fresh frame
-//!   is kept (a capacity-1 slot) and handed to the rover's own
-//!   [`FrameProcessor`] on a blocking thread;
+//! - frames as Reed–Solomon-coded datagrams (rebuilt by
+//!   `protocol::frame_fec::FrameAssembler`) or on uni streams, one frame per
+//!   stream; only the newest fresh frame is kept (a capacity-1 slot) and
+//!   handed to the rover's own [`FrameProcessor`] on a blocking thread;
 //! - commands back as datagrams at ≥ 20 Hz (control-stream fallback when
 //!   datagrams are unavailable), decided by `protocol::session::StationSession`.
 //!
@@ -28,6 +29,7 @@ use rover_agent::link::edge::{
     read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, MonotonicClock, Record,
     RecordStream, StreamEnd,
 };
+use protocol::frame_fec::FrameAssembler;
 use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
 use protocol::wire;
 use serde::{Deserialize, Serialize};
@@ -129,6 +131,9 @@ pub type ProcessorFactory = Arc<dyn Fn(&Hello) -> Box<dyn FrameProcessor> + Send
 pub struct FrameRecord {
     pub rover_id: String,
     pub frame_sequence: u64,
+    /// Capture → handed to the link on the rover (encoding and waiting for the
+    /// previous frame; exact, both times are on the rover clock).
+    pub capture_to_sent_ms: f64,
     /// Capture → received at the station (None before the clock offset is known).
     pub capture_to_received_ms: Option<f64>,
     /// Capture → command issued.
@@ -169,6 +174,10 @@ pub struct ServerStats {
     pub frames_received: AtomicU64,
     pub frames_processed: AtomicU64,
     pub frames_skipped: AtomicU64,
+    /// Datagram frames that needed recovery shards (some original shard was lost).
+    pub frames_recovered: AtomicU64,
+    /// Datagram frames never completed (too many shards lost, or overtaken by a newer frame).
+    pub frames_incomplete: AtomicU64,
     pub commands_sent: AtomicU64,
     pub malformed: AtomicU64,
 }
@@ -445,9 +454,26 @@ async fn run_connection(
     let datagrams = {
         let tx = in_tx.clone();
         let conn = conn.clone();
+        let stats = shared.stats.clone();
         tokio::spawn(async move {
+            let mut assembler = FrameAssembler::default();
             while let Ok(d) = conn.read_datagram().await {
                 let m = match wire::decode_rover(&d) {
+                    Ok(RoverMessage::FrameChunk(c)) => {
+                        let before = assembler.stats();
+                        let r = assembler.push(c);
+                        let after = assembler.stats();
+                        stats.frames_recovered.fetch_add(after.frames_recovered - before.frames_recovered, Ordering::Relaxed);
+                        stats.frames_incomplete.fetch_add(after.frames_abandoned - before.frames_abandoned, Ordering::Relaxed);
+                        match r {
+                            Ok(None) => continue,
+                            Ok(Some(bytes)) => match wire::decode_frame_stream(&bytes) {
+                                Ok(f) => Inbound::Frame(f, clock.now_us()),
+                                Err(e) => Inbound::Malformed(format!("datagram frame: {e}")),
+                            },
+                            Err(e) => Inbound::Malformed(format!("datagram: {e}")),
+                        }
+                    }
                     Ok(RoverMessage::Hello(_)) | Ok(RoverMessage::Frame(_)) => Inbound::Malformed("datagram: unexpected message kind".into()),
                     Ok(m) => Inbound::Control(m),
                     Err(e) => Inbound::Malformed(format!("datagram: {e}")),
@@ -524,8 +550,11 @@ async fn run_connection(
                         let issued = session.on_decision(frame.sequence, rx_us, d.twist, d.reason, d.obstacles as u32, now);
                         if let Some((timing, cmd)) = &issued {
                             // Timing first, then the command; the rover accounts latency
-                            // whichever arrives first.
+                            // whichever arrives first. A fresh command goes twice: one lost
+                            // datagram would otherwise cost a command interval (the rover
+                            // ignores the duplicate).
                             send_station(&StationMessage::FrameTiming(*timing), true);
+                            send_station(&StationMessage::Steer(cmd.clone()), true);
                             send_station(&StationMessage::Steer(cmd.clone()), true);
                             shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
                         }
@@ -534,6 +563,7 @@ async fn run_connection(
                         let rec = FrameRecord {
                             rover_id: rover_id.clone(),
                             frame_sequence: frame.sequence,
+                            capture_to_sent_ms: ms(frame.sent_us.saturating_sub(frame.capture_us)),
                             capture_to_received_ms: capture_local.map(|c| ms(rx_us.saturating_sub(c))),
                             capture_to_command_ms: capture_local.map(|c| ms(now.saturating_sub(c))),
                             processing_ms: ms(now.saturating_sub(start_us)),

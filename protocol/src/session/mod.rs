@@ -14,6 +14,8 @@
 //!   stale-frame stops.
 
 #[cfg(feature = "quic")]
+pub mod loss_tolerant;
+#[cfg(feature = "quic")]
 pub mod quic;
 
 use std::collections::VecDeque;
@@ -256,8 +258,9 @@ pub struct RoverSessionConfig {
     pub max_command_ttl_ms: u64,
     /// Stop when the camera delivered no frame for this long (ms).
     pub camera_stall_ms: u64,
-    /// A frame not written into the transport within this long, or not fully
-    /// acknowledged by the station within it, is reset (ms): it would be stale on arrival.
+    /// A frame not written into the transport within this long, or (on a
+    /// stream) not fully acknowledged by the station within it, is given up
+    /// (ms): it would be stale on arrival.
     pub frame_deadline_ms: u64,
     /// Clock-offset ping interval (ms).
     pub ping_interval_ms: u64,
@@ -344,6 +347,10 @@ pub enum CommandReject {
     NotConnected,
     #[error("sequence {got} is not newer than {last}")]
     NotNewer { got: u64, last: u64 },
+    /// A second copy of the command last applied (the station sends fresh
+    /// commands twice against datagram loss); ignored and not counted as a rejection.
+    #[error("duplicate of command {0}")]
+    Duplicate(u64),
     #[error("expired {late_us} µs ago")]
     Expired { late_us: u64 },
     #[error("expiry {ahead_us} µs ahead exceeds the maximum command lifetime")]
@@ -489,8 +496,11 @@ impl RoverSession {
         }
         if self.state == RoverLinkState::Connected {
             t = t.min(self.clock.next_ping_us()).min(self.next_telemetry_us);
-            if let Some(f) = self.in_flight {
-                t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000);
+            match self.in_flight {
+                Some(f) => t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000),
+                // A frame held back by the rate cap goes out the moment it is due.
+                None if self.next_send_at_us > now_us => t = t.min(self.next_send_at_us),
+                None => {}
             }
         }
         t.max(now_us)
@@ -567,6 +577,7 @@ impl RoverSession {
                 self.last_sequence = Some(cmd.sequence);
                 self.active = Some((cmd, now_us));
             }
+            Err(CommandReject::Duplicate(_)) => {}
             Err(_) => self.stats.commands_rejected += 1,
         }
         r
@@ -577,6 +588,9 @@ impl RoverSession {
             return Err(CommandReject::NotConnected);
         }
         if let Some(last) = self.last_sequence {
+            if cmd.sequence == last && self.active.as_ref().is_some_and(|(a, _)| *a == *cmd) {
+                return Err(CommandReject::Duplicate(last));
+            }
             if cmd.sequence <= last {
                 return Err(CommandReject::NotNewer { got: cmd.sequence, last });
             }
@@ -709,8 +723,10 @@ impl RoverSession {
             self.sent_captures.pop_front();
         }
         let interval = (1e6 / self.level().max_fps as f64) as u64;
-        // Allow a little slack so a 30 fps source is not paced to 29.
-        self.next_send_at_us = now_us + interval * 9 / 10;
+        // The cap counts from capture, not from when sending started: a frame
+        // that started late must not push every later frame back too. The
+        // slack lets a 30 fps source through a 30 fps cap at once.
+        self.next_send_at_us = capture_us.min(now_us) + interval * 9 / 10;
     }
 
     /// The frame in flight has past its deadline: the I/O layer must reset its stream.
@@ -934,6 +950,9 @@ impl StationSession {
         }
         if let Err(e) = hello.intrinsics.validate() {
             return reject(format!("intrinsics: {e}"));
+        }
+        if let Err(e) = hello.extrinsics.validate() {
+            return reject(format!("extrinsics: {e}"));
         }
         if !(hello.depth_unit_m.is_finite() && hello.depth_unit_m > 0.0) {
             return reject("depth_unit_m must be > 0".into());
@@ -1176,6 +1195,10 @@ mod tests {
         assert_eq!(r.drive(t).twist.linear_mps, 0.5);
         // Older and duplicate sequences are refused and do not replace the active one.
         assert_eq!(r.on_command(cmd(4, t + 200 * MS, 0.1), t), Err(CommandReject::NotNewer { got: 4, last: 5 }));
+        // The same command again is a harmless duplicate; a different one reusing the sequence is not.
+        let rejected = r.stats().commands_rejected;
+        assert_eq!(r.on_command(cmd(5, t + 200 * MS, 0.5), t), Err(CommandReject::Duplicate(5)));
+        assert_eq!(r.stats().commands_rejected, rejected, "a duplicate must not count as a rejection");
         assert_eq!(r.on_command(cmd(5, t + 200 * MS, 0.1), t), Err(CommandReject::NotNewer { got: 5, last: 5 }));
         assert_eq!(r.drive(t).twist.linear_mps, 0.5);
         // Expired on arrival.
@@ -1356,6 +1379,23 @@ mod tests {
     }
 
     #[test]
+    fn rate_cap_counts_from_capture_and_wakes_when_due() {
+        let (mut r, t) = connected_rover();
+        // 30 fps source under the 30 fps cap: frame 1, captured at t, starts 8 ms late.
+        r.on_frame_send_started(1, t, t + 8 * MS);
+        r.on_frame_sent(1, t + 10 * MS);
+        // Frame 2 is captured one interval after frame 1 and goes at once; counting
+        // from the late start would have held it until t + 38 ms.
+        assert!(!r.can_send_frame(t + 29 * MS));
+        assert!(r.can_send_frame(t + 34 * MS));
+        // While a frame waits for the cap, the I/O layer is told to call in when it is due.
+        r.poll_ping(t + 12 * MS);
+        r.poll_telemetry(t + 12 * MS);
+        let due = r.next_wakeup_us(t + 12 * MS);
+        assert!(due <= t + 30 * MS && due > t + 12 * MS, "woken at {} ms", (due - t) / MS);
+    }
+
+    #[test]
     fn latency_accounted_on_one_clock() {
         let (mut r, t) = connected_rover();
         // Station clock = rover + 1 s.
@@ -1403,7 +1443,7 @@ mod tests {
     fn station_rejects_bad_hellos() {
         let mut s = StationSession::new(StationSessionConfig::default(), 0).unwrap();
         let mut h = hello();
-        h.protocol_version = 2;
+        h.protocol_version = PROTOCOL_VERSION + 1;
         assert!(matches!(s.on_hello(h, 0), HelloReply::Rejected { .. }));
         let mut h = hello();
         h.codecs = vec![CodecId::QuantizedPoints];
@@ -1414,6 +1454,25 @@ mod tests {
         assert!(s.hello().is_none());
         assert!(matches!(s.on_hello(hello(), 0), HelloReply::Accepted { .. }));
         assert!(matches!(s.on_hello(hello(), 0), HelloReply::Rejected { .. }), "duplicate hello accepted");
+    }
+
+    #[test]
+    fn station_rejects_hello_with_bad_extrinsics() {
+        let mut s = StationSession::new(StationSessionConfig::default(), 0).unwrap();
+        let mut h = hello();
+        h.extrinsics.pitch_rad = f32::NAN;
+        match s.on_hello(h, 0) {
+            HelloReply::Rejected { reason } => {
+                assert!(reason.contains("extrinsics"), "{reason}");
+                assert!(reason.contains("pitch_rad"), "{reason}");
+            }
+            other => panic!("NaN pitch accepted: {other:?}"),
+        }
+        let mut h = hello();
+        h.extrinsics.height_m = 50.0;
+        assert!(matches!(s.on_hello(h, 0), HelloReply::Rejected { reason } if reason.contains("height_m")));
+        assert!(s.hello().is_none(), "a rejected hello must not be kept");
+        assert!(matches!(s.on_hello(hello(), 0), HelloReply::Accepted { .. }));
     }
 
     #[test]

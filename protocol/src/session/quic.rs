@@ -40,11 +40,11 @@ pub enum QuicConfigError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Congestion {
-    /// Loss-based, the Internet default; backs off hard on Wi-Fi loss.
+    /// Loss-based, the Internet default; halves on loss (see `loss_tolerance`).
     Cubic,
     /// Classic Reno; the most conservative.
     NewReno,
-    /// Model-based: keeps throughput under random (non-congestion) loss, good for Wi-Fi.
+    /// Model-based (bandwidth and RTT): bounds the queue it builds. The default.
     #[default]
     Bbr,
 }
@@ -59,6 +59,10 @@ pub struct TransportParams {
     /// Send a keep-alive when idle this long (ms); must be well below the idle timeout.
     pub keep_alive_ms: u64,
     pub congestion: Congestion,
+    /// Loss ratio (0..=0.5) the congestion controller is not told about: Wi-Fi
+    /// loses packets without congestion, and reacting to each loss starves the
+    /// link (see `session::loss_tolerant`). 0 gives quinn's stock behaviour.
+    pub loss_tolerance: f64,
     /// Frame streams the station lets a rover have open at once.
     pub max_frame_streams: u32,
     /// Per-stream receive window (KiB); must hold one whole frame.
@@ -79,6 +83,7 @@ impl Default for TransportParams {
             idle_timeout_ms: 2000,
             keep_alive_ms: 250,
             congestion: Congestion::Bbr,
+            loss_tolerance: 0.15,
             max_frame_streams: 4,
             stream_window_kib: 8 * 1024,
             send_window_kib: 1024,
@@ -96,6 +101,9 @@ impl TransportParams {
         }
         if self.keep_alive_ms == 0 || self.keep_alive_ms * 2 > self.idle_timeout_ms {
             return bad(format!("keep_alive_ms = {} must be > 0 and at most half of idle_timeout_ms", self.keep_alive_ms));
+        }
+        if !(self.loss_tolerance.is_finite() && (0.0..=0.5).contains(&self.loss_tolerance)) {
+            return bad(format!("loss_tolerance = {} must be in 0..=0.5", self.loss_tolerance));
         }
         if !(1..=64).contains(&self.max_frame_streams) {
             return bad("max_frame_streams must be in 1..=64".into());
@@ -127,11 +135,19 @@ impl TransportParams {
         t.initial_rtt(Duration::from_millis(self.initial_rtt_ms));
         t.datagram_receive_buffer_size(self.datagrams.then_some(256 * 1024));
         t.datagram_send_buffer_size(64 * 1024);
-        match self.congestion {
-            Congestion::Cubic => t.congestion_controller_factory(Arc::new(quinn_proto::congestion::CubicConfig::default())),
-            Congestion::NewReno => t.congestion_controller_factory(Arc::new(quinn_proto::congestion::NewRenoConfig::default())),
-            Congestion::Bbr => t.congestion_controller_factory(Arc::new(quinn_proto::congestion::BbrConfig::default())),
+        let controller: Arc<dyn quinn_proto::congestion::ControllerFactory + Send + Sync> = match self.congestion {
+            Congestion::Cubic => Arc::new(quinn_proto::congestion::CubicConfig::default()),
+            Congestion::NewReno => Arc::new(quinn_proto::congestion::NewRenoConfig::default()),
+            Congestion::Bbr => Arc::new(quinn_proto::congestion::BbrConfig::default()),
         };
+        if self.loss_tolerance > 0.0 {
+            t.congestion_controller_factory(Arc::new(super::loss_tolerant::LossTolerantConfig {
+                inner: controller,
+                tolerance: self.loss_tolerance,
+            }));
+        } else {
+            t.congestion_controller_factory(controller);
+        }
         Ok(t)
     }
 }
@@ -265,6 +281,11 @@ mod tests {
         let mut t = TransportParams::default();
         t.keep_alive_ms = 5000;
         assert!(matches!(t.validate(), Err(QuicConfigError::Invalid(m)) if m.contains("keep_alive_ms")));
+        for bad in [-0.1, 0.6, f64::NAN] {
+            let t = TransportParams { loss_tolerance: bad, ..Default::default() };
+            assert!(matches!(t.validate(), Err(QuicConfigError::Invalid(m)) if m.contains("loss_tolerance")));
+        }
+        TransportParams { loss_tolerance: 0.0, congestion: Congestion::Cubic, ..Default::default() }.to_quinn().unwrap();
     }
 
     /// A CA and one leaf it issued for `name`: (leaf cert PEM, leaf key PEM, CA PEM).

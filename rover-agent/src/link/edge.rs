@@ -79,8 +79,11 @@ pub fn spawn_control_writer(mut send: quinn::SendStream) -> (mpsc::Sender<Vec<u8
 /// takes datagrams and it fits; otherwise queues it on the control stream
 /// (dropped if the writer's queue is full).
 pub fn send_datagram_or_control(conn: &quinn::Connection, control: &mpsc::Sender<Vec<u8>>, bytes: Vec<u8>, prefer_datagram: bool) {
+    // Only into free buffer space: a full buffer holds frame shards, and
+    // `send_datagram` would evict the oldest of them to make room.
     if prefer_datagram
         && conn.max_datagram_size().is_some_and(|m| m >= bytes.len())
+        && conn.datagram_send_buffer_space() >= bytes.len()
         && conn.send_datagram(Bytes::from(bytes.clone())).is_ok()
     {
         return;

@@ -7,9 +7,16 @@
 //! - a **drive thread** applies the session's [`DriveOutput`] to the
 //!   [`DriveBackend`] through a latest-value slot (a slow backend never
 //!   delays a stop behind older twists);
-//! - the **async loop** dials (backoff forever), sends one frame at a time on
-//!   its own uni stream (reset when past its deadline), receives commands as
-//!   datagrams or on the control stream, answers pings and sends telemetry.
+//! - the **async loop** dials (backoff forever), sends one frame at a time
+//!   (cancelled when past its deadline), receives commands as datagrams or on
+//!   the control stream, answers pings and sends telemetry.
+//!
+//! A frame travels either as Reed–Solomon-coded QUIC datagrams
+//! ([`FrameTransport::Datagrams`], the default: a lost packet costs a recovery
+//! shard, not a retransmission round trip; see `protocol::frame_fec`) or on
+//! its own uni stream ([`FrameTransport::Stream`], reset when not acknowledged
+//! by its deadline). Frames too large for datagrams, or a peer without them,
+//! fall back to a stream.
 //!
 //! Frames are stamped with the agent's clock when the source hands them over
 //! (a replay's recorded times say nothing about staleness now).
@@ -22,6 +29,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
+use bytes::Bytes;
+use protocol::frame_fec::{self, FecParams, LossEstimate};
 use protocol::messages::{
     CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
 };
@@ -71,10 +80,27 @@ pub struct AgentConfig {
     /// motor controller with its own timeout keeps moving.
     #[serde(default = "default_drive_interval")]
     pub drive_interval_ms: u64,
+    /// How frames travel: `datagrams` (erasure-coded, default) or `stream`.
+    #[serde(default)]
+    pub frame_transport: FrameTransport,
+    /// Redundancy of datagram frames, sized from the measured loss rate.
+    #[serde(default)]
+    pub fec: FecParams,
     #[serde(default)]
     pub transport: TransportParams,
     #[serde(default)]
     pub session: RoverSessionConfig,
+}
+
+/// How frames are carried to the station.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameTransport {
+    /// QUIC datagrams with Reed–Solomon recovery shards: no retransmission waits.
+    #[default]
+    Datagrams,
+    /// One reliable uni stream per frame: retransmits lost packets (a round trip each).
+    Stream,
 }
 
 fn default_station() -> SocketAddr {
@@ -100,6 +126,8 @@ impl AgentConfig {
             tls,
             codecs: default_codecs(),
             drive_interval_ms: default_drive_interval(),
+            frame_transport: FrameTransport::default(),
+            fec: FecParams::default(),
             transport: TransportParams::default(),
             session: RoverSessionConfig::default(),
         }
@@ -122,6 +150,7 @@ impl AgentConfig {
         if !(5..=100).contains(&self.drive_interval_ms) {
             return Err(AgentError::Config("drive_interval_ms must be in 5..=100".into()));
         }
+        self.fec.validate().map_err(AgentError::Config)?;
         self.transport.validate()?;
         self.session.validate().map_err(|e| AgentError::Config(format!("session: {e}")))?;
         edge::read_pem_files(&self.tls)?;
@@ -152,8 +181,12 @@ pub struct RunSummary {
     pub frames_sent: u64,
     /// Frames replaced by a newer one before they could be sent.
     pub frames_dropped: u64,
-    /// Frames whose stream was reset past the deadline.
+    /// Frames given up past their deadline (stream reset, or datagrams not all queued in time).
     pub frames_reset: u64,
+    /// Of `frames_sent`, those sent as erasure-coded datagrams (the rest went on streams).
+    pub frames_as_datagrams: u64,
+    /// The last packet-loss estimate the recovery shards were sized for.
+    pub loss_estimate: Option<f64>,
     pub commands_applied: u64,
     pub commands_rejected: u64,
     /// Successful handshakes.
@@ -271,7 +304,8 @@ enum LinkEvent {
     Station(StationMessage),
     Malformed(String),
     Closed(String),
-    FrameDone { seq: u64, ok: Result<(), String> },
+    /// A frame is written into the transport (`Ok(true)`: as datagrams).
+    FrameDone { seq: u64, ok: Result<bool, String> },
     /// A written frame was not acknowledged by its deadline and was reset.
     FrameExpired { seq: u64 },
 }
@@ -315,6 +349,7 @@ struct Live {
     codec: CodecId,
     tasks: Vec<tokio::task::JoinHandle<()>>,
     in_flight: Option<(u64, oneshot::Sender<()>)>,
+    loss: LossEstimate,
 }
 
 impl Live {
@@ -364,13 +399,48 @@ fn start_live(d: Dialed, generation: u64, codec: CodecId, ev_tx: mpsc::Unbounded
             }
         })
     };
-    Live { generation, conn, ctl_tx, codec, tasks: vec![writer, reader_task, datagrams], in_flight: None }
+    Live { generation, conn, ctl_tx, codec, tasks: vec![writer, reader_task, datagrams], in_flight: None, loss: LossEstimate::default() }
 }
 
-/// Encodes and sends one frame on its own uni stream. Reports `FrameDone` once
-/// the frame is written into the transport (the next frame may start then:
-/// the send window, not an RTT, paces frames) and, if the station has not
-/// acknowledged it all by `deadline`, resets the stream and reports `FrameExpired`.
+/// How one frame goes out: on a stream, or as datagrams of `shard_bytes`
+/// shards with recovery shards sized for `loss`.
+#[derive(Clone, Copy)]
+enum FramePlan {
+    Stream,
+    Datagrams { shard_bytes: usize, loss: f64 },
+}
+
+/// A frame encoded for its carrier.
+enum Encoded {
+    Stream(Vec<u8>),
+    Datagrams(Vec<Bytes>),
+}
+
+/// Encodes a frame, stamps it and prepares it for `plan` (blocking: runs the codec).
+fn encode_for(captured: &Captured, codec: CodecId, decimation: u32, plan: FramePlan, fec: &FecParams, clock: MonotonicClock) -> Result<Encoded, String> {
+    let mut cf = crate::cloud::encode_frame(&captured.frame, codec, decimation).map_err(|e| e.to_string())?;
+    cf.capture_us = captured.at_us;
+    cf.sent_us = clock.now_us();
+    let bytes = wire::encode_frame_stream(&cf).map_err(|e| e.to_string())?;
+    match plan {
+        FramePlan::Datagrams { shard_bytes, loss } if bytes.len() <= frame_fec::MAX_FRAME_BYTES => {
+            let recoveries = frame_fec::recovery_count(bytes.len().div_ceil(shard_bytes), loss, fec);
+            let chunks = frame_fec::shard_frame(cf.sequence, &bytes, shard_bytes, recoveries).map_err(|e| e.to_string())?;
+            chunks
+                .into_iter()
+                .map(|c| wire::encode_rover(&RoverMessage::FrameChunk(c)).map(Bytes::from).map_err(|e| e.to_string()))
+                .collect::<Result<_, _>>()
+                .map(Encoded::Datagrams)
+        }
+        _ => Ok(Encoded::Stream(bytes)),
+    }
+}
+
+/// Encodes and sends one frame. Reports `FrameDone` once the frame is written
+/// into the transport (the next frame may start then: the send window, not an
+/// RTT, paces frames). A stream frame the station has not acknowledged by
+/// `deadline` is reset (`FrameExpired`); datagrams are never retransmitted,
+/// so a datagram frame is done once queued.
 #[allow(clippy::too_many_arguments)]
 fn start_frame_send(
     live: &mut Live,
@@ -378,44 +448,66 @@ fn start_frame_send(
     codec: CodecId,
     decimation: u32,
     deadline_us: u64,
+    transport: FrameTransport,
+    fec: &FecParams,
     clock: MonotonicClock,
     ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>,
-) {
+) -> FramePlan {
     let (cancel_tx, cancel_rx) = oneshot::channel();
     let seq = captured.frame.sequence;
-    live.in_flight = Some((seq, cancel_tx));
     let conn = live.conn.clone();
     let generation = live.generation;
+    let shard_bytes = live.conn.max_datagram_size().and_then(frame_fec::shard_bytes_for);
+    let plan = match (transport, shard_bytes) {
+        (FrameTransport::Datagrams, Some(shard_bytes)) => {
+            let st = live.conn.stats();
+            let loss = live.loss.update(st.path.sent_packets, st.path.lost_packets).unwrap_or(0.0);
+            FramePlan::Datagrams { shard_bytes, loss }
+        }
+        _ => FramePlan::Stream,
+    };
+    live.in_flight = Some((seq, cancel_tx));
+    let fec = fec.clone();
     let t = tokio::spawn(async move {
         let write = async {
             let c = captured.clone();
-            let mut cf = tokio::task::spawn_blocking(move || crate::cloud::encode_frame(&c.frame, codec, decimation))
+            let encoded = tokio::task::spawn_blocking(move || encode_for(&c, codec, decimation, plan, &fec, clock))
                 .await
-                .map_err(|e| e.to_string())?
-                .map_err(|e| e.to_string())?;
-            cf.capture_us = captured.at_us;
-            cf.sent_us = clock.now_us();
-            let bytes = wire::encode_frame_stream(&cf).map_err(|e| e.to_string())?;
-            let mut s = conn.open_uni().await.map_err(|e| e.to_string())?;
-            s.write_all(&bytes).await.map_err(|e| e.to_string())?;
-            s.finish().map_err(|e| e.to_string())?;
-            Ok::<_, String>(s)
-        };
-        let mut stream = tokio::select! {
-            r = write => match r {
-                Ok(s) => {
-                    let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: Ok(()) }));
-                    s
+                .map_err(|e| e.to_string())??;
+            match encoded {
+                Encoded::Datagrams(datagrams) => {
+                    for d in datagrams {
+                        // Queue what fits at once (one wake of the connection for many
+                        // packets); then wait for room rather than evict this frame's own shards.
+                        if conn.datagram_send_buffer_space() >= d.len() {
+                            conn.send_datagram(d).map_err(|e| e.to_string())?;
+                        } else {
+                            conn.send_datagram_wait(d).await.map_err(|e| e.to_string())?;
+                        }
+                    }
+                    Ok::<_, String>(None)
                 }
-                Err(e) => {
-                    let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: Err(e) }));
-                    return;
+                Encoded::Stream(bytes) => {
+                    let mut s = conn.open_uni().await.map_err(|e| e.to_string())?;
+                    s.write_all(&bytes).await.map_err(|e| e.to_string())?;
+                    s.finish().map_err(|e| e.to_string())?;
+                    Ok(Some(s))
+                }
+            }
+        };
+        let stream = tokio::select! {
+            r = write => {
+                let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: r.as_ref().map(Option::is_none).map_err(Clone::clone) }));
+                match r {
+                    Ok(Some(s)) => s,
+                    _ => return,
                 }
             },
             // The session decided the frame is past its deadline; dropping the
-            // write future drops the stream, which resets it.
+            // write future stops queueing its datagrams or drops (resets) its stream.
             _ = cancel_rx => return,
         };
+        let mut stream = stream;
         let left = deadline_us.saturating_sub(clock.now_us());
         match tokio::time::timeout(Duration::from_micros(left), stream.stopped()).await {
             Ok(Ok(None)) => {}
@@ -429,6 +521,7 @@ fn start_frame_send(
     });
     live.tasks.retain(|t| !t.is_finished());
     live.tasks.push(t);
+    plan
 }
 
 fn client_endpoint(station: SocketAddr) -> Result<quinn::Endpoint, AgentError> {
@@ -517,7 +610,12 @@ pub async fn run_agent(
                 session.on_frame_send_started(c.frame.sequence, c.at_us, now);
                 let codec = lvl.codec.unwrap_or(l.codec);
                 let deadline = c.at_us.max(now) + config.session.frame_deadline_ms * 1000;
-                start_frame_send(l, c, codec, lvl.decimation, deadline, clock, ev_tx.clone());
+                // Datagrams switched off on this end means streams for frames too.
+                let carrier = if config.transport.datagrams { config.frame_transport } else { FrameTransport::Stream };
+                let plan = start_frame_send(l, c, codec, lvl.decimation, deadline, carrier, &config.fec, clock, ev_tx.clone());
+                if let FramePlan::Datagrams { loss, .. } = plan {
+                    summary.loss_estimate = Some(loss);
+                }
             }
             if let Some(p) = session.poll_ping(now) {
                 l.send(&RoverMessage::Ping(p), true);
@@ -621,10 +719,12 @@ pub async fn run_agent(
                     LinkEvent::Station(StationMessage::HelloReply(_)) => tracing::warn!("unexpected HelloReply ignored"),
                     LinkEvent::Malformed(d) => tracing::warn!(detail = %d, "malformed message from station"),
                     LinkEvent::FrameDone { seq, ok } => {
-                        if l.in_flight.as_ref().is_some_and(|(s, _)| *s == seq) {
-                            l.in_flight = None;
+                        if l.in_flight.take_if(|(s, _)| *s == seq).is_some() {
                             match ok {
-                                Ok(()) => session.on_frame_sent(seq, now),
+                                Ok(as_datagrams) => {
+                                    session.on_frame_sent(seq, now);
+                                    summary.frames_as_datagrams += as_datagrams as u64;
+                                }
                                 Err(e) => {
                                     tracing::debug!(seq, error = %e, "frame send failed");
                                     session.on_frame_reset(seq, now);

@@ -3,7 +3,15 @@
 //! directly and through the impairment relay, and prints per-frame latency.
 //!
 //! `cargo run --release -p integration-tests --bin link-bench -- [--seconds N]
-//!  [--width W --height H] [--processor decode|detect]`
+//!  [--width W --height H] [--processor decode|detect]
+//!  [--transport datagrams|stream|both] [--congestion bbr|cubic|new_reno|all]
+//!  [--loss-tolerance X] [--only SUBSTRING] [--dump FILE]`
+//!
+//! `--dump FILE` appends every processed frame's record (JSON lines, tagged
+//! with the scenario) for a closer look at the tail.
+//!
+//! `--transport both` and `--congestion all` run every scenario with each
+//! choice in turn, so they are compared on the same machine in the same run.
 //!
 //! Scenarios: clean loopback; 5 % loss + 20 ± 10 ms each way; the same capped
 //! at 20 Mbit/s; and the 20 Mbit/s cap with degradation disabled (one level),
@@ -17,17 +25,33 @@ use ground_station::processor::FrameProcessor;
 use integration_tests::relay::{Impairment, Relay};
 use integration_tests::*;
 use rover_agent::drive::log::LogDrive;
-use rover_agent::link::run_agent;
+use protocol::session::quic::Congestion;
+use rover_agent::link::{run_agent, FrameTransport};
 
 struct Opts {
     seconds: f64,
     width: u32,
     height: u32,
     detect: bool,
+    transports: Vec<FrameTransport>,
+    congestions: Vec<Congestion>,
+    only: Option<String>,
+    loss_tolerance: Option<f64>,
+    dump: Option<std::path::PathBuf>,
 }
 
 fn parse() -> anyhow::Result<Opts> {
-    let mut o = Opts { seconds: 10.0, width: 848, height: 480, detect: false };
+    let mut o = Opts {
+        seconds: 10.0,
+        width: 848,
+        height: 480,
+        detect: false,
+        transports: vec![FrameTransport::Datagrams],
+        congestions: vec![Congestion::default()],
+        only: None,
+        loss_tolerance: None,
+        dump: None,
+    };
     let mut a = std::env::args().skip(1);
     while let Some(k) = a.next() {
         let mut v = || a.next().ok_or_else(|| anyhow::anyhow!("{k} needs a value"));
@@ -35,11 +59,33 @@ fn parse() -> anyhow::Result<Opts> {
             "--seconds" => o.seconds = v()?.parse()?,
             "--width" => o.width = v()?.parse()?,
             "--height" => o.height = v()?.parse()?,
-            "--processor" => o.detect = match v()?.as_str() {
-                "decode" => false,
-                "detect" => true,
-                p => anyhow::bail!("--processor {p}: expected decode or detect"),
-            },
+            "--processor" => {
+                o.detect = match v()?.as_str() {
+                    "decode" => false,
+                    "detect" => true,
+                    p => anyhow::bail!("--processor {p}: expected decode or detect"),
+                }
+            }
+            "--transport" => {
+                o.transports = match v()?.as_str() {
+                    "datagrams" => vec![FrameTransport::Datagrams],
+                    "stream" => vec![FrameTransport::Stream],
+                    "both" => vec![FrameTransport::Datagrams, FrameTransport::Stream],
+                    t => anyhow::bail!("--transport {t}: expected datagrams, stream or both"),
+                }
+            }
+            "--congestion" => {
+                o.congestions = match v()?.as_str() {
+                    "all" => vec![Congestion::Bbr, Congestion::Cubic, Congestion::NewReno],
+                    "bbr" => vec![Congestion::Bbr],
+                    "cubic" => vec![Congestion::Cubic],
+                    "new_reno" => vec![Congestion::NewReno],
+                    c => anyhow::bail!("--congestion {c}: expected bbr, cubic, new_reno or all"),
+                }
+            }
+            "--only" => o.only = Some(v()?),
+            "--loss-tolerance" => o.loss_tolerance = Some(v()?.parse()?),
+            "--dump" => o.dump = Some(v()?.into()),
             other => anyhow::bail!("unknown argument {other}"),
         }
     }
@@ -57,12 +103,18 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
 
 struct Row {
     name: &'static str,
+    transport: FrameTransport,
+    congestion: Congestion,
     captured: u64,
     processed: usize,
     skipped: usize,
     fps: f64,
     dropped: u64,
     reset: u64,
+    sent_p50: f64,
+    sent_p99: f64,
+    rx_p50: f64,
+    rx_p99: f64,
     cmd_p50: f64,
     cmd_p99: f64,
     applied_p50: f64,
@@ -72,24 +124,45 @@ struct Row {
     level: (usize, usize),
 }
 
-async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade: bool) -> anyhow::Result<Row> {
+async fn scenario(
+    name: &'static str,
+    o: &Opts,
+    imp: Option<Impairment>,
+    degrade: bool,
+    transport: FrameTransport,
+    congestion: Congestion,
+) -> anyhow::Result<Row> {
     let dir = tempfile::tempdir()?;
     let paired = pair_in(dir.path(), "bench-rover");
     let factory: ProcessorFactory = if o.detect {
         Arc::new(|_h| {
-            Box::new(ground_station::detect_and_plan::DetectAndPlan::new(Default::default()).expect("default config"))
-                as Box<dyn FrameProcessor>
+            Box::new(
+                ground_station::detect_and_plan::DetectAndPlan::new(Default::default())
+                    .expect("default config"),
+            ) as Box<dyn FrameProcessor>
         })
     } else {
         decode_factory(Duration::ZERO)
     };
-    let server = Server::start(station_config(&paired), factory).await?;
+    let mut station = station_config(&paired);
+    station.transport.congestion = congestion;
+    if let Some(t) = o.loss_tolerance {
+        station.transport.loss_tolerance = t;
+    }
+    let server = Server::start(station, factory).await?;
     let relay = match imp {
         Some(i) => Some(Relay::start(server.local_addr(), i, 1).await?),
         None => None,
     };
-    let target = relay.as_ref().map_or(server.local_addr(), |r| r.local_addr());
+    let target = relay
+        .as_ref()
+        .map_or(server.local_addr(), |r| r.local_addr());
     let mut cfg = agent_config(&paired, "bench-rover", target);
+    cfg.frame_transport = transport;
+    cfg.transport.congestion = congestion;
+    if let Some(t) = o.loss_tolerance {
+        cfg.transport.loss_tolerance = t;
+    }
     if !degrade {
         cfg.session.degrade.levels.truncate(1);
     }
@@ -105,7 +178,9 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
                 Ok(ServerEvent::Telemetry { telemetry, .. }) => {
                     if let Some(l) = telemetry.last_latency {
                         if seen.insert(l.frame_sequence) {
-                            rec.lock().unwrap().1.push(l.command_applied_us.saturating_sub(l.capture_us) as f64 / 1000.0);
+                            rec.lock().unwrap().1.push(
+                                l.command_applied_us.saturating_sub(l.capture_us) as f64 / 1000.0,
+                            );
                         }
                     }
                 }
@@ -117,21 +192,47 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
     });
     let frames = (o.seconds * 30.0) as u64;
     let drive = Box::new(LogDrive::open(&dir.path().join("drive.jsonl"))?);
-    let summary = run_agent(cfg, synthetic(o.width, o.height, 30.0, Some(frames)), drive, std::future::pending()).await?;
+    let summary = run_agent(
+        cfg,
+        synthetic(o.width, o.height, 30.0, Some(frames)),
+        drive,
+        std::future::pending(),
+    )
+    .await?;
     server.shutdown().await;
     collector.abort();
     let (recs, mut applied, skipped) = std::mem::take(&mut *records.lock().unwrap());
-    let mut cmd: Vec<f64> = recs.iter().filter_map(|r| r.capture_to_command_ms).collect();
+    if let Some(path) = &o.dump {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+        for r in &recs {
+            writeln!(f, "{}", serde_json::json!({ "scenario": name, "transport": format!("{transport:?}"), "record": r }))?;
+        }
+    }
+    let mut sent: Vec<f64> = recs.iter().map(|r| r.capture_to_sent_ms).collect();
+    let mut rx: Vec<f64> = recs.iter().filter_map(|r| r.capture_to_received_ms).collect();
+    let mut cmd: Vec<f64> = recs
+        .iter()
+        .filter_map(|r| r.capture_to_command_ms)
+        .collect();
     let max_age = cmd.iter().cloned().fold(0.0, f64::max);
-    let mean_kib = recs.iter().map(|r| r.payload_bytes as f64).sum::<f64>() / recs.len().max(1) as f64 / 1024.0;
+    let mean_kib = recs.iter().map(|r| r.payload_bytes as f64).sum::<f64>()
+        / recs.len().max(1) as f64
+        / 1024.0;
     Ok(Row {
         name,
+        transport,
+        congestion,
         captured: summary.frames_captured,
         processed: recs.len(),
         skipped,
         fps: recs.len() as f64 / o.seconds,
         dropped: summary.frames_dropped,
         reset: summary.frames_reset,
+        sent_p50: pct(&mut sent, 0.5),
+        sent_p99: pct(&mut sent, 0.99),
+        rx_p50: pct(&mut rx, 0.5),
+        rx_p99: pct(&mut rx, 0.99),
         cmd_p50: pct(&mut cmd, 0.5),
         cmd_p99: pct(&mut cmd, 0.99),
         applied_p50: pct(&mut applied, 0.5),
@@ -144,8 +245,14 @@ async fn scenario(name: &'static str, o: &Opts, imp: Option<Impairment>, degrade
 
 fn main() -> anyhow::Result<()> {
     let o = parse()?;
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    let capped = Impairment { rate_bps: Some(20_000_000), queue_ms: 50, ..Impairment::lossy_wifi() };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let capped = Impairment {
+        rate_bps: Some(20_000_000),
+        queue_ms: 50,
+        ..Impairment::lossy_wifi()
+    };
     let runs: [(&'static str, Option<Impairment>, bool); 4] = [
         ("loopback", None, true),
         ("5% loss, 20±10 ms", Some(Impairment::lossy_wifi()), true),
@@ -154,17 +261,33 @@ fn main() -> anyhow::Result<()> {
     ];
     println!(
         "{}×{} @ 30 fps, {} s per scenario, processor: {}",
-        o.width, o.height, o.seconds, if o.detect { "detect-and-plan" } else { "decode only" }
+        o.width,
+        o.height,
+        o.seconds,
+        if o.detect {
+            "detect-and-plan"
+        } else {
+            "decode only"
+        }
     );
-    println!("| scenario | captured | processed | skipped at station | fps | dropped | reset | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age processed ms | mean KiB/frame | level end/max |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scenario | frames as | congestion | captured | processed | skipped at station | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age processed ms | mean KiB/frame | level end/max |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, imp, degrade) in runs {
-        let r = rt.block_on(scenario(name, &o, imp, degrade))?;
-        println!(
-            "| {} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} | {:.0} | {}/{} |",
-            r.name, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.cmd_p50, r.cmd_p99, r.applied_p50, r.applied_p99,
+        if o.only.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+            continue;
+        }
+        for (&t, &c) in o.transports.iter().flat_map(|t| o.congestions.iter().map(move |c| (t, c))) {
+            let r = rt.block_on(scenario(name, &o, imp, degrade, t, c))?;
+            let transport = match r.transport {
+                FrameTransport::Datagrams => "datagrams+FEC",
+                FrameTransport::Stream => "streams",
+            };
+            println!(
+            "| {} | {} | {:?} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} | {:.0} | {}/{} |",
+            r.name, transport, r.congestion, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.sent_p50, r.sent_p99, r.rx_p50, r.rx_p99, r.cmd_p50, r.cmd_p99, r.applied_p50, r.applied_p99,
             r.max_age, r.mean_kib, r.level.0, r.level.1
         );
+        }
     }
     Ok(())
 }
