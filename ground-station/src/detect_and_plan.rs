@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use protocol::camera::{deproject, DepthImage, RangeLimits};
-use protocol::depth_codec::{decode_points, CodecError, DepthDecoder};
+use protocol::depth_codec::{decode_frame_into, decode_points, DepthDecoder};
 use protocol::messages::{CloudFrame, CodecId};
 use serde::{Deserialize, Serialize};
 
@@ -119,26 +119,6 @@ impl DetectAndPlan {
         &self.report
     }
 
-    /// Decodes `frame`'s depth into `self.depth`, reusing its buffer and the
-    /// decoder's scratch. Same checks, in the same order and with the same
-    /// errors, as [`protocol::depth_codec::decode_frame`].
-    fn decode_depth(&mut self, frame: &CloudFrame, depth_unit_m: f32) -> Result<(), CodecError> {
-        if frame.intrinsics.width != frame.width || frame.intrinsics.height != frame.height {
-            return Err(CodecError::Invalid("frame size differs from its intrinsics"));
-        }
-        if !(depth_unit_m.is_finite() && depth_unit_m > 0.0) {
-            return Err(CodecError::Invalid("depth unit must be a positive number of metres"));
-        }
-        // Mark the image empty first so a failed decode never leaves a stale size behind.
-        self.depth.width = 0;
-        self.depth.height = 0;
-        self.decoder.decode_into(frame.codec, &frame.payload, frame.width, frame.height, &mut self.depth.data)?;
-        self.depth.width = frame.width;
-        self.depth.height = frame.height;
-        self.depth.depth_unit_m = depth_unit_m;
-        Ok(())
-    }
-
     /// Processes one frame into a plan (the [`FrameProcessor`] impl wraps this).
     pub fn plan_frame(&mut self, frame: &CloudFrame, ctx: &FrameContext) -> Result<Plan, ProcessError> {
         let t0 = Instant::now();
@@ -149,7 +129,8 @@ impl DetectAndPlan {
                 self.points = decode_points(&frame.payload).map_err(|e| bad(e.to_string()))?;
             }
             _ => {
-                self.decode_depth(frame, ctx.hello.depth_unit_m).map_err(|e| bad(e.to_string()))?;
+                decode_frame_into(&mut self.decoder, frame, ctx.hello.depth_unit_m, &mut self.depth)
+                    .map_err(|e| bad(e.to_string()))?;
                 deproject(&self.depth, &frame.intrinsics, self.cfg.range, self.cfg.decimation, &mut self.points)
                     .map_err(|e| bad(e.to_string()))?;
             }

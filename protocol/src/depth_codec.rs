@@ -355,6 +355,25 @@ fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
 /// result with [`crate::camera::deproject`] and the frame's intrinsics, which
 /// gives the same points the rover built (bit-identical for lossless codecs).
 pub fn decode_frame(frame: &CloudFrame, depth_unit_m: f32) -> Result<DepthImage, CodecError> {
+    let mut out = DepthImage { width: 0, height: 0, depth_unit_m, data: Vec::new() };
+    DECODER.with(|d| match d.try_borrow_mut() {
+        Ok(mut d) => decode_frame_into(&mut d, frame, depth_unit_m, &mut out),
+        Err(_) => decode_frame_into(&mut DepthDecoder::new(), frame, depth_unit_m, &mut out),
+    })?;
+    Ok(out)
+}
+
+/// [`decode_frame`] into an image and decoder the caller keeps, so a stream
+/// of frames reuses their buffers. On error `out` is left empty (0×0), never
+/// holding a stale size.
+pub fn decode_frame_into(
+    decoder: &mut DepthDecoder,
+    frame: &CloudFrame,
+    depth_unit_m: f32,
+    out: &mut DepthImage,
+) -> Result<(), CodecError> {
+    out.width = 0;
+    out.height = 0;
     if frame.intrinsics.width != frame.width || frame.intrinsics.height != frame.height {
         return Err(CodecError::Invalid(
             "frame size differs from its intrinsics",
@@ -365,13 +384,11 @@ pub fn decode_frame(frame: &CloudFrame, depth_unit_m: f32) -> Result<DepthImage,
             "depth unit must be a positive number of metres",
         ));
     }
-    let data = decode(frame.codec, &frame.payload, frame.width, frame.height)?;
-    Ok(DepthImage {
-        width: frame.width,
-        height: frame.height,
-        depth_unit_m,
-        data,
-    })
+    decoder.decode_into(frame.codec, &frame.payload, frame.width, frame.height, &mut out.data)?;
+    out.width = frame.width;
+    out.height = frame.height;
+    out.depth_unit_m = depth_unit_m;
+    Ok(())
 }
 
 /// Keeps every `n`-th pixel in both directions and scales the intrinsics to

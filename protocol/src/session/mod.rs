@@ -949,7 +949,8 @@ impl StationSession {
             return reject("rover_id must be 1..=128 bytes".into());
         }
         if let Err(e) = hello.intrinsics.validate() {
-            return reject(format!("intrinsics: {e}"));
+            // The error already names the intrinsics.
+            return reject(e.to_string());
         }
         if let Err(e) = hello.extrinsics.validate() {
             return reject(format!("extrinsics: {e}"));

@@ -161,6 +161,7 @@ impl SimConfig {
         self.rover.validate().map_err(SimError::Config)?;
         self.camera.noise.validate().map_err(SimError::Config)?;
         self.camera.intrinsics().validate().map_err(|e| SimError::Config(e.to_string()))?;
+        self.camera.extrinsics.validate().map_err(|e| SimError::Config(format!("camera.extrinsics: {e}")))?;
         if !(self.camera.fps.is_finite() && self.camera.fps > 0.0 && self.camera.fps <= 120.0) {
             return Err(SimError::Config(format!("camera.fps must be in (0, 120] (got {})", self.camera.fps)));
         }
@@ -551,6 +552,14 @@ mod tests {
             ..Default::default()
         };
         Sim::new(w, cfg).unwrap()
+    }
+
+    #[test]
+    fn bad_camera_extrinsics_are_a_config_error() {
+        let mut cfg = SimConfig::default();
+        cfg.camera.extrinsics.pitch_rad = f32::NAN;
+        let e = Sim::new(World::bundled("indoor_three").unwrap(), cfg).err().expect("NaN pitch accepted").to_string();
+        assert!(e.contains("camera.extrinsics") && e.contains("pitch_rad"), "{e}");
     }
 
     #[test]

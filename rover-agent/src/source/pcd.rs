@@ -161,6 +161,7 @@ impl PcdSequence {
         if !(fps.is_finite() && fps > 0.0) {
             return Err(input_err(path, format!("fps must be > 0 (got {fps})")));
         }
+        extrinsics.validate().map_err(|e| input_err(path, format!("extrinsics: {e}")))?;
         let files = if path.is_dir() {
             let mut v: Vec<PathBuf> = std::fs::read_dir(path)
                 .map_err(|e| input_err(path, e.to_string()))?
@@ -233,6 +234,14 @@ impl FrameSource for PcdSequence {
 mod tests {
     use super::*;
     use protocol::camera::{deproject, RangeLimits};
+
+    #[test]
+    fn bad_extrinsics_are_refused_naming_the_input() {
+        let dir = tempfile::tempdir().unwrap();
+        let bad = Extrinsics { height_m: 50.0, ..Default::default() };
+        let e = PcdSequence::open(dir.path(), bad, 30.0, Pacing::AsFastAsPossible).err().expect("50 m camera height accepted").to_string();
+        assert!(e.contains("height_m") && e.contains(&dir.path().display().to_string()), "{e}");
+    }
 
     #[test]
     fn intrinsics_are_recovered_from_a_pinhole_cloud() {

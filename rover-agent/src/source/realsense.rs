@@ -118,6 +118,7 @@ impl RealsenseParams {
                 return Err(bad(format!("depth unit {u} m is outside (0, 0.01]")));
             }
         }
+        self.extrinsics.validate().map_err(|e| bad(format!("extrinsics: {e}")))?;
         if let Some(f) = &self.playback_file {
             if !f.is_file() {
                 return Err(SourceError::Input {
