@@ -78,6 +78,52 @@ pub fn synthetic(width: u32, height: u32, fps: f32, frames: Option<u64>) -> Box<
     )
 }
 
+/// The synthetic D435-like camera with its frames rendered before the run:
+/// `distinct` frames, then cycled at real-time pacing. Rendering one 848×480
+/// frame costs ~10 ms of CPU, which on this 2-core machine competes with the
+/// link being measured; a real D435 computes depth on the camera.
+pub fn prerendered(width: u32, height: u32, fps: f32, frames: u64, distinct: u64) -> Box<dyn FrameSource> {
+    let mut src = SyntheticSource::new(SyntheticParams { width, height, fps, frames: Some(distinct.max(1)), seed: 1, pacing: Pacing::AsFastAsPossible })
+        .expect("synthetic params");
+    let info = src.info();
+    let mut cycle = vec![];
+    while let Some(f) = src.next_frame().expect("synthetic frame") {
+        cycle.push(f);
+    }
+    Box::new(Prerendered { info, cycle, next: 0, frames, start: None })
+}
+
+struct Prerendered {
+    info: rover_agent::source::SourceInfo,
+    cycle: Vec<rover_agent::source::Frame>,
+    next: u64,
+    frames: u64,
+    start: Option<Instant>,
+}
+
+impl FrameSource for Prerendered {
+    fn info(&self) -> rover_agent::source::SourceInfo {
+        self.info.clone()
+    }
+
+    fn next_frame(&mut self) -> Result<Option<rover_agent::source::Frame>, rover_agent::source::SourceError> {
+        if self.next >= self.frames {
+            return Ok(None);
+        }
+        let fps = self.info.fps.unwrap_or(30.0) as f64;
+        let due = Duration::from_secs_f64(self.next as f64 / fps);
+        let start = *self.start.get_or_insert_with(Instant::now);
+        if let Some(w) = (start + due).checked_duration_since(Instant::now()) {
+            std::thread::sleep(w);
+        }
+        let mut f = self.cycle[(self.next % self.cycle.len() as u64) as usize].clone();
+        f.sequence = self.next;
+        f.capture_us = due.as_micros() as u64;
+        self.next += 1;
+        Ok(Some(f))
+    }
+}
+
 /// Reads the log drive's file (empty if not yet written).
 pub fn log_lines(path: &Path) -> Vec<LogLine> {
     if !path.exists() {

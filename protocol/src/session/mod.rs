@@ -201,6 +201,11 @@ pub struct DegradePolicy {
     pub degrade_hold_ms: u64,
     /// How long the link must look healthy before stepping back up (ms).
     pub recover_hold_ms: u64,
+    /// A step up that is undone within `recover_hold_ms` was a failed probe:
+    /// the next hold doubles, up to this many times `recover_hold_ms`, so a
+    /// link that cannot carry the better level is not re-probed every few
+    /// seconds (each probe costs a few late frames). 1 disables the backoff.
+    pub max_recover_backoff: u32,
 }
 
 impl Default for DegradePolicy {
@@ -217,6 +222,7 @@ impl Default for DegradePolicy {
             recover_fraction: 0.2,
             degrade_hold_ms: 500,
             recover_hold_ms: 3000,
+            max_recover_backoff: 8,
         }
     }
 }
@@ -233,6 +239,9 @@ impl DegradePolicy {
             if !(l.max_fps.is_finite() && l.max_fps > 0.0 && l.max_fps <= 1000.0) {
                 return Err(SessionError::Config(format!("degrade.levels[{i}].max_fps must be in (0, 1000]")));
             }
+        }
+        if !(1..=64).contains(&self.max_recover_backoff) {
+            return Err(SessionError::Config(format!("degrade.max_recover_backoff = {} must be in 1..=64", self.max_recover_backoff)));
         }
         let ok = |f: f32| f.is_finite() && f > 0.0 && f < 10.0;
         if !ok(self.overload_fraction) || !ok(self.recover_fraction) || self.recover_fraction >= self.overload_fraction {
@@ -404,6 +413,10 @@ pub struct RoverSession {
     send_ewma_us: Option<f64>,
     last_degrade_us: u64,
     healthy_since_us: Option<u64>,
+    /// When the ladder last stepped up (a probe until it has held for a recover hold).
+    last_recover_us: Option<u64>,
+    /// Current multiplier of the recover hold (doubles per failed probe).
+    recover_backoff: u32,
     last_reset_us: Option<u64>,
     source_interval_us: u64,
     sent_captures: VecDeque<(u64, u64)>,
@@ -439,6 +452,8 @@ impl RoverSession {
             send_ewma_us: None,
             last_degrade_us: 0,
             healthy_since_us: None,
+            last_recover_us: None,
+            recover_backoff: 1,
             last_reset_us: None,
             source_interval_us: (1e6 / fps as f64) as u64,
             sent_captures: VecDeque::new(),
@@ -748,14 +763,21 @@ impl RoverSession {
         self.send_ewma_us = Some(ewma);
         let interval = self.source_interval_us.max((1e6 / self.level().max_fps as f64) as u64) as f64;
         let p = &self.cfg.degrade;
+        let hold_us = p.recover_hold_ms * 1000;
+        // A step up that has held for a whole recover hold was a good probe.
+        if self.last_recover_us.is_some_and(|t| now_us.saturating_sub(t) >= hold_us) {
+            self.last_recover_us = None;
+            self.recover_backoff = 1;
+        }
         if ewma > p.overload_fraction as f64 * interval {
             self.degrade(now_us);
         } else if ewma < p.recover_fraction as f64 * interval {
             let since = *self.healthy_since_us.get_or_insert(now_us);
-            if self.level > 0 && now_us.saturating_sub(since) >= p.recover_hold_ms * 1000 {
+            if self.level > 0 && now_us.saturating_sub(since) >= hold_us * self.recover_backoff as u64 {
                 self.level -= 1;
                 self.send_ewma_us = None;
                 self.healthy_since_us = None;
+                self.last_recover_us = Some(now_us);
             }
         } else {
             self.healthy_since_us = None;
@@ -782,6 +804,10 @@ impl RoverSession {
             self.level += 1;
             self.last_degrade_us = now_us;
             self.send_ewma_us = None;
+            if self.last_recover_us.take().is_some() {
+                // The probe failed: wait longer before the next one.
+                self.recover_backoff = (self.recover_backoff * 2).min(self.cfg.degrade.max_recover_backoff);
+            }
         }
     }
 
@@ -1377,6 +1403,36 @@ mod tests {
         }
         assert!(r.level_index() < 2, "never recovered");
         assert_eq!(r.stats().frames_reset, 2);
+    }
+
+    #[test]
+    fn failed_probes_back_off_the_recovery() {
+        let (mut r, t) = connected_rover();
+        let mut now = t + 100 * MS;
+        let mut seq = 1;
+        // Sends frames every 33 ms taking `took` each, for `ms`; returns the level after.
+        let mut run = |r: &mut RoverSession, now: &mut u64, took: u64, ms: u64| {
+            let end = *now + ms * MS;
+            while *now < end {
+                r.on_frame_send_started(seq, *now, *now);
+                r.on_frame_sent(seq, *now + took * MS);
+                seq += 1;
+                *now += 33 * MS;
+            }
+            r.level_index()
+        };
+        assert_eq!(run(&mut r, &mut now, 30, 200), 1, "slow sends must degrade");
+        // Healthy for a recover hold (3 s): step up, a probe.
+        assert_eq!(run(&mut r, &mut now, 2, 3100), 0);
+        // The better level is too much: back down, and the probe counts as failed.
+        assert_eq!(run(&mut r, &mut now, 30, 200), 1);
+        // Now it takes twice the hold to try again.
+        assert_eq!(run(&mut r, &mut now, 2, 4000), 1, "re-probed before the doubled hold");
+        assert_eq!(run(&mut r, &mut now, 2, 2200), 0);
+        // This probe holds for a whole recover hold: the backoff resets.
+        assert_eq!(run(&mut r, &mut now, 2, 3100), 0);
+        assert_eq!(run(&mut r, &mut now, 30, 600), 1);
+        assert_eq!(run(&mut r, &mut now, 2, 3400), 0, "backoff not reset after a good probe");
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! Link benchmark: streams synthetic D435-like frames (848×480 @ 30 fps by
 //! default) from the real agent to the real station over QUIC on loopback,
 //! directly and through the impairment relay, and prints per-frame latency.
+//! The frames (30 distinct ones, cycled) are rendered before the run, so the
+//! synthetic camera's CPU time does not compete with the link on this machine.
 //!
 //! `cargo run --release -p integration-tests --bin link-bench -- [--seconds N]
 //!  [--width W --height H] [--processor decode|detect]
@@ -194,7 +196,7 @@ async fn scenario(
     let drive = Box::new(LogDrive::open(&dir.path().join("drive.jsonl"))?);
     let summary = run_agent(
         cfg,
-        synthetic(o.width, o.height, 30.0, Some(frames)),
+        prerendered(o.width, o.height, 30.0, frames, 30),
         drive,
         std::future::pending(),
     )
