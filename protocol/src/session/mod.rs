@@ -49,6 +49,9 @@ pub enum SessionError {
 
 /// How many recent Ping/Pong samples the offset estimate is chosen from.
 const CLOCK_WINDOW: usize = 16;
+/// Until this many samples are in, pings go 8× as often (at least 10 ms apart): the
+/// first seconds of a connection need a good offset as much as the rest.
+const CLOCK_WARMUP_SAMPLES: usize = 8;
 /// Pongs with a longer round trip than this are ignored (queued behind a frame, useless).
 const CLOCK_MAX_RTT_US: u64 = 2_000_000;
 
@@ -65,7 +68,8 @@ pub struct ClockSync {
 }
 
 impl ClockSync {
-    /// Pings every `interval_us`, the first one at once.
+    /// Pings every `interval_us` (8× as often until [`CLOCK_WARMUP_SAMPLES`]
+    /// pongs are in), the first one at once.
     pub fn new(interval_us: u64, now_us: u64) -> Self {
         ClockSync { interval_us, next_ping_us: now_us, nonce: 0, outstanding: VecDeque::new(), samples: VecDeque::new() }
     }
@@ -75,7 +79,8 @@ impl ClockSync {
         if now_us < self.next_ping_us {
             return None;
         }
-        self.next_ping_us = now_us + self.interval_us;
+        let interval = if self.samples.len() < CLOCK_WARMUP_SAMPLES { (self.interval_us / 8).max(10_000).min(self.interval_us) } else { self.interval_us };
+        self.next_ping_us = now_us + interval;
         self.nonce += 1;
         let ping = Ping { nonce: self.nonce, sent_us: now_us };
         self.outstanding.push_back(ping);
@@ -206,6 +211,12 @@ pub struct DegradePolicy {
     /// link that cannot carry the better level is not re-probed every few
     /// seconds (each probe costs a few late frames). 1 disables the backoff.
     pub max_recover_backoff: u32,
+    /// Degrade when frames reach the station later than this after capture
+    /// (ms, smoothed, from the station's timing reports on the rover clock),
+    /// and step up only while they arrive in under half of it. The end-to-end
+    /// check behind the send-time one: a slow link can hide in buffers past
+    /// the agent. 0 disables.
+    pub late_arrival_ms: u64,
 }
 
 impl Default for DegradePolicy {
@@ -223,6 +234,7 @@ impl Default for DegradePolicy {
             degrade_hold_ms: 500,
             recover_hold_ms: 3000,
             max_recover_backoff: 8,
+            late_arrival_ms: 100,
         }
     }
 }
@@ -240,6 +252,7 @@ impl DegradePolicy {
                 return Err(SessionError::Config(format!("degrade.levels[{i}].max_fps must be in (0, 1000]")));
             }
         }
+        in_range("degrade.late_arrival_ms", self.late_arrival_ms, 0, 10_000)?;
         if !(1..=64).contains(&self.max_recover_backoff) {
             return Err(SessionError::Config(format!("degrade.max_recover_backoff = {} must be in 1..=64", self.max_recover_backoff)));
         }
@@ -411,6 +424,8 @@ pub struct RoverSession {
     next_send_at_us: u64,
     level: usize,
     send_ewma_us: Option<f64>,
+    /// Smoothed capture → received at the station (µs), from timing reports.
+    arrival_ewma_us: Option<f64>,
     last_degrade_us: u64,
     healthy_since_us: Option<u64>,
     /// When the ladder last stepped up (a probe until it has held for a recover hold).
@@ -450,6 +465,7 @@ impl RoverSession {
             next_send_at_us: 0,
             level: 0,
             send_ewma_us: None,
+            arrival_ewma_us: None,
             last_degrade_us: 0,
             healthy_since_us: None,
             last_recover_us: None,
@@ -632,7 +648,16 @@ impl RoverSession {
     }
 
     /// The station's report on when it received and processed a frame.
-    pub fn on_frame_timing(&mut self, timing: FrameTiming) {
+    pub fn on_frame_timing(&mut self, timing: FrameTiming, now_us: u64) {
+        if let Some(&(_, capture_us)) = self.sent_captures.iter().find(|(s, _)| *s == timing.frame_sequence) {
+            let age = timing.received_us.saturating_sub(capture_us) as f64;
+            let e = self.arrival_ewma_us.map_or(age, |e| 0.7 * e + 0.3 * age);
+            self.arrival_ewma_us = Some(e);
+            let late = self.cfg.degrade.late_arrival_ms as f64 * 1000.0;
+            if late > 0.0 && e > late {
+                self.degrade(now_us);
+            }
+        }
         // The command may have overtaken its timing report (datagram vs stream).
         if let Some(l) = self.last_latency.as_mut().filter(|l| l.frame_sequence == timing.frame_sequence && l.received_us == 0) {
             l.received_us = timing.received_us;
@@ -771,7 +796,7 @@ impl RoverSession {
         }
         if ewma > p.overload_fraction as f64 * interval {
             self.degrade(now_us);
-        } else if ewma < p.recover_fraction as f64 * interval {
+        } else if ewma < p.recover_fraction as f64 * interval && self.arrivals_on_time() {
             let since = *self.healthy_since_us.get_or_insert(now_us);
             if self.level > 0 && now_us.saturating_sub(since) >= hold_us * self.recover_backoff as u64 {
                 self.level -= 1;
@@ -797,6 +822,12 @@ impl RoverSession {
         self.last_reset_us = Some(now_us);
     }
 
+    /// Frames reach the station in under half of `late_arrival_ms` (or nothing says otherwise).
+    fn arrivals_on_time(&self) -> bool {
+        let late = self.cfg.degrade.late_arrival_ms as f64 * 1000.0;
+        late == 0.0 || self.arrival_ewma_us.is_none_or(|e| e < late / 2.0)
+    }
+
     fn degrade(&mut self, now_us: u64) {
         self.healthy_since_us = None;
         let hold = self.cfg.degrade.degrade_hold_ms * 1000;
@@ -804,6 +835,7 @@ impl RoverSession {
             self.level += 1;
             self.last_degrade_us = now_us;
             self.send_ewma_us = None;
+            self.arrival_ewma_us = None;
             if self.last_recover_us.take().is_some() {
                 // The probe failed: wait longer before the next one.
                 self.recover_backoff = (self.recover_backoff * 2).min(self.cfg.degrade.max_recover_backoff);
@@ -1166,12 +1198,30 @@ mod tests {
         // Peer clock = local + 5 s; one-way delay 10 ms each way.
         let mut c = ClockSync::new(100 * MS, 0);
         let p = c.poll_ping(0).unwrap();
-        assert!(c.poll_ping(50 * MS).is_none(), "second ping before the interval");
+        assert!(c.poll_ping(10 * MS).is_none(), "second ping before the warm-up interval");
         let pong = answer_ping(p, 5_000_000 + 10 * MS);
         c.on_pong(pong, 20 * MS).unwrap();
         assert_eq!(c.offset_us(), Some(5_000_000));
         assert_eq!(c.to_peer(1_000), Some(5_001_000));
         assert_eq!(c.to_local(5_001_000), Some(1_000));
+    }
+
+    #[test]
+    fn pings_come_fast_until_the_window_has_samples() {
+        let mut c = ClockSync::new(200 * MS, 0);
+        let mut now = 0;
+        let mut times = vec![];
+        while times.len() < CLOCK_WARMUP_SAMPLES + 3 {
+            if let Some(p) = c.poll_ping(now) {
+                times.push(now);
+                c.on_pong(answer_ping(p, now + MS), now + 2 * MS).unwrap();
+            }
+            now += MS;
+        }
+        let gaps: Vec<u64> = times.windows(2).map(|w| (w[1] - w[0]) / MS).collect();
+        // 25 ms apart while warming up, then the configured 200 ms.
+        assert!(gaps[..CLOCK_WARMUP_SAMPLES - 1].iter().all(|&g| g == 25), "{gaps:?}");
+        assert!(gaps[CLOCK_WARMUP_SAMPLES..].iter().all(|&g| g == 200), "{gaps:?}");
     }
 
     #[test]
@@ -1436,6 +1486,50 @@ mod tests {
     }
 
     #[test]
+    fn late_arrivals_degrade_and_hold_back_recovery() {
+        let (mut r, t) = connected_rover();
+        let mut now = t + 100 * MS;
+        let timing = |seq: u64, capture: u64, transit_ms: u64| FrameTiming {
+            frame_sequence: seq,
+            received_us: capture + transit_ms * MS,
+            processed_us: capture + transit_ms * MS + MS,
+            obstacles: 0,
+        };
+        // Fast sends, frames arriving 40 ms after capture: nothing to do.
+        for seq in 1..20 {
+            r.on_frame_send_started(seq, now, now);
+            r.on_frame_sent(seq, now + 2 * MS);
+            r.on_frame_timing(timing(seq, now, 40), now + 45 * MS);
+            now += 33 * MS;
+        }
+        assert_eq!(r.level_index(), 0);
+        // The sends stay fast but frames arrive 160 ms late (a queue past the agent): degrade.
+        for seq in 20..26 {
+            r.on_frame_send_started(seq, now, now);
+            r.on_frame_sent(seq, now + 2 * MS);
+            r.on_frame_timing(timing(seq, now, 160), now + 165 * MS);
+            now += 33 * MS;
+        }
+        assert_eq!(r.level_index(), 1, "late frames did not degrade");
+        // Fast sends for well over a recover hold, but arrivals at 70 ms (over half the limit): no step up.
+        for seq in 26..150 {
+            r.on_frame_send_started(seq, now, now);
+            r.on_frame_sent(seq, now + 2 * MS);
+            r.on_frame_timing(timing(seq, now, 70), now + 75 * MS);
+            now += 33 * MS;
+        }
+        assert_eq!(r.level_index(), 1, "stepped up while frames arrived late");
+        // Arrivals back to 30 ms: recovery after the hold.
+        for seq in 150..260 {
+            r.on_frame_send_started(seq, now, now);
+            r.on_frame_sent(seq, now + 2 * MS);
+            r.on_frame_timing(timing(seq, now, 30), now + 35 * MS);
+            now += 33 * MS;
+        }
+        assert_eq!(r.level_index(), 0);
+    }
+
+    #[test]
     fn rate_cap_counts_from_capture_and_wakes_when_due() {
         let (mut r, t) = connected_rover();
         // 30 fps source under the 30 fps cap: frame 1, captured at t, starts 8 ms late.
@@ -1463,7 +1557,7 @@ mod tests {
         r.on_command(c, t + 45 * MS).unwrap();
         r.drive(t + 46 * MS);
         // The timing report arrives after the command it belongs to.
-        r.on_frame_timing(FrameTiming { frame_sequence: 0, received_us: t + 20 * MS, processed_us: t + 40 * MS, obstacles: 1 });
+        r.on_frame_timing(FrameTiming { frame_sequence: 0, received_us: t + 20 * MS, processed_us: t + 40 * MS, obstacles: 1 }, t + 47 * MS);
         let l = r.last_latency().unwrap();
         assert_eq!(
             (l.frame_sequence, l.capture_us, l.received_us, l.processed_us, l.command_issued_us, l.command_applied_us),

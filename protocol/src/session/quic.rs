@@ -70,6 +70,12 @@ pub struct TransportParams {
     /// Send buffer (KiB). Small on purpose: a big buffer hides a slow link
     /// (frames queue in it) instead of letting the rover degrade.
     pub send_window_kib: u64,
+    /// Outgoing datagram buffer (KiB). Frame shards wait here for the
+    /// congestion window. Less than a full-quality frame on purpose: the
+    /// agent's send time then shows how fast the link really drains, which is
+    /// what the degradation ladder watches (a buffer that swallows whole frames
+    /// hides a slow link until frames arrive late).
+    pub datagram_send_buffer_kib: u64,
     /// Initial RTT estimate (ms) before the first measurement.
     pub initial_rtt_ms: u64,
     /// Accept QUIC datagrams (commands, pings). Off makes the peer fall back to
@@ -87,6 +93,7 @@ impl Default for TransportParams {
             max_frame_streams: 4,
             stream_window_kib: 8 * 1024,
             send_window_kib: 1024,
+            datagram_send_buffer_kib: 64,
             initial_rtt_ms: 20,
             datagrams: true,
         }
@@ -111,6 +118,9 @@ impl TransportParams {
         if !(64..=262_144).contains(&self.stream_window_kib) || !(64..=262_144).contains(&self.send_window_kib) {
             return bad("stream_window_kib and send_window_kib must be in 64..=262144".into());
         }
+        if !(16..=16_384).contains(&self.datagram_send_buffer_kib) {
+            return bad(format!("datagram_send_buffer_kib = {} must be in 16..=16384", self.datagram_send_buffer_kib));
+        }
         if !(1..=5000).contains(&self.initial_rtt_ms) {
             return bad("initial_rtt_ms must be in 1..=5000".into());
         }
@@ -134,7 +144,7 @@ impl TransportParams {
         t.send_window(self.send_window_kib * 1024);
         t.initial_rtt(Duration::from_millis(self.initial_rtt_ms));
         t.datagram_receive_buffer_size(self.datagrams.then_some(256 * 1024));
-        t.datagram_send_buffer_size(64 * 1024);
+        t.datagram_send_buffer_size(self.datagram_send_buffer_kib as usize * 1024);
         let controller: Arc<dyn quinn_proto::congestion::ControllerFactory + Send + Sync> = match self.congestion {
             Congestion::Cubic => Arc::new(quinn_proto::congestion::CubicConfig::default()),
             Congestion::NewReno => Arc::new(quinn_proto::congestion::NewRenoConfig::default()),

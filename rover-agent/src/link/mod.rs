@@ -709,7 +709,7 @@ pub async fn run_agent(
                             tracing::debug!(seq, %why, "command rejected");
                         }
                     }
-                    LinkEvent::Station(StationMessage::FrameTiming(t)) => session.on_frame_timing(t),
+                    LinkEvent::Station(StationMessage::FrameTiming(t)) => session.on_frame_timing(t, now),
                     LinkEvent::Station(StationMessage::Ping(p)) => l.send(&RoverMessage::Pong(answer_ping(p, now)), true),
                     LinkEvent::Station(StationMessage::Pong(p)) => {
                         if let Err(e) = session.on_pong(p, now) {

@@ -122,6 +122,7 @@ struct Row {
     applied_p50: f64,
     applied_p99: f64,
     max_age: f64,
+    max_age_at_start: f64,
     mean_kib: f64,
     level: (usize, usize),
 }
@@ -218,6 +219,8 @@ async fn scenario(
         .filter_map(|r| r.capture_to_command_ms)
         .collect();
     let max_age = cmd.iter().cloned().fold(0.0, f64::max);
+    // How old a frame was when the processor took it (what the station's frame-age limit judges).
+    let max_age_at_start = recs.iter().filter_map(|r| r.capture_to_command_ms.map(|c| c - r.processing_ms)).fold(0.0, f64::max);
     let mean_kib = recs.iter().map(|r| r.payload_bytes as f64).sum::<f64>()
         / recs.len().max(1) as f64
         / 1024.0;
@@ -240,6 +243,7 @@ async fn scenario(
         applied_p50: pct(&mut applied, 0.5),
         applied_p99: pct(&mut applied, 0.99),
         max_age,
+        max_age_at_start,
         mean_kib,
         level: (summary.final_level, summary.max_level),
     })
@@ -272,7 +276,7 @@ fn main() -> anyhow::Result<()> {
             "decode only"
         }
     );
-    println!("| scenario | frames as | congestion | captured | processed | skipped at station | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age processed ms | mean KiB/frame | level end/max |");
+    println!("| scenario | frames as | congestion | captured | processed | skipped at station | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age at processing start / at command ms | mean KiB/frame | level end/max |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, imp, degrade) in runs {
         if o.only.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
@@ -285,9 +289,9 @@ fn main() -> anyhow::Result<()> {
                 FrameTransport::Stream => "streams",
             };
             println!(
-            "| {} | {} | {:?} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} | {:.0} | {}/{} |",
+            "| {} | {} | {:?} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.0} | {}/{} |",
             r.name, transport, r.congestion, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.sent_p50, r.sent_p99, r.rx_p50, r.rx_p99, r.cmd_p50, r.cmd_p99, r.applied_p50, r.applied_p99,
-            r.max_age, r.mean_kib, r.level.0, r.level.1
+            r.max_age_at_start, r.max_age, r.mean_kib, r.level.0, r.level.1
         );
         }
     }
