@@ -206,7 +206,8 @@ pub fn shard_frame(frame_sequence: u64, frame: &[u8], shard_bytes: usize, recove
 
 /// Running estimate of the packet loss rate from a transport's cumulative
 /// sent/lost packet counters (quinn's path stats), weighted by packets so a
-/// few hundred recent packets dominate.
+/// few hundred recent packets dominate. It starts from 0 rather than from its
+/// first sample, so a handful of handshake packets cannot set it.
 #[derive(Debug, Clone, Default)]
 pub struct LossEstimate {
     rate: Option<f64>,
@@ -226,7 +227,8 @@ impl LossEstimate {
         if sent > 0 {
             let sample = (lost as f64 / sent as f64).min(1.0);
             let w = sent as f64 / (sent as f64 + Self::MEMORY_PACKETS);
-            self.rate = Some(self.rate.map_or(sample, |r| r + w * (sample - r)));
+            let r = self.rate.unwrap_or(0.0);
+            self.rate = Some(r + w * (sample - r));
         }
         self.rate
     }
@@ -381,12 +383,12 @@ impl FrameAssembler {
             return Ok(None);
         }
         let p = self.open.swap_remove(pos);
+        let (bytes, recovered) = p.rebuild()?;
         // Latest frame wins: anything older still open will never be processed.
         let before = self.open.len();
         self.open.retain(|o| o.frame_sequence > seq);
         self.stats.frames_abandoned += (before - self.open.len()) as u64;
         self.newest_done = Some(seq);
-        let (bytes, recovered) = p.rebuild()?;
         self.stats.frames_completed += 1;
         self.stats.frames_recovered += recovered as u64;
         Ok(Some(bytes))
@@ -409,6 +411,9 @@ impl FrameAssembler {
         }
         if len.div_ceil(shard) != originals {
             return Err(format!("frame length {len} needs {} shards of {shard} bytes, header says {originals}", len.div_ceil(shard)));
+        }
+        if c.index as usize >= originals + recoveries {
+            return Err(format!("index beyond the frame's {} shards", originals + recoveries));
         }
         Ok(())
     }
@@ -643,10 +648,18 @@ mod tests {
     fn loss_estimate_tracks_counters() {
         let mut e = LossEstimate::default();
         assert_eq!(e.update(0, 0), None);
-        assert_eq!(e.update(1000, 50), Some(0.05));
-        // A clean stretch pulls it down, weighted by packets.
-        let r = e.update(1300, 50).unwrap();
-        assert!((r - 0.025).abs() < 1e-9, "{r}");
+        // Three handshake packets, one lost, barely move it.
+        let r = e.update(3, 1).unwrap();
+        assert!(r < 0.005, "{r}");
+        // A long stretch at 5 % converges on 5 %.
+        for i in 1..=20 {
+            e.update(3 + i * 1000, 1 + i * 50);
+        }
+        let r = e.rate().unwrap();
+        assert!((r - 0.05).abs() < 0.002, "{r}");
+        // A clean stretch pulls it down, weighted by packets: 300 packets move it halfway.
+        let r = e.update(20_303, 1001).unwrap();
+        assert!((r - 0.025).abs() < 0.002, "{r}");
         // New connection: counters restart.
         let r = e.update(100, 10).unwrap();
         assert!(r > 0.025 && r < 0.1, "{r}");

@@ -1,4 +1,5 @@
-//! Link messages: Hello, CloudFrame, SteerCommand, Telemetry, Ping/Pong.
+//! Link messages: Hello, CloudFrame (whole, or as FrameChunks), SteerCommand,
+//! FrameTiming, Telemetry, Ping/Pong.
 //!
 //! Times are microseconds on the sender's monotonic clock unless named
 //! otherwise; the session's Ping/Pong exchange estimates the offset between

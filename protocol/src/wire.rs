@@ -9,8 +9,10 @@
 //! Three carriers use it:
 //! - a QUIC uni stream carries exactly one [`RoverMessage::Frame`]
 //!   ([`encode_frame_stream`] / [`decode_frame_stream`], [`MAX_FRAME_MESSAGE`]);
-//! - a QUIC datagram carries one control message ([`encode_station`] /
-//!   [`decode_station`], [`MAX_CONTROL_MESSAGE`]);
+//!   the same bytes, cut into [`RoverMessage::FrameChunk`]s by
+//!   [`crate::frame_fec`], make a frame sent as datagrams;
+//! - a QUIC datagram carries one control message or frame chunk ([`encode_rover`] /
+//!   [`decode_rover`], [`encode_station`] / [`decode_station`], [`MAX_CONTROL_MESSAGE`]);
 //! - the control bi-stream carries length-prefixed control messages
 //!   ([`length_prefixed`], [`FrameReader`]).
 

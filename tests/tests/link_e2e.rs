@@ -17,6 +17,8 @@ use rover_agent::link::{run_agent, FrameTransport};
 fn datagram_frames_and_commands_apply_in_order() {
     let summary = frames_and_commands_apply_in_order(FrameTransport::Datagrams);
     assert_eq!(summary.frames_as_datagrams, summary.frames_sent, "{summary:?}");
+    // Every command the station sent (fresh ones and their early repeats) was in order and valid.
+    assert_eq!(summary.commands_rejected, 0, "{summary:?}");
 }
 
 /// The same over the stream transport (one reliable uni stream per frame).

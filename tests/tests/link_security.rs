@@ -101,6 +101,7 @@ fn hostile_peers_change_nothing() {
         let agent = tokio::spawn(run_agent(cfg, synthetic(424, 240, 30.0, None), drive, tokio::time::sleep(Duration::from_secs(5))));
         tokio::time::sleep(Duration::from_millis(1500)).await;
         let t_flood = unix_us();
+        let mut events = server.subscribe();
         let processed_before = server.stats().frames_processed.load(Ordering::Relaxed);
 
         // Raw UDP garbage.
@@ -135,6 +136,15 @@ fn hostile_peers_change_nothing() {
         let summary = agent.await.unwrap().unwrap();
         assert_eq!(summary.connections, 1, "good rover was disconnected: {summary:?}");
         assert!(server.stats().malformed.load(Ordering::Relaxed) > 50, "flood not seen");
+        // The frame-chunk flood reached the assembler: rebuilt garbage and lying headers were both refused.
+        let mut details = vec![];
+        while let Ok(e) = events.try_recv() {
+            if let ServerEvent::Malformed { detail, .. } = e {
+                details.push(detail);
+            }
+        }
+        assert!(details.iter().any(|d| d.starts_with("datagram frame:")), "no rebuilt garbage frame refused: {details:?}");
+        assert!(details.iter().any(|d| d.contains("chunk 0 of frame 10")), "no lying chunk refused: {details:?}");
         assert!(server.stats().refused.load(Ordering::Relaxed) >= 1, "garbage hello not refused");
         assert!(server.stats().frames_processed.load(Ordering::Relaxed) > processed_before + 30);
         // The good rover drove through the whole flood: no stop lines in it, and fresh commands throughout.
@@ -217,6 +227,19 @@ async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::q
     if valid_hello {
         send.write_all(&hello_record("evil".into())).await.unwrap();
     }
+    // First (the station closes the connection after 50 malformed messages a second):
+    // well-formed frame chunks, shard sets that rebuild into garbage, and headers that lie.
+    let chunk = |c: FrameChunk| Bytes::from(protocol::wire::encode_rover(&RoverMessage::FrameChunk(c)).unwrap());
+    for i in 0..40u64 {
+        let garbage: Vec<u8> = (0..600).map(|_| rng.gen()).collect();
+        for c in protocol::frame_fec::shard_frame(i, &garbage, 256, 1).unwrap() {
+            let _ = conn.send_datagram(chunk(c));
+        }
+        let lie = FrameChunk { frame_sequence: 1000 + i, frame_bytes: u32::MAX, originals: 3, recoveries: 1, index: 0, shard: vec![0; 256] };
+        let _ = conn.send_datagram(chunk(lie));
+    }
+    // Let the station take them before the rest fills its datagram buffer (which drops the oldest).
+    tokio::time::sleep(Duration::from_millis(150)).await;
     // Well-framed garbage records, then a well-formed message of the wrong kind.
     for _ in 0..20 {
         let rec: Vec<u8> = (0..rng.gen_range(1..200)).map(|_| rng.gen()).collect();
@@ -227,16 +250,6 @@ async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::q
     for _ in 0..500 {
         let d: Vec<u8> = (0..rng.gen_range(1..1000)).map(|_| rng.gen()).collect();
         let _ = conn.send_datagram(Bytes::from(d));
-    }
-    // Well-formed frame chunks: shard sets that rebuild into garbage, and headers that lie.
-    let chunk = |c: FrameChunk| Bytes::from(protocol::wire::encode_rover(&RoverMessage::FrameChunk(c)).unwrap());
-    for i in 0..40u64 {
-        let garbage: Vec<u8> = (0..600).map(|_| rng.gen()).collect();
-        for c in protocol::frame_fec::shard_frame(i, &garbage, 256, 1).unwrap() {
-            let _ = conn.send_datagram(chunk(c));
-        }
-        let lie = FrameChunk { frame_sequence: 1000 + i, frame_bytes: u32::MAX, originals: 3, recoveries: 1, index: 0, shard: vec![0; 256] };
-        let _ = conn.send_datagram(chunk(lie));
     }
     for _ in 0..8 {
         if let Ok(mut s) = conn.open_uni().await {

@@ -26,7 +26,7 @@ use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMes
 use protocol::session::quic::{TlsFiles, TransportParams};
 // The link I/O edge both ends share (PEM files, the clock, the control-stream tasks).
 use rover_agent::link::edge::{
-    read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, MonotonicClock, Record,
+    bind_endpoint, read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, MonotonicClock, Record,
     RecordStream, StreamEnd,
 };
 use protocol::frame_fec::FrameAssembler;
@@ -206,7 +206,7 @@ impl Server {
     pub async fn start(config: ServerConfig, factory: ProcessorFactory) -> Result<Server, LinkError> {
         config.validate()?;
         let qcfg = protocol::session::quic::server_config(read_pem_files(&config.tls)?, &config.transport)?;
-        let endpoint = quinn::Endpoint::server(qcfg, config.listen)
+        let endpoint = bind_endpoint(config.listen, Some(qcfg), config.transport.udp_buffer_kib as usize * 1024)
             .map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
         let local_addr = endpoint.local_addr().map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
         let (events, _) = broadcast::channel(1024);
@@ -550,11 +550,8 @@ async fn run_connection(
                         let issued = session.on_decision(frame.sequence, rx_us, d.twist, d.reason, d.obstacles as u32, now);
                         if let Some((timing, cmd)) = &issued {
                             // Timing first, then the command; the rover accounts latency
-                            // whichever arrives first. A fresh command goes twice: one lost
-                            // datagram would otherwise cost a command interval (the rover
-                            // ignores the duplicate).
+                            // whichever arrives first (the session repeats the command soon).
                             send_station(&StationMessage::FrameTiming(*timing), true);
-                            send_station(&StationMessage::Steer(cmd.clone()), true);
                             send_station(&StationMessage::Steer(cmd.clone()), true);
                             shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
                         }
@@ -600,7 +597,15 @@ async fn run_connection(
                                     skip(old.sequence, "superseded by a newer frame".into());
                                 }
                             }
-                            v => skip(frame.sequence, format!("{v:?}")),
+                            v => {
+                                if matches!(v, FrameVerdict::Stale { .. }) {
+                                    // Tell the rover it arrived too late: its degradation ladder listens.
+                                    if let Some(t) = session.arrival_report(frame.sequence, rx_us) {
+                                        send_station(&StationMessage::FrameTiming(t), true);
+                                    }
+                                }
+                                skip(frame.sequence, format!("{v:?}"));
+                            }
                         }
                     }
                     Inbound::Control(RoverMessage::Ping(p)) => send_station(&StationMessage::Pong(answer_ping(p, now)), true),

@@ -9,9 +9,12 @@
 //! - [`ClockSync`]: Ping/Pong clock-offset estimation (both sides).
 //! - [`Backoff`]: capped exponential reconnect delays.
 //! - [`RoverSession`]: handshake, command acceptance, the watchdog, frame
-//!   pacing (latest frame wins, reset past the deadline) and degradation.
+//!   pacing (latest frame wins, given up past the deadline) and degradation
+//!   (from send times and the station's arrival reports).
 //! - [`StationSession`]: handshake, frame admission, command issue/repeat,
 //!   stale-frame stops.
+//! - [`loss_tolerant`] (feature `quic`): a congestion-controller wrapper that
+//!   does not take random radio loss for congestion.
 
 #[cfg(feature = "quic")]
 pub mod loss_tolerant;
@@ -49,6 +52,8 @@ pub enum SessionError {
 
 /// How many recent Ping/Pong samples the offset estimate is chosen from.
 const CLOCK_WINDOW: usize = 16;
+/// Timing reports the late-arrival check needs before it acts.
+const ARRIVAL_MIN_SAMPLES: u32 = 3;
 /// Until this many samples are in, pings go 8× as often (at least 10 ms apart): the
 /// first seconds of a connection need a good offset as much as the rest.
 const CLOCK_WARMUP_SAMPLES: usize = 8;
@@ -369,10 +374,6 @@ pub enum CommandReject {
     NotConnected,
     #[error("sequence {got} is not newer than {last}")]
     NotNewer { got: u64, last: u64 },
-    /// A second copy of the command last applied (the station sends fresh
-    /// commands twice against datagram loss); ignored and not counted as a rejection.
-    #[error("duplicate of command {0}")]
-    Duplicate(u64),
     #[error("expired {late_us} µs ago")]
     Expired { late_us: u64 },
     #[error("expiry {ahead_us} µs ahead exceeds the maximum command lifetime")]
@@ -397,7 +398,8 @@ pub struct DriveOutput {
 /// Something the I/O layer must do about the frame in flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FrameAction {
-    /// Reset the stream carrying this frame: it is past its deadline.
+    /// Give up this frame, it is past its deadline: reset its stream, or stop
+    /// queueing its datagrams (shards already in the transport's buffer still go).
     Reset(u64),
 }
 
@@ -424,8 +426,10 @@ pub struct RoverSession {
     next_send_at_us: u64,
     level: usize,
     send_ewma_us: Option<f64>,
-    /// Smoothed capture → received at the station (µs), from timing reports.
+    /// Smoothed capture → received at the station (µs), from timing reports,
+    /// and how many reports it holds since the last reset.
     arrival_ewma_us: Option<f64>,
+    arrival_samples: u32,
     last_degrade_us: u64,
     healthy_since_us: Option<u64>,
     /// When the ladder last stepped up (a probe until it has held for a recover hold).
@@ -466,6 +470,7 @@ impl RoverSession {
             level: 0,
             send_ewma_us: None,
             arrival_ewma_us: None,
+            arrival_samples: 0,
             last_degrade_us: 0,
             healthy_since_us: None,
             last_recover_us: None,
@@ -527,11 +532,8 @@ impl RoverSession {
         }
         if self.state == RoverLinkState::Connected {
             t = t.min(self.clock.next_ping_us()).min(self.next_telemetry_us);
-            match self.in_flight {
-                Some(f) => t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000),
-                // A frame held back by the rate cap goes out the moment it is due.
-                None if self.next_send_at_us > now_us => t = t.min(self.next_send_at_us),
-                None => {}
+            if let Some(f) = self.in_flight {
+                t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000);
             }
         }
         t.max(now_us)
@@ -548,6 +550,9 @@ impl RoverSession {
         self.sent_captures.clear();
         self.timings.clear();
         self.highest_frame_sent = None;
+        // Arrival times measured on the old connection's clock offset mean nothing now.
+        self.arrival_ewma_us = None;
+        self.arrival_samples = 0;
         hello
     }
 
@@ -608,7 +613,6 @@ impl RoverSession {
                 self.last_sequence = Some(cmd.sequence);
                 self.active = Some((cmd, now_us));
             }
-            Err(CommandReject::Duplicate(_)) => {}
             Err(_) => self.stats.commands_rejected += 1,
         }
         r
@@ -619,9 +623,6 @@ impl RoverSession {
             return Err(CommandReject::NotConnected);
         }
         if let Some(last) = self.last_sequence {
-            if cmd.sequence == last && self.active.as_ref().is_some_and(|(a, _)| *a == *cmd) {
-                return Err(CommandReject::Duplicate(last));
-            }
             if cmd.sequence <= last {
                 return Err(CommandReject::NotNewer { got: cmd.sequence, last });
             }
@@ -653,8 +654,10 @@ impl RoverSession {
             let age = timing.received_us.saturating_sub(capture_us) as f64;
             let e = self.arrival_ewma_us.map_or(age, |e| 0.7 * e + 0.3 * age);
             self.arrival_ewma_us = Some(e);
+            self.arrival_samples = self.arrival_samples.saturating_add(1);
             let late = self.cfg.degrade.late_arrival_ms as f64 * 1000.0;
-            if late > 0.0 && e > late {
+            // A few reports first: one alone may carry a rough early clock offset.
+            if late > 0.0 && self.arrival_samples >= ARRIVAL_MIN_SAMPLES && e > late {
                 self.degrade(now_us);
             }
         }
@@ -742,11 +745,14 @@ impl RoverSession {
         self.level
     }
 
-    /// True if a frame may start now: connected, nothing in flight, rate cap respected.
-    /// The I/O layer keeps only the newest frame in its slot; whatever it replaced
-    /// before this returns true is dropped (see [`Self::on_frames_dropped`]).
-    pub fn can_send_frame(&self, now_us: u64) -> bool {
-        self.state == RoverLinkState::Connected && self.in_flight.is_none() && now_us >= self.next_send_at_us
+    /// True if the frame captured at `capture_us` may start now: connected,
+    /// nothing in flight, and captured at least one rate-cap interval after
+    /// the last frame sent. The cap is judged on capture times, so a late start
+    /// never pushes later frames back, and a frame too early for the cap is
+    /// never held (it would only age): the I/O layer keeps the newest frame in
+    /// its slot, and whatever that replaces is dropped (see [`Self::on_frames_dropped`]).
+    pub fn can_send_frame(&self, capture_us: u64) -> bool {
+        self.state == RoverLinkState::Connected && self.in_flight.is_none() && capture_us >= self.next_send_at_us
     }
 
     /// A frame not yet sent was replaced by a newer one.
@@ -763,13 +769,11 @@ impl RoverSession {
             self.sent_captures.pop_front();
         }
         let interval = (1e6 / self.level().max_fps as f64) as u64;
-        // The cap counts from capture, not from when sending started: a frame
-        // that started late must not push every later frame back too. The
-        // slack lets a 30 fps source through a 30 fps cap at once.
-        self.next_send_at_us = capture_us.min(now_us) + interval * 9 / 10;
+        // The slack lets a 30 fps source through a 30 fps cap with capture jitter.
+        self.next_send_at_us = capture_us + interval * 9 / 10;
     }
 
-    /// The frame in flight has past its deadline: the I/O layer must reset its stream.
+    /// The frame in flight is past its deadline: the I/O layer must give it up ([`FrameAction::Reset`]).
     pub fn poll_frame_deadline(&mut self, now_us: u64) -> Option<FrameAction> {
         let f = self.in_flight?;
         (now_us.saturating_sub(f.started_us) > self.cfg.frame_deadline_ms * 1000).then_some(FrameAction::Reset(f.sequence))
@@ -836,6 +840,7 @@ impl RoverSession {
             self.last_degrade_us = now_us;
             self.send_ewma_us = None;
             self.arrival_ewma_us = None;
+            self.arrival_samples = 0;
             if self.last_recover_us.take().is_some() {
                 // The probe failed: wait longer before the next one.
                 self.recover_backoff = (self.recover_backoff * 2).min(self.cfg.degrade.max_recover_backoff);
@@ -882,6 +887,11 @@ impl RoverSession {
 pub struct StationSessionConfig {
     /// Command repeat interval (ms); 50 ms = 20 Hz.
     pub command_interval_ms: u64,
+    /// A fresh decision's command is repeated (with a new sequence) after this
+    /// long rather than a whole interval: a lost datagram then costs this, not
+    /// `command_interval_ms`. Not at once: QUIC would pack both copies into one
+    /// packet, and lose them together.
+    pub fresh_repeat_ms: u64,
     /// Lifetime of each command on the rover (ms), converted to the rover's clock.
     pub command_ttl_ms: u64,
     /// The rover's watchdog timeout we ask for (ms), sent in the HelloReply.
@@ -904,6 +914,7 @@ impl Default for StationSessionConfig {
     fn default() -> Self {
         StationSessionConfig {
             command_interval_ms: 50,
+            fresh_repeat_ms: 10,
             command_ttl_ms: 300,
             command_timeout_ms: 250,
             frame_fresh_ms: 500,
@@ -920,6 +931,7 @@ impl StationSessionConfig {
     pub fn validate(&self) -> Result<(), SessionError> {
         // 20 Hz is the floor the rover's 250 ms watchdog is designed around.
         in_range("command_interval_ms", self.command_interval_ms, 5, 50)?;
+        in_range("fresh_repeat_ms", self.fresh_repeat_ms, 1, self.command_interval_ms)?;
         in_range("command_ttl_ms", self.command_ttl_ms, self.command_interval_ms, 5000)?;
         in_range("command_timeout_ms", self.command_timeout_ms, 2 * self.command_interval_ms, 5000)?;
         in_range("frame_fresh_ms", self.frame_fresh_ms, 20, 10_000)?;
@@ -1084,7 +1096,15 @@ impl StationSession {
             obstacles,
         };
         let cmd = self.issue(frame_sequence, twist, reason, now_us)?;
+        self.next_command_us = now_us + self.cfg.fresh_repeat_ms * 1000;
         Some((timing, cmd))
+    }
+
+    /// A timing report for a frame the station received but will not process
+    /// (stale, superseded): the rover's late-arrival check must see those too,
+    /// or frames later than `max_frame_age_ms` would go unreported.
+    pub fn arrival_report(&self, frame_sequence: u64, received_us: u64) -> Option<FrameTiming> {
+        Some(FrameTiming { frame_sequence, received_us: self.clock.to_peer(received_us)?, processed_us: 0, obstacles: 0 })
     }
 
     fn issue(&mut self, frame_sequence: u64, twist: Twist, reason: SteerReason, now_us: u64) -> Option<SteerCommand> {
@@ -1272,10 +1292,6 @@ mod tests {
         assert_eq!(r.drive(t).twist.linear_mps, 0.5);
         // Older and duplicate sequences are refused and do not replace the active one.
         assert_eq!(r.on_command(cmd(4, t + 200 * MS, 0.1), t), Err(CommandReject::NotNewer { got: 4, last: 5 }));
-        // The same command again is a harmless duplicate; a different one reusing the sequence is not.
-        let rejected = r.stats().commands_rejected;
-        assert_eq!(r.on_command(cmd(5, t + 200 * MS, 0.5), t), Err(CommandReject::Duplicate(5)));
-        assert_eq!(r.stats().commands_rejected, rejected, "a duplicate must not count as a rejection");
         assert_eq!(r.on_command(cmd(5, t + 200 * MS, 0.1), t), Err(CommandReject::NotNewer { got: 5, last: 5 }));
         assert_eq!(r.drive(t).twist.linear_mps, 0.5);
         // Expired on arrival.
@@ -1416,7 +1432,7 @@ mod tests {
     fn frame_pacing_deadline_reset_and_degradation() {
         let (mut r, t) = connected_rover();
         assert_eq!(r.level_index(), 0);
-        // Rate cap: after a send, the next may start only ~one interval later.
+        // Rate cap: after a send, the next frame must be captured ~one interval later.
         assert!(!r.can_send_frame(t + 2 * MS));
         let mut now = t + 40 * MS;
         assert!(r.can_send_frame(now));
@@ -1530,20 +1546,35 @@ mod tests {
     }
 
     #[test]
-    fn rate_cap_counts_from_capture_and_wakes_when_due() {
+    fn rate_cap_is_judged_on_capture_times() {
         let (mut r, t) = connected_rover();
         // 30 fps source under the 30 fps cap: frame 1, captured at t, starts 8 ms late.
         r.on_frame_send_started(1, t, t + 8 * MS);
         r.on_frame_sent(1, t + 10 * MS);
-        // Frame 2 is captured one interval after frame 1 and goes at once; counting
+        // Frame 2, captured one interval after frame 1, may go at once; counting
         // from the late start would have held it until t + 38 ms.
         assert!(!r.can_send_frame(t + 29 * MS));
         assert!(r.can_send_frame(t + 34 * MS));
-        // While a frame waits for the cap, the I/O layer is told to call in when it is due.
-        r.poll_ping(t + 12 * MS);
-        r.poll_telemetry(t + 12 * MS);
-        let due = r.next_wakeup_us(t + 12 * MS);
-        assert!(due <= t + 30 * MS && due > t + 12 * MS, "woken at {} ms", (due - t) / MS);
+        // A 10 fps cap on the 30 fps source lets through every third frame, whenever it starts.
+        let mut cfg = RoverSessionConfig::default();
+        cfg.degrade.levels.truncate(1);
+        cfg.degrade.levels[0].max_fps = 10.0;
+        let mut r = RoverSession::new(cfg, 30.0, t).unwrap();
+        assert!(r.poll_connect(t));
+        r.on_connected(hello(), t);
+        r.on_hello_reply(accepted(250 * MS), t).unwrap();
+        let mut sent = vec![];
+        for i in 0..90u64 {
+            let capture = t + i * 100 * MS / 3;
+            if r.can_send_frame(capture) {
+                // Sending starts a few ms after capture and takes a few more.
+                r.on_frame_send_started(i, capture, capture + 3 * MS);
+                r.on_frame_sent(i, capture + 9 * MS);
+                sent.push(i);
+            }
+        }
+        assert_eq!(sent.len(), 30, "10 fps cap over 3 s sent {sent:?}");
+        assert!(sent.windows(2).all(|w| w[1] - w[0] == 3), "{sent:?}");
     }
 
     #[test]
@@ -1637,6 +1668,9 @@ mod tests {
         assert_eq!(s.on_frame(&frame(2, rover_now), t), FrameVerdict::OutOfOrder { latest: 3 });
         assert_eq!(s.on_frame(&frame(3, rover_now), t), FrameVerdict::OutOfOrder { latest: 3 });
         assert_eq!(s.on_frame(&frame(4, rover_now - 1_500 * MS), t), FrameVerdict::Stale { age_us: 1_500 * MS });
+        // The rover hears when the stale frame arrived, on its own clock.
+        let r = s.arrival_report(4, t).unwrap();
+        assert_eq!((r.frame_sequence, r.received_us, r.processed_us), (4, rover_now, 0));
         assert_eq!(s.on_frame(&frame(5, rover_now), t), FrameVerdict::Process);
         assert!(!s.still_worth_processing(3, rover_now, t), "superseded frame still processed");
         assert!(s.still_worth_processing(5, rover_now, t));
@@ -1656,18 +1690,21 @@ mod tests {
         assert_eq!(timing.processed_us, t + 20 * MS + 3_000 * MS);
         assert_eq!(c1.expires_rover_us, t + 320 * MS + 3_000 * MS);
         assert_eq!(c1.sequence, 1);
-        // Repeats every 50 ms with fresh sequence and expiry while the frame is fresh (500 ms).
-        let mut seqs = vec![];
+        // Repeated 10 ms later (a lost datagram costs 10 ms, not 50), then every
+        // 50 ms, with fresh sequence and expiry while the frame is fresh (500 ms).
+        let (mut seqs, mut times) = (vec![], vec![]);
         let mut now = t + 20 * MS;
         while now <= t + 500 * MS {
             if let Some(c) = s.poll_command(now) {
                 assert_eq!((c.twist, c.reason, c.frame_sequence), (tw, SteerReason::Clear, 1));
                 assert_eq!(c.expires_rover_us, (now as i64 + 300 * MS as i64 + offset) as u64);
                 seqs.push(c.sequence);
+                times.push((now - t) / MS);
             }
             now += MS;
         }
-        assert_eq!(seqs, (2..=10).collect::<Vec<_>>());
+        assert_eq!(seqs, (2..=11).collect::<Vec<_>>());
+        assert_eq!(times, (0..10).map(|i| 30 + 50 * i).collect::<Vec<_>>());
         // Frames stopped: StaleFrame stops until 500 + 2000 ms, then silence.
         let c = s.poll_command(t + 571 * MS).unwrap();
         assert_eq!((c.twist, c.reason), (Twist::STOP, SteerReason::StaleFrame));

@@ -40,7 +40,7 @@ pub enum QuicConfigError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Congestion {
-    /// Loss-based, the Internet default; halves on loss (see `loss_tolerance`).
+    /// Loss-based, the Internet default; backs off on every loss (see `loss_tolerance`).
     Cubic,
     /// Classic Reno; the most conservative.
     NewReno,
@@ -76,10 +76,17 @@ pub struct TransportParams {
     /// what the degradation ladder watches (a buffer that swallows whole frames
     /// hides a slow link until frames arrive late).
     pub datagram_send_buffer_kib: u64,
+    /// UDP socket receive buffer (KiB). A frame arrives as a burst of ~130
+    /// datagrams; the kernel's default (~208 KiB) drops part of it whenever
+    /// the receiving task is a few ms late, and a datagram frame cannot wait
+    /// for a retransmission. The kernel caps it at `net.core.rmem_max` (a
+    /// warning is logged when it does).
+    pub udp_buffer_kib: u64,
     /// Initial RTT estimate (ms) before the first measurement.
     pub initial_rtt_ms: u64,
-    /// Accept QUIC datagrams (commands, pings). Off makes the peer fall back to
-    /// the control stream, e.g. through middleboxes that break datagrams.
+    /// Accept QUIC datagrams (frames, commands, pings). Off makes the peer fall
+    /// back to streams (frames on uni streams, the rest on the control stream),
+    /// e.g. through middleboxes that break datagrams.
     pub datagrams: bool,
 }
 
@@ -94,6 +101,7 @@ impl Default for TransportParams {
             stream_window_kib: 8 * 1024,
             send_window_kib: 1024,
             datagram_send_buffer_kib: 64,
+            udp_buffer_kib: 4096,
             initial_rtt_ms: 20,
             datagrams: true,
         }
@@ -120,6 +128,9 @@ impl TransportParams {
         }
         if !(16..=16_384).contains(&self.datagram_send_buffer_kib) {
             return bad(format!("datagram_send_buffer_kib = {} must be in 16..=16384", self.datagram_send_buffer_kib));
+        }
+        if !(64..=262_144).contains(&self.udp_buffer_kib) {
+            return bad(format!("udp_buffer_kib = {} must be in 64..=262144", self.udp_buffer_kib));
         }
         if !(1..=5000).contains(&self.initial_rtt_ms) {
             return bad("initial_rtt_ms must be in 1..=5000".into());

@@ -8,6 +8,7 @@
 //! station uses it too (`ground-station` already depends on this crate).
 
 use std::future::Future;
+use std::net::SocketAddr;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -73,6 +74,22 @@ pub fn spawn_control_writer(mut send: quinn::SendStream) -> (mpsc::Sender<Vec<u8
         }
     });
     (tx, task)
+}
+
+/// Binds a QUIC endpoint (a server when `server` is given) on a UDP socket
+/// whose kernel buffers are raised to `buffer_bytes`, best effort: the kernel
+/// caps them at `net.core.rmem_max` / `wmem_max`, which is logged.
+pub fn bind_endpoint(addr: SocketAddr, server: Option<quinn::ServerConfig>, buffer_bytes: usize) -> std::io::Result<quinn::Endpoint> {
+    let socket = std::net::UdpSocket::bind(addr)?;
+    let sock = socket2::SockRef::from(&socket);
+    let _ = sock.set_recv_buffer_size(buffer_bytes);
+    // Linux reports twice what it granted (its bookkeeping included).
+    let got = sock.recv_buffer_size().unwrap_or(0) / 2;
+    if got < buffer_bytes {
+        tracing::warn!(%addr, asked_kib = buffer_bytes / 1024, got_kib = got / 1024,
+            "UDP receive buffer capped by the kernel (raise net.core.rmem_max): frame bursts may be dropped");
+    }
+    quinn::Endpoint::new(quinn::EndpointConfig::default(), server, socket, std::sync::Arc::new(quinn::TokioRuntime))
 }
 
 /// Sends one encoded message as a datagram when `prefer_datagram`, the peer

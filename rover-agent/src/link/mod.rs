@@ -423,16 +423,22 @@ fn encode_for(captured: &Captured, codec: CodecId, decimation: u32, plan: FrameP
     cf.sent_us = clock.now_us();
     let bytes = wire::encode_frame_stream(&cf).map_err(|e| e.to_string())?;
     match plan {
-        FramePlan::Datagrams { shard_bytes, loss } if bytes.len() <= frame_fec::MAX_FRAME_BYTES => {
+        FramePlan::Datagrams { shard_bytes, loss } => {
             let recoveries = frame_fec::recovery_count(bytes.len().div_ceil(shard_bytes), loss, fec);
-            let chunks = frame_fec::shard_frame(cf.sequence, &bytes, shard_bytes, recoveries).map_err(|e| e.to_string())?;
-            chunks
-                .into_iter()
-                .map(|c| wire::encode_rover(&RoverMessage::FrameChunk(c)).map(Bytes::from).map_err(|e| e.to_string()))
-                .collect::<Result<_, _>>()
-                .map(Encoded::Datagrams)
+            match frame_fec::shard_frame(cf.sequence, &bytes, shard_bytes, recoveries) {
+                Ok(chunks) => chunks
+                    .into_iter()
+                    .map(|c| wire::encode_rover(&RoverMessage::FrameChunk(c)).map(Bytes::from).map_err(|e| e.to_string()))
+                    .collect::<Result<_, _>>()
+                    .map(Encoded::Datagrams),
+                // Too large for datagrams (or too many shards for a small path MTU): a stream takes it.
+                Err(e) => {
+                    tracing::debug!(seq = cf.sequence, error = %e, "frame goes on a stream");
+                    Ok(Encoded::Stream(bytes))
+                }
+            }
         }
-        _ => Ok(Encoded::Stream(bytes)),
+        FramePlan::Stream => Ok(Encoded::Stream(bytes)),
     }
 }
 
@@ -461,7 +467,8 @@ fn start_frame_send(
     let plan = match (transport, shard_bytes) {
         (FrameTransport::Datagrams, Some(shard_bytes)) => {
             let st = live.conn.stats();
-            let loss = live.loss.update(st.path.sent_packets, st.path.lost_packets).unwrap_or(0.0);
+            // Before any measurement, the floor recovery_count applies anyway.
+            let loss = live.loss.update(st.path.sent_packets, st.path.lost_packets).unwrap_or(fec.loss_floor);
             FramePlan::Datagrams { shard_bytes, loss }
         }
         _ => FramePlan::Stream,
@@ -524,7 +531,7 @@ fn start_frame_send(
     plan
 }
 
-fn client_endpoint(station: SocketAddr) -> Result<quinn::Endpoint, AgentError> {
+fn client_endpoint(station: SocketAddr, buffer_bytes: usize) -> Result<quinn::Endpoint, AgentError> {
     let bind: SocketAddr = match station {
         SocketAddr::V4(a) if a.ip().is_loopback() => "127.0.0.1:0",
         SocketAddr::V4(_) => "0.0.0.0:0",
@@ -533,7 +540,7 @@ fn client_endpoint(station: SocketAddr) -> Result<quinn::Endpoint, AgentError> {
     }
     .parse()
     .expect("literal");
-    quinn::Endpoint::client(bind).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
+    edge::bind_endpoint(bind, None, buffer_bytes).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
 }
 
 /// Runs the agent until `shutdown` completes, the source ends, or the source
@@ -547,7 +554,7 @@ pub async fn run_agent(
 ) -> Result<RunSummary, AgentError> {
     config.validate()?;
     let client_cfg = protocol::session::quic::client_config(edge::read_pem_files(&config.tls)?, &config.transport)?;
-    let endpoint = client_endpoint(config.station)?;
+    let endpoint = client_endpoint(config.station, config.transport.udp_buffer_kib as usize * 1024)?;
     let clock = MonotonicClock::new();
     let info = source.info();
     let mut session = RoverSession::new(config.session.clone(), info.fps.unwrap_or(30.0), clock.now_us())
@@ -604,7 +611,7 @@ pub async fn run_agent(
                 session.on_frame_reset(seq, now);
                 tracing::debug!(seq, level = session.level_index(), "frame reset past deadline");
             }
-            if pending.is_some() && session.can_send_frame(now) {
+            if pending.as_ref().is_some_and(|c| session.can_send_frame(c.at_us)) {
                 let c = pending.take().expect("checked");
                 let lvl = session.level();
                 session.on_frame_send_started(c.frame.sequence, c.at_us, now);
