@@ -54,6 +54,8 @@ pub enum SessionError {
 const CLOCK_WINDOW: usize = 16;
 /// Timing reports the late-arrival check needs before it acts.
 const ARRIVAL_MIN_SAMPLES: u32 = 3;
+/// Step up only while frames arrive within this fraction of `late_arrival_ms`.
+const ARRIVAL_RECOVER_FRACTION: f64 = 0.7;
 /// Until this many samples are in, pings go 8× as often (at least 10 ms apart): the
 /// first seconds of a connection need a good offset as much as the rest.
 const CLOCK_WARMUP_SAMPLES: usize = 8;
@@ -218,7 +220,7 @@ pub struct DegradePolicy {
     pub max_recover_backoff: u32,
     /// Degrade when frames reach the station later than this after capture
     /// (ms, smoothed, from the station's timing reports on the rover clock),
-    /// and step up only while they arrive in under half of it. The end-to-end
+    /// and step up only while they arrive within 70 % of it. The end-to-end
     /// check behind the send-time one: a slow link can hide in buffers past
     /// the agent. 0 disables.
     pub late_arrival_ms: u64,
@@ -438,7 +440,8 @@ pub struct RoverSession {
     recover_backoff: u32,
     last_reset_us: Option<u64>,
     source_interval_us: u64,
-    sent_captures: VecDeque<(u64, u64)>,
+    /// Recent frames sent: (sequence, capture time, degradation level it was sent at).
+    sent_captures: VecDeque<(u64, u64, usize)>,
     timings: VecDeque<FrameTiming>,
     latency_reported_for: Option<u64>,
     last_latency: Option<FrameLatency>,
@@ -650,7 +653,9 @@ impl RoverSession {
 
     /// The station's report on when it received and processed a frame.
     pub fn on_frame_timing(&mut self, timing: FrameTiming, now_us: u64) {
-        if let Some(&(_, capture_us)) = self.sent_captures.iter().find(|(s, _)| *s == timing.frame_sequence) {
+        // Only frames sent at the current level say anything about it (older
+        // ones would push a level that was just left further down).
+        if let Some(&(_, capture_us, _)) = self.sent_captures.iter().find(|(s, _, l)| *s == timing.frame_sequence && *l == self.level) {
             let age = timing.received_us.saturating_sub(capture_us) as f64;
             let e = self.arrival_ewma_us.map_or(age, |e| 0.7 * e + 0.3 * age);
             self.arrival_ewma_us = Some(e);
@@ -709,7 +714,7 @@ impl RoverSession {
         if self.last_latency.is_some_and(|l| l.frame_sequence >= frame_sequence) {
             return; // already accounted (a repeat of the same decision)
         }
-        let Some(&(_, capture_us)) = self.sent_captures.iter().find(|(s, _)| *s == frame_sequence) else { return };
+        let Some(&(_, capture_us, _)) = self.sent_captures.iter().find(|(s, _, _)| *s == frame_sequence) else { return };
         let timing = self.timings.iter().find(|t| t.frame_sequence == frame_sequence).copied().unwrap_or_default();
         let issued = self
             .active
@@ -764,13 +769,14 @@ impl RoverSession {
     pub fn on_frame_send_started(&mut self, sequence: u64, capture_us: u64, now_us: u64) {
         self.in_flight = Some(InFlight { sequence, started_us: now_us });
         self.highest_frame_sent = Some(self.highest_frame_sent.map_or(sequence, |h| h.max(sequence)));
-        self.sent_captures.push_back((sequence, capture_us));
+        self.sent_captures.push_back((sequence, capture_us, self.level));
         if self.sent_captures.len() > 32 {
             self.sent_captures.pop_front();
         }
         let interval = (1e6 / self.level().max_fps as f64) as u64;
-        // The slack lets a 30 fps source through a 30 fps cap with capture jitter.
-        self.next_send_at_us = capture_us + interval * 9 / 10;
+        // Half a source interval of slack: capture stamps jitter, and a frame
+        // a few ms "early" for the cap is still the one the cap means to let through.
+        self.next_send_at_us = capture_us + interval.saturating_sub(self.source_interval_us / 2);
     }
 
     /// The frame in flight is past its deadline: the I/O layer must give it up ([`FrameAction::Reset`]).
@@ -826,10 +832,11 @@ impl RoverSession {
         self.last_reset_us = Some(now_us);
     }
 
-    /// Frames reach the station in under half of `late_arrival_ms` (or nothing says otherwise).
+    /// Frames reach the station in under [`ARRIVAL_RECOVER_FRACTION`] of
+    /// `late_arrival_ms` (or nothing says otherwise): room for a better level's bigger frames.
     fn arrivals_on_time(&self) -> bool {
         let late = self.cfg.degrade.late_arrival_ms as f64 * 1000.0;
-        late == 0.0 || self.arrival_ewma_us.is_none_or(|e| e < late / 2.0)
+        late == 0.0 || self.arrival_ewma_us.is_none_or(|e| e < late * ARRIVAL_RECOVER_FRACTION)
     }
 
     fn degrade(&mut self, now_us: u64) {
@@ -1527,11 +1534,11 @@ mod tests {
             now += 33 * MS;
         }
         assert_eq!(r.level_index(), 1, "late frames did not degrade");
-        // Fast sends for well over a recover hold, but arrivals at 70 ms (over half the limit): no step up.
+        // Fast sends for well over a recover hold, but arrivals at 80 ms (over 70 % of the limit): no step up.
         for seq in 26..150 {
             r.on_frame_send_started(seq, now, now);
             r.on_frame_sent(seq, now + 2 * MS);
-            r.on_frame_timing(timing(seq, now, 70), now + 75 * MS);
+            r.on_frame_timing(timing(seq, now, 80), now + 85 * MS);
             now += 33 * MS;
         }
         assert_eq!(r.level_index(), 1, "stepped up while frames arrived late");
@@ -1551,9 +1558,11 @@ mod tests {
         // 30 fps source under the 30 fps cap: frame 1, captured at t, starts 8 ms late.
         r.on_frame_send_started(1, t, t + 8 * MS);
         r.on_frame_sent(1, t + 10 * MS);
-        // Frame 2, captured one interval after frame 1, may go at once; counting
-        // from the late start would have held it until t + 38 ms.
-        assert!(!r.can_send_frame(t + 29 * MS));
+        // Frame 2, captured one interval after frame 1, may go at once (counting
+        // from the late start would have held it until t + 38 ms), even if its
+        // capture stamp jitters early by several ms.
+        assert!(!r.can_send_frame(t + 10 * MS));
+        assert!(r.can_send_frame(t + 27 * MS));
         assert!(r.can_send_frame(t + 34 * MS));
         // A 10 fps cap on the 30 fps source lets through every third frame, whenever it starts.
         let mut cfg = RoverSessionConfig::default();
@@ -1565,7 +1574,8 @@ mod tests {
         r.on_hello_reply(accepted(250 * MS), t).unwrap();
         let mut sent = vec![];
         for i in 0..90u64 {
-            let capture = t + i * 100 * MS / 3;
+            // Capture stamps jitter by up to 9 ms.
+            let capture = t + i * 100 * MS / 3 + [3, 9, 0, 3, 6][i as usize % 5] * MS;
             if r.can_send_frame(capture) {
                 // Sending starts a few ms after capture and takes a few more.
                 r.on_frame_send_started(i, capture, capture + 3 * MS);

@@ -7,7 +7,7 @@
 //! `cargo run --release -p integration-tests --bin link-bench -- [--seconds N]
 //!  [--width W --height H] [--processor decode|detect]
 //!  [--transport datagrams|stream|both] [--congestion bbr|cubic|new_reno|all]
-//!  [--loss-tolerance X] [--only SUBSTRING] [--dump FILE]`
+//!  [--loss-tolerance X] [--udp-buffer-kib N] [--only SUBSTRING] [--dump FILE]`
 //!
 //! `--dump FILE` appends every processed frame's record (JSON lines, tagged
 //! with the scenario) for a closer look at the tail.
@@ -39,6 +39,7 @@ struct Opts {
     congestions: Vec<Congestion>,
     only: Option<String>,
     loss_tolerance: Option<f64>,
+    udp_buffer_kib: Option<u64>,
     dump: Option<std::path::PathBuf>,
 }
 
@@ -52,6 +53,7 @@ fn parse() -> anyhow::Result<Opts> {
         congestions: vec![Congestion::default()],
         only: None,
         loss_tolerance: None,
+        udp_buffer_kib: None,
         dump: None,
     };
     let mut a = std::env::args().skip(1);
@@ -87,6 +89,7 @@ fn parse() -> anyhow::Result<Opts> {
             }
             "--only" => o.only = Some(v()?),
             "--loss-tolerance" => o.loss_tolerance = Some(v()?.parse()?),
+            "--udp-buffer-kib" => o.udp_buffer_kib = Some(v()?.parse()?),
             "--dump" => o.dump = Some(v()?.into()),
             other => anyhow::bail!("unknown argument {other}"),
         }
@@ -152,6 +155,9 @@ async fn scenario(
     if let Some(t) = o.loss_tolerance {
         station.transport.loss_tolerance = t;
     }
+    if let Some(b) = o.udp_buffer_kib {
+        station.transport.udp_buffer_kib = b;
+    }
     let server = Server::start(station, factory).await?;
     let relay = match imp {
         Some(i) => Some(Relay::start(server.local_addr(), i, 1).await?),
@@ -165,6 +171,9 @@ async fn scenario(
     cfg.transport.congestion = congestion;
     if let Some(t) = o.loss_tolerance {
         cfg.transport.loss_tolerance = t;
+    }
+    if let Some(b) = o.udp_buffer_kib {
+        cfg.transport.udp_buffer_kib = b;
     }
     if !degrade {
         cfg.session.degrade.levels.truncate(1);
