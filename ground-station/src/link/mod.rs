@@ -396,8 +396,9 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
     Ok(())
 }
 
-/// Output of one processing job on the blocking pool.
-type Job = JoinHandle<(Box<dyn FrameProcessor>, CloudFrame, u64, u64, Result<Decision, ProcessError>)>;
+/// Output of one processing job on the blocking pool (no result: the frame
+/// had gone stale by the time the blocking thread got to it).
+type Job = JoinHandle<(Box<dyn FrameProcessor>, CloudFrame, u64, u64, Option<Result<Decision, ProcessError>>)>;
 
 #[allow(clippy::too_many_arguments)]
 async fn run_connection(
@@ -508,9 +509,11 @@ async fn run_connection(
                     let mut p = processor.take().expect("processor is home when no job runs");
                     let latency_s = session.frame_age_us(frame.capture_us, now).map_or(0.0, |a| a as f32 / 1e6);
                     let ctx = FrameContext { hello: hello.clone(), latency_s };
+                    // Checked again on the blocking thread: it may start late on a busy host.
+                    let stale_at = session.clock().to_local(frame.capture_us).map(|c| c + shared.config.session.max_frame_age_ms * 1000);
                     job = Some(tokio::task::spawn_blocking(move || {
                         let start = clock.now_us();
-                        let r = p.process(&frame, &ctx);
+                        let r = (!stale_at.is_some_and(|d| start > d)).then(|| p.process(&frame, &ctx));
                         (p, frame, rx_us, start, r)
                     }));
                 } else {
@@ -544,6 +547,10 @@ async fn run_connection(
                 };
                 processor = Some(p);
                 let now = clock.now_us();
+                let Some(result) = result else {
+                    skip(frame.sequence, "stale by the time the processor started".into());
+                    continue;
+                };
                 match result {
                     Ok(d) => {
                         shared.stats.frames_processed.fetch_add(1, Ordering::Relaxed);

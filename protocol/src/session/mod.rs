@@ -1518,38 +1518,24 @@ mod tests {
             processed_us: capture + transit_ms * MS + MS,
             obstacles: 0,
         };
-        // Fast sends, frames arriving 40 ms after capture: nothing to do.
-        for seq in 1..20 {
-            r.on_frame_send_started(seq, now, now);
-            r.on_frame_sent(seq, now + 2 * MS);
-            r.on_frame_timing(timing(seq, now, 40), now + 45 * MS);
-            now += 33 * MS;
-        }
-        assert_eq!(r.level_index(), 0);
+        // Frames `seqs`, 33 ms apart, each sent in 2 ms and reported `transit_ms` after capture.
+        let mut run = |r: &mut RoverSession, seqs: std::ops::Range<u64>, transit_ms: u64| {
+            for seq in seqs {
+                r.on_frame_send_started(seq, now, now);
+                r.on_frame_sent(seq, now + 2 * MS);
+                r.on_frame_timing(timing(seq, now, transit_ms), now + (transit_ms + 5) * MS);
+                now += 33 * MS;
+            }
+            r.level_index()
+        };
+        // Frames arriving 40 ms after capture: nothing to do.
+        assert_eq!(run(&mut r, 1..20, 40), 0);
         // The sends stay fast but frames arrive 160 ms late (a queue past the agent): degrade.
-        for seq in 20..26 {
-            r.on_frame_send_started(seq, now, now);
-            r.on_frame_sent(seq, now + 2 * MS);
-            r.on_frame_timing(timing(seq, now, 160), now + 165 * MS);
-            now += 33 * MS;
-        }
-        assert_eq!(r.level_index(), 1, "late frames did not degrade");
+        assert_eq!(run(&mut r, 20..26, 160), 1, "late frames did not degrade");
         // Fast sends for well over a recover hold, but arrivals at 80 ms (over 70 % of the limit): no step up.
-        for seq in 26..150 {
-            r.on_frame_send_started(seq, now, now);
-            r.on_frame_sent(seq, now + 2 * MS);
-            r.on_frame_timing(timing(seq, now, 80), now + 85 * MS);
-            now += 33 * MS;
-        }
-        assert_eq!(r.level_index(), 1, "stepped up while frames arrived late");
+        assert_eq!(run(&mut r, 26..150, 80), 1, "stepped up while frames arrived late");
         // Arrivals back to 30 ms: recovery after the hold.
-        for seq in 150..260 {
-            r.on_frame_send_started(seq, now, now);
-            r.on_frame_sent(seq, now + 2 * MS);
-            r.on_frame_timing(timing(seq, now, 30), now + 35 * MS);
-            now += 33 * MS;
-        }
-        assert_eq!(r.level_index(), 0);
+        assert_eq!(run(&mut r, 150..260, 30), 0);
     }
 
     #[test]
