@@ -502,7 +502,7 @@ fn start_frame_send(
                 }
             }
         };
-        let stream = tokio::select! {
+        let mut stream = tokio::select! {
             r = write => {
                 let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: r.as_ref().map(Option::is_none).map_err(Clone::clone) }));
                 match r {
@@ -514,7 +514,6 @@ fn start_frame_send(
             // write future stops queueing its datagrams or drops (resets) its stream.
             _ = cancel_rx => return,
         };
-        let mut stream = stream;
         let left = deadline_us.saturating_sub(clock.now_us());
         match tokio::time::timeout(Duration::from_micros(left), stream.stopped()).await {
             Ok(Ok(None)) => {}
