@@ -166,6 +166,15 @@ pub struct DepthDecoder {
     scratch: lossless::DecScratch,
 }
 
+/// A codec payload's body after its format-version byte, which must be `version`.
+fn versioned_body<'a>(payload: &'a [u8], version: u8, what: &'static str, empty: &'static str) -> Result<&'a [u8], CodecError> {
+    let (&ver, body) = payload.split_first().ok_or(CodecError::Truncated(empty))?;
+    if ver != version {
+        return Err(CodecError::Version { what, version: ver });
+    }
+    Ok(body)
+}
+
 impl DepthDecoder {
     /// A decoder with empty scratch buffers.
     pub fn new() -> DepthDecoder {
@@ -217,15 +226,7 @@ impl DepthDecoder {
                 Ok(())
             }
             CodecId::DepthLossless => {
-                let (&ver, body) = payload
-                    .split_first()
-                    .ok_or(CodecError::Truncated("empty lossless payload"))?;
-                if ver != LOSSLESS_VERSION {
-                    return Err(CodecError::Version {
-                        what: "lossless depth",
-                        version: ver,
-                    });
-                }
+                let body = versioned_body(payload, LOSSLESS_VERSION, "lossless depth", "empty lossless payload")?;
                 lossless::decode_packed(
                     body,
                     width as usize,
@@ -236,15 +237,7 @@ impl DepthDecoder {
                 )
             }
             CodecId::DepthSensorPrecision => {
-                let (&ver, body) = payload
-                    .split_first()
-                    .ok_or(CodecError::Truncated("empty sensor-precision payload"))?;
-                if ver != SENSOR_VERSION {
-                    return Err(CodecError::Version {
-                        what: "sensor-precision depth",
-                        version: ver,
-                    });
-                }
+                let body = versioned_body(payload, SENSOR_VERSION, "sensor-precision depth", "empty sensor-precision payload")?;
                 if body.len() < 4 {
                     return Err(CodecError::Truncated("sensor-precision header"));
                 }

@@ -140,7 +140,16 @@ pub fn recovery_count(originals: usize, loss: f64, params: &FecParams) -> usize 
 /// The shard size that fits a datagram of `max_datagram` bytes (None if too small to bother).
 pub fn shard_bytes_for(max_datagram: usize) -> Option<usize> {
     let s = max_datagram.checked_sub(CHUNK_OVERHEAD)? & !1;
-    (MIN_SHARD_BYTES..=MAX_SHARD_BYTES).contains(&s).then_some(s)
+    check_shard_size(s).ok().map(|()| s)
+}
+
+/// Shards must be even (the code works on 16-bit words) and within the limits.
+fn check_shard_size(shard_bytes: usize) -> Result<(), FecError> {
+    if (MIN_SHARD_BYTES..=MAX_SHARD_BYTES).contains(&shard_bytes) && shard_bytes % 2 == 0 {
+        Ok(())
+    } else {
+        Err(FecError::BadShardSize(shard_bytes))
+    }
 }
 
 fn check_counts(originals: usize, recoveries: usize) -> Result<(), FecError> {
@@ -169,9 +178,7 @@ pub fn shard_frame(frame_sequence: u64, frame: &[u8], shard_bytes: usize, recove
     if frame.len() > MAX_FRAME_BYTES {
         return Err(FecError::FrameTooLarge { len: frame.len() });
     }
-    if !(MIN_SHARD_BYTES..=MAX_SHARD_BYTES).contains(&shard_bytes) || shard_bytes % 2 != 0 {
-        return Err(FecError::BadShardSize(shard_bytes));
-    }
+    check_shard_size(shard_bytes)?;
     let originals = frame.len().div_ceil(shard_bytes);
     check_counts(originals, recoveries)?;
     let chunk = |index: usize, shard: Vec<u8>| FrameChunk {
@@ -403,9 +410,7 @@ impl FrameAssembler {
     fn check_first(c: &FrameChunk) -> Result<(), String> {
         let (originals, recoveries, len, shard) = (c.originals as usize, c.recoveries as usize, c.frame_bytes as usize, c.shard.len());
         check_counts(originals, recoveries).map_err(|e| e.to_string())?;
-        if !(MIN_SHARD_BYTES..=MAX_SHARD_BYTES).contains(&shard) || shard % 2 != 0 {
-            return Err(FecError::BadShardSize(shard).to_string());
-        }
+        check_shard_size(shard).map_err(|e| e.to_string())?;
         if len == 0 || len > MAX_FRAME_BYTES {
             return Err(format!("frame length {len} not in 1..={MAX_FRAME_BYTES}"));
         }

@@ -510,7 +510,7 @@ async fn run_connection(
                     let latency_s = session.frame_age_us(frame.capture_us, now).map_or(0.0, |a| a as f32 / 1e6);
                     let ctx = FrameContext { hello: hello.clone(), latency_s };
                     // Checked again on the blocking thread: it may start late on a busy host.
-                    let stale_at = session.clock().to_local(frame.capture_us).map(|c| c + shared.config.session.max_frame_age_ms * 1000);
+                    let stale_at = session.stale_after_us(frame.capture_us);
                     job = Some(tokio::task::spawn_blocking(move || {
                         let start = clock.now_us();
                         let r = (!stale_at.is_some_and(|d| start > d)).then(|| p.process(&frame, &ctx));

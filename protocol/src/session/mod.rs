@@ -1076,8 +1076,13 @@ impl StationSession {
     /// Just before processing: is this frame still the newest and fresh? (A newer
     /// one may have arrived while the processor was busy.)
     pub fn still_worth_processing(&self, frame_sequence: u64, capture_rover_us: u64, now_us: u64) -> bool {
-        self.latest_accepted == Some(frame_sequence)
-            && self.frame_age_us(capture_rover_us, now_us).is_none_or(|a| a <= self.cfg.max_frame_age_ms * 1000)
+        self.latest_accepted == Some(frame_sequence) && self.stale_after_us(capture_rover_us).is_none_or(|d| now_us <= d)
+    }
+
+    /// The local time after which a frame captured at `capture_rover_us` is
+    /// older than `max_frame_age_ms` (None before the clock offset is known).
+    pub fn stale_after_us(&self, capture_rover_us: u64) -> Option<u64> {
+        self.clock.to_local(capture_rover_us).map(|c| c + self.cfg.max_frame_age_ms * 1000)
     }
 
     /// The processor decided on a frame: returns its timing report and the first

@@ -150,14 +150,18 @@ async fn scenario(
     } else {
         decode_factory(Duration::ZERO)
     };
+    // Both ends get the same transport settings.
+    let tune = |t: &mut protocol::session::quic::TransportParams| {
+        t.congestion = congestion;
+        if let Some(x) = o.loss_tolerance {
+            t.loss_tolerance = x;
+        }
+        if let Some(b) = o.udp_buffer_kib {
+            t.udp_buffer_kib = b;
+        }
+    };
     let mut station = station_config(&paired);
-    station.transport.congestion = congestion;
-    if let Some(t) = o.loss_tolerance {
-        station.transport.loss_tolerance = t;
-    }
-    if let Some(b) = o.udp_buffer_kib {
-        station.transport.udp_buffer_kib = b;
-    }
+    tune(&mut station.transport);
     let server = Server::start(station, factory).await?;
     let relay = match imp {
         Some(i) => Some(Relay::start(server.local_addr(), i, 1).await?),
@@ -168,13 +172,7 @@ async fn scenario(
         .map_or(server.local_addr(), |r| r.local_addr());
     let mut cfg = agent_config(&paired, "bench-rover", target);
     cfg.frame_transport = transport;
-    cfg.transport.congestion = congestion;
-    if let Some(t) = o.loss_tolerance {
-        cfg.transport.loss_tolerance = t;
-    }
-    if let Some(b) = o.udp_buffer_kib {
-        cfg.transport.udp_buffer_kib = b;
-    }
+    tune(&mut cfg.transport);
     if !degrade {
         cfg.session.degrade.levels.truncate(1);
     }
