@@ -27,6 +27,39 @@ pub enum CodecId {
     QuantizedPoints = 3,
 }
 
+/// Why a rover id or server name is not in canonical form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum NameError {
+    #[error("must be 1..=63 characters")]
+    Length,
+    #[error("only lowercase letters, digits and '-' are allowed")]
+    Characters,
+    #[error("must not start or end with '-'")]
+    Hyphen,
+    #[error("must not be all digits")]
+    AllDigits,
+}
+
+/// Checks a rover id or server name is one canonical DNS label: it goes into
+/// a certificate's subjectAltName, and DNS matching ignores case and a
+/// trailing dot, so only one spelling (lowercase, no dot) may exist — else
+/// `ROVER-1`, `Rover-1` and `rover-1.` would be three more rovers on one certificate.
+pub fn check_name(name: &str) -> Result<(), NameError> {
+    if name.is_empty() || name.len() > 63 {
+        return Err(NameError::Length);
+    }
+    if !name.bytes().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == b'-') {
+        return Err(NameError::Characters);
+    }
+    if name.starts_with('-') || name.ends_with('-') {
+        return Err(NameError::Hyphen);
+    }
+    if name.bytes().all(|c| c.is_ascii_digit()) {
+        return Err(NameError::AllDigits);
+    }
+    Ok(())
+}
+
 /// First message of a connection, rover → station.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Hello {

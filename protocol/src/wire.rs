@@ -65,6 +65,32 @@ pub enum WireError {
     Encode(String),
 }
 
+/// Says what is wrong with bytes bincode could not decode, in words for the
+/// person who supplied them (bincode's own `Display` is its `Debug` output).
+/// Every decoder of ours that uses bincode (link messages, recordings)
+/// reports through this.
+pub fn describe_decode_error(e: &bincode::error::DecodeError) -> String {
+    use bincode::error::DecodeError as E;
+    match e {
+        E::UnexpectedEnd { additional } => format!("ends early (at least {additional} more bytes needed)"),
+        E::LimitExceeded => "a length in it exceeds the size limit".into(),
+        E::InvalidIntegerType { .. } | E::NonZeroTypeIsZero { .. } => "an integer field holds an invalid value".into(),
+        E::UnexpectedVariant { type_name, found, .. } => format!("unknown {} kind {found}", type_name.rsplit("::").next().unwrap_or(type_name)),
+        E::Utf8 { .. } => "a text field is not valid UTF-8".into(),
+        E::InvalidCharEncoding(_) => "a character field is not valid UTF-8".into(),
+        E::InvalidBooleanValue(v) => format!("a yes/no field holds {v}, not 0 or 1"),
+        E::ArrayLengthMismatch { required, found } => format!("an array has {found} elements, {required} expected"),
+        E::OutsideUsizeRange(n) => format!("a length of {n} is beyond this machine's range"),
+        E::EmptyEnum { type_name } => format!("{type_name} has no values"),
+        E::InvalidDuration { .. } | E::InvalidSystemTime { .. } => "a time field is out of range".into(),
+        E::Io { inner, .. } => format!("read failed: {inner}"),
+        E::Other(m) => (*m).to_string(),
+        // serde's own messages ("invalid value: integer `5`, expected …") are already words.
+        E::OtherString(m) => m.clone(),
+        _ => "the bytes do not form a valid message".into(),
+    }
+}
+
 fn encode_with<T: Serialize, C: bincode::config::Config>(msg: &T, config: C, limit: usize) -> Result<Vec<u8>, WireError> {
     let mut out = vec![WIRE_TAG, WIRE_VERSION];
     bincode::serde::encode_into_std_write(msg, &mut out, config).map_err(|e| match e {
@@ -93,7 +119,7 @@ fn decode_with<T: DeserializeOwned, C: bincode::config::Config>(bytes: &[u8], co
             WireError::Truncated(format!("needs at least {additional} more bytes"))
         }
         bincode::error::DecodeError::LimitExceeded => WireError::TooLarge { len: bytes.len(), limit },
-        other => WireError::Malformed(other.to_string()),
+        other => WireError::Malformed(describe_decode_error(&other)),
     })?;
     if used != body.len() {
         return Err(WireError::TrailingBytes(body.len() - used));

@@ -3,10 +3,16 @@
 //! Layout (all integers little-endian):
 //!
 //! ```text
-//! file    = header frame*
+//! file    = header frame* end?
 //! header  = MAGIC(8) version:u16 len:u32 crc32:u32 body[len]     body = bincode(RecordingHeader)
 //! frame   = FRAME_MARK(4) len:u32 crc32:u32 body[len]            body = bincode(FrameRecord)
+//! end     = END_MARK(4) len:u32 crc32:u32 body[len]              body = bincode(EndRecord)
 //! ```
+//!
+//! The end record is written by [`RecordingWriter::finish`] (format 2): a file
+//! without one was not closed by its writer (killed, power cut, or cut at a
+//! frame boundary), which the reader reports even when every frame is intact.
+//! Format 1 files (no end records) are still read.
 //!
 //! Each frame is assembled in memory and handed to the kernel in one
 //! `write`, with no user-space buffering, so a killed process (`kill -9`, a
@@ -35,8 +41,12 @@ use crate::source::{Frame, FrameSource, Pacing, SourceError, SourceInfo};
 pub const MAGIC: [u8; 8] = *b"RVRCAP\r\n";
 /// Marks the start of each frame record.
 pub const FRAME_MARK: [u8; 4] = *b"FRM1";
+/// Marks the end record a clean close writes.
+pub const END_MARK: [u8; 4] = *b"END1";
 /// Format version written by this code.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
+/// Oldest format version the reader accepts (1: no end records).
+pub const OLDEST_FORMAT_VERSION: u16 = 1;
 /// Largest frame record the reader accepts (a 16 Mpx raw frame is 32 MiB).
 pub const MAX_RECORD: u32 = 64 << 20;
 const MAX_HEADER: u32 = 1 << 20;
@@ -55,6 +65,13 @@ pub struct RecordingHeader {
     pub codec: CodecId,
     /// Wall-clock creation time (ms since the Unix epoch), for humans only.
     pub created_unix_ms: u64,
+}
+
+/// The last record of a cleanly closed file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EndRecord {
+    /// Frames the writer wrote (the reader checks it read as many).
+    pub frames: u64,
 }
 
 /// One stored frame: capture metadata and the compressed depth.
@@ -117,7 +134,7 @@ pub enum RecordingError {
     Io { path: String, source: io::Error },
     #[error("{path}: not a capture file: {detail}")]
     BadHeader { path: String, detail: String },
-    #[error("{path}: capture format version {version} is not supported (this build reads {FORMAT_VERSION})")]
+    #[error("{path}: capture format version {version} is not supported (this build reads {OLDEST_FORMAT_VERSION}..={FORMAT_VERSION})")]
     Version { path: String, version: u16 },
     #[error("encoding a frame: {0}")]
     Codec(#[from] CodecError),
@@ -138,6 +155,12 @@ pub enum DamageKind {
     Checksum { stored: u32, computed: u32 },
     /// The CRC matched but the frame does not parse (written by another version?).
     Undecodable(String),
+    /// The frame parses but contradicts the header (e.g. another depth unit).
+    Inconsistent(String),
+    /// An end record whose frame count disagrees with the frames before it.
+    BadEnd { recorded: u64, read: u64 },
+    /// Bytes follow the end record.
+    AfterEnd,
 }
 
 /// Where and why a reader stopped early.
@@ -169,6 +192,9 @@ impl std::fmt::Display for Damage {
                 )
             }
             DamageKind::Undecodable(d) => write!(f, "frame does not parse: {d}"),
+            DamageKind::Inconsistent(d) => write!(f, "frame contradicts the file header: {d}"),
+            DamageKind::BadEnd { recorded, read } => write!(f, "end record counts {recorded} frames, but {read} precede it"),
+            DamageKind::AfterEnd => write!(f, "bytes after the end record"),
         }
     }
 }
@@ -325,12 +351,18 @@ impl RecordingWriter {
         self.bytes
     }
 
-    /// Syncs any frames not yet synced and closes the file.
-    pub fn finish(self) -> Result<(), RecordingError> {
-        self.file.sync_data().map_err(|source| RecordingError::Io {
-            path: self.path.display().to_string(),
-            source,
-        })
+    /// Appends the end record (a clean close), syncs and closes the file.
+    pub fn finish(mut self) -> Result<(), RecordingError> {
+        let body = bincode::serde::encode_to_vec(EndRecord { frames: self.frames }, bincode_cfg())
+            .map_err(|e| RecordingError::Invalid(format!("end record: {e}")))?;
+        self.buf.clear();
+        self.buf.extend_from_slice(&END_MARK);
+        self.buf.extend_from_slice(&(body.len() as u32).to_le_bytes());
+        self.buf.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        self.buf.extend_from_slice(&body);
+        let io_err = |source| RecordingError::Io { path: self.path.display().to_string(), source };
+        self.file.write_all(&self.buf).map_err(io_err)?;
+        self.file.sync_data().map_err(io_err)
     }
 }
 
@@ -343,6 +375,9 @@ pub struct RecordingReader {
     offset: u64,
     index: u64,
     damage: Option<Damage>,
+    version: u16,
+    /// The end record was read: the writer closed the file.
+    closed: bool,
 }
 
 /// Reads until `buf` is full or the input ends; returns the bytes read.
@@ -383,7 +418,7 @@ impl RecordingReader {
             return Err(bad(format!("file ends inside the header ({n} bytes)")));
         }
         let version = u16::from_le_bytes([pre[8], pre[9]]);
-        if version != FORMAT_VERSION {
+        if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(RecordingError::Version {
                 path: p.clone(),
                 version,
@@ -407,7 +442,7 @@ impl RecordingReader {
         }
         let (header, used): (RecordingHeader, usize) =
             bincode::serde::decode_from_slice(&body, bincode_cfg())
-                .map_err(|e| bad(format!("header: {e}")))?;
+                .map_err(|e| bad(format!("header: {}", protocol::wire::describe_decode_error(&e))))?;
         if used != body.len() {
             return Err(bad("header has trailing bytes".into()));
         }
@@ -419,6 +454,8 @@ impl RecordingReader {
             offset: (HEADER_PREFIX + body.len()) as u64,
             index: 0,
             damage: None,
+            version,
+            closed: false,
         })
     }
 
@@ -440,6 +477,16 @@ impl RecordingReader {
         self.offset
     }
 
+    /// True once the end record was read: the writer closed the file cleanly.
+    pub fn closed(&self) -> bool {
+        self.closed
+    }
+
+    /// The file's format version (1 has no end records).
+    pub fn version(&self) -> u16 {
+        self.version
+    }
+
     /// The next complete, checksummed frame; `None` at the end of the file or at damage
     /// (see [`RecordingReader::damage`]). `Err` only for I/O failures.
     pub fn next_record(&mut self) -> Result<Option<FrameRecord>, RecordingError> {
@@ -450,11 +497,16 @@ impl RecordingReader {
             path: self.path.display().to_string(),
             source,
         };
+        if self.closed {
+            return Ok(None);
+        }
         let mut pre = [0u8; FRAME_PREFIX];
         let n = read_full(&mut self.file, &mut pre).map_err(io_err)?;
         if n == 0 {
             return Ok(None);
         }
+        let marker = &pre[..n.min(4)];
+        let is_end = self.version >= 2 && marker == &END_MARK[..marker.len()];
         let stop = |s: &mut Self, kind| {
             s.damage = Some(Damage {
                 offset: s.offset,
@@ -463,7 +515,7 @@ impl RecordingReader {
             });
             Ok(None)
         };
-        if pre[..n.min(4)] != FRAME_MARK[..n.min(4)] {
+        if !is_end && marker != &FRAME_MARK[..marker.len()] {
             return stop(self, DamageKind::BadMarker);
         }
         if n < FRAME_PREFIX {
@@ -507,11 +559,31 @@ impl RecordingReader {
                 },
             );
         }
+        if is_end {
+            let end: EndRecord = match bincode::serde::decode_from_slice(&body, bincode_cfg()) {
+                Ok((end, used)) if used == body.len() => end,
+                _ => return stop(self, DamageKind::Undecodable("end record does not parse".into())),
+            };
+            if end.frames != self.index {
+                return stop(self, DamageKind::BadEnd { recorded: end.frames, read: self.index });
+            }
+            self.offset += needed;
+            if self.offset < self.file_len {
+                return stop(self, DamageKind::AfterEnd);
+            }
+            self.closed = true;
+            return Ok(None);
+        }
         let rec: FrameRecord = match bincode::serde::decode_from_slice(&body, bincode_cfg()) {
             Ok((rec, used)) if used == body.len() => rec,
             Ok(_) => return stop(self, DamageKind::Undecodable("trailing bytes".into())),
-            Err(e) => return stop(self, DamageKind::Undecodable(e.to_string())),
+            Err(e) => return stop(self, DamageKind::Undecodable(protocol::wire::describe_decode_error(&e))),
         };
+        // Replayed frames carry their own unit; one the header does not state is refused, not guessed.
+        let (unit, header_unit) = (rec.depth_unit_m, self.header.depth_unit_m);
+        if !(unit.is_finite() && unit > 0.0 && (unit - header_unit).abs() <= header_unit.abs() * 1e-6) {
+            return stop(self, DamageKind::Inconsistent(format!("depth unit {unit} m, the header says {header_unit} m")));
+        }
         self.offset += needed;
         self.index += 1;
         Ok(Some(rec))
@@ -541,6 +613,9 @@ pub struct Summary {
     pub undecodable_frames: u64,
     /// Where and why reading stopped early, if it did.
     pub damage: Option<String>,
+    /// True if the file ends with the writer's end record (a clean close);
+    /// false for a file whose writer was killed or that was cut, even at a frame boundary.
+    pub closed_cleanly: bool,
     /// Bytes after the last complete frame.
     pub unreadable_bytes: u64,
 }
@@ -590,8 +665,20 @@ pub fn summarize(path: &Path) -> Result<Summary, RecordingError> {
         sequence_gaps: gaps,
         undecodable_frames: bad,
         damage: r.damage().map(|d| d.to_string()),
+        closed_cleanly: r.closed(),
         unreadable_bytes: file_bytes - r.offset(),
     })
+}
+
+/// Longest wait between two frames of a real-time replay: a jump in the
+/// recorded capture times (a paused capture, a corrupt or hostile stamp of
+/// u64::MAX) is replayed as this gap, not slept through.
+pub const MAX_REPLAY_GAP: Duration = Duration::from_secs(1);
+
+/// The wall-clock wait between frames captured at `prev_us` and `next_us`:
+/// their gap, clamped to [`MAX_REPLAY_GAP`]; none when time runs backwards.
+pub fn replay_gap(prev_us: u64, next_us: u64) -> Duration {
+    Duration::from_micros(next_us.saturating_sub(prev_us)).min(MAX_REPLAY_GAP)
 }
 
 /// Plays a capture file as a [`FrameSource`]: same frames, same order, same
@@ -599,6 +686,7 @@ pub fn summarize(path: &Path) -> Result<Summary, RecordingError> {
 pub struct ReplaySource {
     reader: RecordingReader,
     pacing: Pacing,
+    /// When the previous frame was due, and its capture time (real-time pacing).
     start: Option<(Instant, u64)>,
     ended: bool,
 }
@@ -660,9 +748,13 @@ impl FrameSource for ReplaySource {
             .decode()
             .map_err(|e| input(format!("frame {}: {e}", rec.sequence)))?;
         if self.pacing == Pacing::RealTime {
-            let (t0, c0) = *self.start.get_or_insert((Instant::now(), rec.capture_us));
-            let due = t0 + Duration::from_micros(rec.capture_us.saturating_sub(c0));
-            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            let now = Instant::now();
+            let due = match self.start {
+                None => now,
+                Some((prev_due, prev_capture)) => prev_due + replay_gap(prev_capture, rec.capture_us),
+            };
+            self.start = Some((due, rec.capture_us));
+            if let Some(wait) = due.checked_duration_since(now) {
                 std::thread::sleep(wait);
             }
         }

@@ -133,8 +133,14 @@ fn truncation_at_any_offset_keeps_the_complete_frames() {
         let complete = offsets.iter().filter(|&&o| o <= cut).count() as u64 - 1;
         assert_eq!(back.len() as u64, complete, "cut at {cut}");
         assert_eq!(back, orig[..complete as usize], "cut at {cut}");
-        if offsets.contains(&cut) {
-            assert_eq!(damage, None, "cut at a frame boundary is a clean end");
+        if cut == bytes.len() as u64 {
+            assert_eq!(damage, None);
+            assert!(summarize(&cut_path).unwrap().closed_cleanly, "the whole file is a clean close");
+        } else if offsets.contains(&cut) {
+            // Every frame is intact, but the missing end record tells a cut from a close.
+            assert_eq!(damage, None, "cut at a frame boundary damages no frame");
+            let s = summarize(&cut_path).unwrap();
+            assert!(!s.closed_cleanly, "cut at {cut} reported as a clean close: {s:?}");
         } else {
             let d = damage.unwrap_or_else(|| panic!("cut at {cut}: no damage reported"));
             assert_eq!(d.frame_index, complete);
@@ -222,7 +228,8 @@ fn replay_is_deterministic_and_reports_damage_once() {
     );
 
     let bytes = std::fs::read(&path).unwrap();
-    std::fs::write(&path, &bytes[..bytes.len() - 10]).unwrap();
+    let inside_frame_3 = frame_offsets(&path)[4] as usize - 10;
+    std::fs::write(&path, &bytes[..inside_frame_3]).unwrap();
     let mut src = ReplaySource::open(&path, Pacing::AsFastAsPossible).unwrap();
     for f in &orig[..3] {
         assert_eq!(&src.next_frame().unwrap().unwrap(), f);
@@ -279,4 +286,80 @@ fn sigkill_mid_recording_loses_at_most_the_frame_being_written() {
         );
         assert_eq!(d.frame_index, back.len() as u64);
     }
+}
+
+#[test]
+fn a_clean_close_is_told_from_a_cut_and_format_1_still_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("a.rvr");
+    let orig = write(&path, 3, CodecId::DepthLossless);
+    let s = summarize(&path).unwrap();
+    assert!(s.closed_cleanly && s.damage.is_none() && s.unreadable_bytes == 0, "{s:?}");
+    // Bytes appended after the end record are damage, not silently ignored.
+    let bytes = std::fs::read(&path).unwrap();
+    let mut extra = bytes.clone();
+    extra.extend_from_slice(b"FRM1garbage");
+    std::fs::write(&path, &extra).unwrap();
+    let (back, damage) = read_all(&path);
+    assert_eq!(back, orig);
+    assert_eq!(damage.map(|d| d.kind), Some(DamageKind::AfterEnd));
+    // A format-1 file (no end records): every frame reads, no clean close is claimed.
+    let offsets = {
+        std::fs::write(&path, &bytes).unwrap();
+        frame_offsets(&path)
+    };
+    let mut v1 = bytes[..*offsets.last().unwrap() as usize].to_vec();
+    v1[8..10].copy_from_slice(&1u16.to_le_bytes());
+    std::fs::write(&path, &v1).unwrap();
+    let (back, damage) = read_all(&path);
+    assert_eq!((back, damage), (orig, None));
+    assert!(!summarize(&path).unwrap().closed_cleanly);
+}
+
+#[test]
+fn a_frame_whose_depth_unit_contradicts_the_header_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    for (i, unit) in [f32::NAN, 0.0, -1.0, 0.01].into_iter().enumerate() {
+        let path = dir.path().join(format!("u{i}.rvr"));
+        let (src, fs) = frames(2);
+        let mut w = RecordingWriter::create(&path, &src.info(), CodecId::DepthLossless, SyncPolicy::default()).unwrap();
+        w.append(&fs[0]).unwrap();
+        let mut rec = rover_agent::recording::FrameRecord::encode(&fs[1], CodecId::DepthLossless).unwrap();
+        rec.depth_unit_m = unit;
+        w.append_record(&rec).unwrap();
+        w.finish().unwrap();
+        let (back, damage) = read_all(&path);
+        assert_eq!(back.len(), 1, "unit {unit}: the frame before is kept");
+        let d = damage.unwrap_or_else(|| panic!("depth unit {unit} accepted"));
+        assert!(matches!(d.kind, DamageKind::Inconsistent(_)) && d.to_string().contains("depth unit"), "{d}");
+        let mut src = ReplaySource::open(&path, Pacing::AsFastAsPossible).unwrap();
+        assert!(src.next_frame().unwrap().is_some());
+        assert!(matches!(src.next_frame(), Err(SourceError::Input { .. })), "unit {unit} replayed");
+    }
+}
+
+#[test]
+fn real_time_replay_clamps_a_jump_in_capture_times() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("jump.rvr");
+    let (src, fs) = frames(3);
+    let mut w = RecordingWriter::create(&path, &src.info(), CodecId::DepthLossless, SyncPolicy::default()).unwrap();
+    for (i, f) in fs.iter().enumerate() {
+        let mut rec = rover_agent::recording::FrameRecord::encode(f, CodecId::DepthLossless).unwrap();
+        // Frame 1 jumps to the end of time, frame 2 back again.
+        rec.capture_us = if i == 1 { u64::MAX } else { rec.capture_us };
+        w.append_record(&rec).unwrap();
+    }
+    w.finish().unwrap();
+    let t = std::time::Instant::now();
+    let mut src = ReplaySource::open(&path, Pacing::RealTime).unwrap();
+    let mut n = 0;
+    while src.next_frame().unwrap().is_some() {
+        n += 1;
+    }
+    assert_eq!(n, 3);
+    let took = t.elapsed();
+    // One clamped gap (1 s), then time runs backwards (no wait).
+    assert!(took >= rover_agent::recording::MAX_REPLAY_GAP, "{took:?}");
+    assert!(took < rover_agent::recording::MAX_REPLAY_GAP * 3, "slept through the jump: {took:?}");
 }

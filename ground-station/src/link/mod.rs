@@ -26,8 +26,8 @@ use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMes
 use protocol::session::quic::{TlsFiles, TransportParams};
 // The link I/O edge both ends share (PEM files, the clock, the control-stream tasks).
 use rover_agent::link::edge::{
-    bind_endpoint, read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, MonotonicClock, Record,
-    RecordStream, StreamEnd,
+    bind_endpoint, read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, LogLimiter, MonotonicClock,
+    Record, RecordStream, StreamEnd,
 };
 use protocol::frame_fec::FrameAssembler;
 use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
@@ -67,6 +67,16 @@ pub struct ServerConfig {
     /// How long a rover may take to open its control stream and send Hello (ms).
     #[serde(default = "default_handshake_ms")]
     pub handshake_timeout_ms: u64,
+    /// Unfinished handshakes (TLS and Hello not yet done) beyond this many make
+    /// a new connection prove its address with a QUIC Retry first: a flood of
+    /// half-open handshakes then holds no state, and a paired rover (whose
+    /// QUIC stack answers the Retry) still gets in.
+    #[serde(default = "default_retry_above")]
+    pub handshake_retry_above: usize,
+    /// Most unfinished handshakes at once; further ones are refused. Rovers
+    /// count against `max_rovers` only once their Hello is accepted.
+    #[serde(default = "default_max_handshakes")]
+    pub max_handshakes: usize,
     #[serde(default)]
     pub transport: TransportParams,
     #[serde(default)]
@@ -85,6 +95,12 @@ fn default_max_rovers() -> usize {
 fn default_handshake_ms() -> u64 {
     2000
 }
+fn default_retry_above() -> usize {
+    4
+}
+fn default_max_handshakes() -> usize {
+    64
+}
 
 impl ServerConfig {
     /// A config with defaults for everything but the TLS files.
@@ -95,6 +111,8 @@ impl ServerConfig {
             tls,
             max_rovers: default_max_rovers(),
             handshake_timeout_ms: default_handshake_ms(),
+            handshake_retry_above: default_retry_above(),
+            max_handshakes: default_max_handshakes(),
             transport: TransportParams::default(),
             session: StationSessionConfig::default(),
         }
@@ -110,6 +128,15 @@ impl ServerConfig {
         }
         if !(100..=60_000).contains(&self.handshake_timeout_ms) {
             return Err(LinkError::Config("handshake_timeout_ms must be in 100..=60000".into()));
+        }
+        if !(1..=4096).contains(&self.max_handshakes) {
+            return Err(LinkError::Config(format!("max_handshakes = {} must be in 1..=4096", self.max_handshakes)));
+        }
+        if self.handshake_retry_above > self.max_handshakes {
+            return Err(LinkError::Config(format!(
+                "handshake_retry_above = {} must be at most max_handshakes = {}",
+                self.handshake_retry_above, self.max_handshakes
+            )));
         }
         self.transport.validate()?;
         self.session.validate().map_err(|e| LinkError::Config(format!("session: {e}")))?;
@@ -198,7 +225,12 @@ struct Shared {
     events: broadcast::Sender<ServerEvent>,
     stats: Arc<ServerStats>,
     clock: MonotonicClock,
+    /// Rovers whose Hello was accepted (bounded by `max_rovers`).
     active: AtomicU64,
+    /// Connections still in TLS or Hello (bounded by `max_handshakes`).
+    handshaking: AtomicU64,
+    /// Refusal warnings, rate-limited (a flood must not flood the log).
+    refusal_log: std::sync::Mutex<LogLimiter>,
 }
 
 impl Server {
@@ -219,6 +251,8 @@ impl Server {
             stats: stats.clone(),
             clock: MonotonicClock::new(),
             active: AtomicU64::new(0),
+            handshaking: AtomicU64::new(0),
+            refusal_log: std::sync::Mutex::new(LogLimiter::new(REFUSAL_LOG_INTERVAL_US)),
         });
         tracing::info!(%local_addr, "station listening");
         let task = tokio::spawn(accept_loop(endpoint.clone(), shared, stop_rx));
@@ -262,18 +296,25 @@ async fn accept_loop(endpoint: quinn::Endpoint, shared: Arc<Shared>, mut stop: w
             _ = stop.changed() => break,
         };
         let remote = incoming.remote_address();
-        if shared.active.load(Ordering::Relaxed) >= shared.config.max_rovers as u64 {
+        let handshaking = shared.handshaking.load(Ordering::Relaxed);
+        if handshaking >= shared.config.max_handshakes as u64 {
             incoming.refuse();
-            refuse(&shared, remote, "station at max_rovers".into());
+            refuse(&shared, remote, "too many unfinished handshakes (max_handshakes)".into());
             continue;
+        }
+        if handshaking >= shared.config.handshake_retry_above as u64 && !incoming.remote_address_validated() {
+            // Stateless: a client that never answers costs nothing more.
+            if incoming.may_retry() {
+                let _ = incoming.retry();
+                continue;
+            }
         }
         let shared = shared.clone();
         let stop = stop.clone();
         tokio::spawn(async move {
-            shared.active.fetch_add(1, Ordering::Relaxed);
-            // Released on drop, so even a panicking connection task frees its slot.
-            let _slot = ActiveSlot(&shared.active);
-            let r = handle_connection(incoming, &shared, stop).await;
+            // Released on drop, so even a panicking connection task frees its place.
+            let handshake = Slot::take(&shared.handshaking);
+            let r = handle_connection(incoming, &shared, stop, handshake).await;
             match r {
                 Ok(()) => {}
                 Err(Refusal(reason)) => refuse(&shared, remote, reason),
@@ -282,14 +323,29 @@ async fn accept_loop(endpoint: quinn::Endpoint, shared: Arc<Shared>, mut stop: w
     }
 }
 
-/// One connection's share of `max_rovers`, given back when dropped.
-struct ActiveSlot<'a>(&'a AtomicU64);
+/// One connection's place in a bounded count (`max_rovers` or
+/// `max_handshakes`), given back when dropped.
+struct Slot<'a>(&'a AtomicU64);
 
-impl Drop for ActiveSlot<'_> {
+impl<'a> Slot<'a> {
+    fn take(count: &'a AtomicU64) -> Self {
+        count.fetch_add(1, Ordering::Relaxed);
+        Slot(count)
+    }
+    /// Takes a place only if fewer than `max` are taken.
+    fn try_take(count: &'a AtomicU64, max: u64) -> Option<Self> {
+        count.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1)).ok().map(|_| Slot(count))
+    }
+}
+
+impl Drop for Slot<'_> {
     fn drop(&mut self) {
         self.0.fetch_sub(1, Ordering::Relaxed);
     }
 }
+
+/// One refusal warning per this interval (µs); the rest are counted.
+const REFUSAL_LOG_INTERVAL_US: u64 = 1_000_000;
 
 /// Peer-supplied text quoted in a refusal is cut to this many characters, so a
 /// hostile Hello cannot inflate the HelloReply past the message size limit.
@@ -300,7 +356,10 @@ fn clip(s: &str) -> String {
 }
 
 fn refuse(shared: &Shared, remote: SocketAddr, reason: String) {
-    tracing::warn!(%remote, %reason, "connection refused");
+    let verdict = shared.refusal_log.lock().map(|mut l| l.allow(shared.clock.now_us())).unwrap_or(None);
+    if let Some(suppressed) = verdict {
+        tracing::warn!(%remote, %reason, suppressed, "connection refused");
+    }
     shared.stats.refused.fetch_add(1, Ordering::Relaxed);
     let _ = shared.events.send(ServerEvent::Refused { remote, reason });
 }
@@ -339,7 +398,7 @@ async fn read_hello(control: &mut RecordStream) -> Result<Hello, String> {
     }
 }
 
-async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut stop: watch::Receiver<bool>) -> Result<(), Refusal> {
+async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut stop: watch::Receiver<bool>, handshake: Slot<'_>) -> Result<(), Refusal> {
     let remote = incoming.remote_address();
     let hs = Duration::from_millis(shared.config.handshake_timeout_ms);
     let conn = match tokio::time::timeout(hs, incoming).await {
@@ -369,10 +428,19 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
     };
     let clock = shared.clock;
     let mut session = StationSession::new(shared.config.session.clone(), clock.now_us()).map_err(|e| Refusal(e.to_string()))?;
+    // Only a rover that passed TLS and Hello takes one of `max_rovers`.
+    let mut rover_slot = None;
     let mut reply = match cert_names_rover(&conn, &hello.rover_id) {
-        Ok(()) => session.on_hello(hello.clone(), clock.now_us()),
+        Ok(()) => match Slot::try_take(&shared.active, shared.config.max_rovers as u64) {
+            Some(s) => {
+                rover_slot = Some(s);
+                session.on_hello(hello.clone(), clock.now_us())
+            }
+            None => HelloReply::Rejected { reason: format!("station at max_rovers ({})", shared.config.max_rovers) },
+        },
         Err(reason) => HelloReply::Rejected { reason },
     };
+    drop(handshake);
     if let HelloReply::Accepted { station_id, .. } = &mut reply {
         station_id.clone_from(&shared.config.station_id);
     }
@@ -386,6 +454,7 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
         conn.close(3u32.into(), b"rejected");
         return Err(Refusal(format!("hello from {:?}: {reason}", clip(&hello.rover_id))));
     }
+    let _rover_slot = rover_slot;
     let rover_id = hello.rover_id.clone();
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
     tracing::info!(%remote, rover = %rover_id, "rover connected");

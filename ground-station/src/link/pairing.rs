@@ -25,7 +25,7 @@ pub enum PairingError {
     #[error("certificate generation: {0}")]
     Cert(String),
     #[error("invalid name {name:?}: {detail}")]
-    BadName { name: String, detail: &'static str },
+    BadName { name: String, detail: protocol::messages::NameError },
 }
 
 const CA_CN: &str = "rover-link station CA";
@@ -38,23 +38,9 @@ fn cert_err(e: rcgen::Error) -> PairingError {
     PairingError::Cert(e.to_string())
 }
 
-/// Checks a rover id or server name is a valid DNS name: it goes into the
-/// certificate's subjectAltName, which the station checks against the Hello.
+/// Checks a rover id or server name is canonical ([`protocol::messages::check_name`]).
 pub fn validate_name(name: &str) -> Result<(), PairingError> {
-    let bad = |detail| Err(PairingError::BadName { name: name.to_string(), detail });
-    if name.is_empty() || name.len() > 63 {
-        return bad("must be 1..=63 characters");
-    }
-    if !name.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-') {
-        return bad("only lowercase letters, digits and '-' are allowed");
-    }
-    if name.starts_with('-') || name.ends_with('-') {
-        return bad("must not start or end with '-'");
-    }
-    if name.chars().all(|c| c.is_ascii_digit()) {
-        return bad("must not be all digits");
-    }
-    Ok(())
+    protocol::messages::check_name(name).map_err(|detail| PairingError::BadName { name: name.to_string(), detail })
 }
 
 fn write_file(path: &Path, contents: &str, secret: bool) -> Result<(), PairingError> {

@@ -395,6 +395,10 @@ pub struct DriveOutput {
     pub command_sequence: Option<u64>,
     pub frame_sequence: Option<u64>,
     pub reason: Option<SteerReason>,
+    /// When this output stops being valid on its own (rover clock, µs): the
+    /// watchdog deadline or the command's expiry, whichever is first. A motor
+    /// controller told this can stop by itself if the agent dies. None for stops.
+    pub valid_until_us: Option<u64>,
 }
 
 /// Something the I/O layer must do about the frame in flight.
@@ -527,11 +531,23 @@ impl RoverSession {
     /// When the I/O layer should next call in, at the latest (µs).
     pub fn next_wakeup_us(&self, now_us: u64) -> u64 {
         let mut t = now_us + 50_000;
-        if let RoverLinkState::Disconnected { retry_at_us } = self.state {
-            t = t.min(retry_at_us);
+        match self.state {
+            RoverLinkState::Disconnected { retry_at_us } => t = t.min(retry_at_us),
+            RoverLinkState::Connecting { since_us } | RoverLinkState::Handshaking { since_us } => {
+                t = t.min(since_us + self.cfg.handshake_timeout_ms * 1000 + 1)
+            }
+            RoverLinkState::Connected => {}
         }
-        if let Some((_, at)) = self.active {
-            t = t.min(at + self.command_timeout_us);
+        // The stop deadlines are timers at the exact instant, not polls: the
+        // watchdog (arrival + timeout), the command's own expiry, the camera stall.
+        if let Some((c, at)) = &self.active {
+            t = t.min(at + self.command_timeout_us).min(c.expires_rover_us);
+        }
+        if let Some(f) = self.last_frame_at_us {
+            let stall_at = f + self.cfg.camera_stall_ms * 1000;
+            if stall_at > now_us {
+                t = t.min(stall_at + 1);
+            }
         }
         if self.state == RoverLinkState::Connected {
             t = t.min(self.clock.next_ping_us()).min(self.next_telemetry_us);
@@ -685,9 +701,9 @@ impl RoverSession {
             now_us < at + self.command_timeout_us && now_us < c.expires_rover_us
         });
         let out = match (stalled, valid) {
-            (true, _) => DriveOutput { twist: Twist::STOP, state: DriveState::CameraStall, command_sequence: None, frame_sequence: None, reason: None },
-            (false, None) => DriveOutput { twist: Twist::STOP, state: DriveState::WatchdogStop, command_sequence: None, frame_sequence: None, reason: None },
-            (false, Some((c, _))) => {
+            (true, _) => DriveOutput { twist: Twist::STOP, state: DriveState::CameraStall, command_sequence: None, frame_sequence: None, reason: None, valid_until_us: None },
+            (false, None) => DriveOutput { twist: Twist::STOP, state: DriveState::WatchdogStop, command_sequence: None, frame_sequence: None, reason: None, valid_until_us: None },
+            (false, Some((c, at))) => {
                 let moving = matches!(c.reason, SteerReason::Clear | SteerReason::Obstacle);
                 DriveOutput {
                     twist: c.twist,
@@ -695,6 +711,7 @@ impl RoverSession {
                     command_sequence: Some(c.sequence),
                     frame_sequence: Some(c.frame_sequence),
                     reason: Some(c.reason),
+                    valid_until_us: Some((at + self.command_timeout_us).min(c.expires_rover_us)),
                 }
             }
         };
@@ -1022,8 +1039,9 @@ impl StationSession {
         if hello.protocol_version != PROTOCOL_VERSION {
             return reject(format!("protocol version {} unsupported, station speaks {PROTOCOL_VERSION}", hello.protocol_version));
         }
-        if hello.rover_id.is_empty() || hello.rover_id.len() > 128 {
-            return reject("rover_id must be 1..=128 bytes".into());
+        if let Err(e) = crate::messages::check_name(&hello.rover_id) {
+            let shown: String = hello.rover_id.chars().take(64).collect();
+            return reject(format!("rover_id {shown:?}: {e}"));
         }
         if let Err(e) = hello.intrinsics.validate() {
             // The error already names the intrinsics.
@@ -1345,6 +1363,53 @@ mod tests {
         assert_eq!(r.drive(t + 300 * MS).state, DriveState::WatchdogStop);
         r.on_command(cmd(2, t + 900 * MS, 0.4), t + 310 * MS).unwrap();
         assert_eq!(r.drive(t + 310 * MS).twist.linear_mps, 0.4);
+    }
+
+    #[test]
+    fn stop_deadlines_are_wakeups_at_the_exact_instant() {
+        let (mut r, t) = connected_rover();
+        r.on_frame_captured(t);
+        // Watchdog first (arrival + 250 ms, expiry later): the loop is woken exactly then.
+        r.on_command(cmd(1, t + 900 * MS, 0.5), t).unwrap();
+        let out = r.drive(t);
+        assert_eq!(out.valid_until_us, Some(t + 250 * MS));
+        let mut now = t;
+        // Walk the loop as the I/O layer does: sleep until the wakeup, call drive.
+        while r.drive(now).state == DriveState::Driving {
+            r.on_frame_captured(now);
+            now = r.next_wakeup_us(now).max(now + 1);
+        }
+        assert_eq!(now, t + 250 * MS, "stopped at {} µs, not at the watchdog deadline", now - t);
+        // Expiry before the watchdog: that instant is the wakeup, and the validity.
+        r.on_command(cmd(2, now + 120 * MS, 0.5), now).unwrap();
+        assert_eq!(r.drive(now).valid_until_us, Some(now + 120 * MS));
+        let mut w = now;
+        while r.drive(w).state == DriveState::Driving {
+            r.on_frame_captured(w);
+            w = r.next_wakeup_us(w).max(w + 1);
+        }
+        assert_eq!(w, now + 120 * MS);
+        // Stops carry no validity.
+        assert_eq!(r.drive(w).valid_until_us, None);
+    }
+
+    #[test]
+    fn camera_stall_is_a_wakeup() {
+        let (mut r, t) = connected_rover();
+        r.on_frame_captured(t);
+        r.on_command(cmd(1, t + 900 * MS, 0.5), t).unwrap();
+        // With commands renewed, the next stop deadline is the stall (500 ms after the last frame).
+        let mut now = t;
+        let mut seq = 2;
+        while r.drive(now).state == DriveState::Driving {
+            now = r.next_wakeup_us(now).max(now + 1);
+            if now < t + 480 * MS {
+                r.on_command(cmd(seq, now + 200 * MS, 0.5), now).unwrap();
+                seq += 1;
+            }
+        }
+        assert_eq!(r.drive(now).state, DriveState::CameraStall);
+        assert!(now <= t + 500 * MS + 1, "stall noticed {} µs late", now - t - 500 * MS);
     }
 
     #[test]

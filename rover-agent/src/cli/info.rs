@@ -67,7 +67,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "damage:      {d}; {} bytes after the last complete frame",
             s.unreadable_bytes
         ),
-        None => println!("damage:      none"),
+        None if s.closed_cleanly => println!("damage:      none (closed cleanly)"),
+        None => println!(
+            "damage:      none in the frames, but no end record: the writer did not close the file (killed, power cut, or cut at a frame boundary)"
+        ),
     }
     Ok(())
 }

@@ -101,9 +101,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         info.intrinsics.width,
         info.intrinsics.height
     );
+    // Ctrl-C, SIGTERM or SIGHUP ends the recording with a clean close (the
+    // end record), after the frame in hand; a second signal is not needed.
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP] {
+        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+    }
     let t0 = Instant::now();
     let mut stalls = 0u32;
-    while !matches!(args.frames, Some(n) if w.frames() >= n) {
+    while !matches!(args.frames, Some(n) if w.frames() >= n) && !stop.load(std::sync::atomic::Ordering::Relaxed) {
         match src.next_frame() {
             Ok(Some(f)) => {
                 stalls = 0;
@@ -116,6 +122,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 stalls += 1;
                 eprintln!("camera stalled ({timeout_ms} ms: {detail}); waiting for frames");
                 if stalls >= 10 {
+                    w.finish()?;
                     anyhow::bail!("camera stalled {stalls} times in a row; recording stopped (frames so far are kept)");
                 }
             }

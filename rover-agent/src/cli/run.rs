@@ -63,11 +63,19 @@ fn load(path: &Path) -> anyhow::Result<(AgentConfig, Rest)> {
 
 fn drive_config(args: &Args, rest: &Rest) -> anyhow::Result<DriveConfig> {
     let Some(d) = &args.drive else {
-        return Ok(rest.drive.clone().unwrap_or(DriveConfig::Log { path: "-".into() }));
+        let stdout = DriveConfig::Log { path: "-".into(), max_bytes: crate::drive::log::default_max_bytes(), keep: crate::drive::log::default_keep() };
+        return Ok(rest.drive.clone().unwrap_or(stdout));
     };
     let arg = d.get(1).map(PathBuf::from);
     Ok(match d[0].as_str() {
-        "log" => DriveConfig::Log { path: arg.unwrap_or_else(|| "-".into()) },
+        "log" => {
+            // The config's rotation limits hold for a log named on the command line too.
+            let (max_bytes, keep) = match &rest.drive {
+                Some(DriveConfig::Log { max_bytes, keep, .. }) => (*max_bytes, *keep),
+                _ => (crate::drive::log::default_max_bytes(), crate::drive::log::default_keep()),
+            };
+            DriveConfig::Log { path: arg.unwrap_or_else(|| "-".into()), max_bytes, keep }
+        }
         "serial" => {
             let baud = match &rest.drive {
                 Some(DriveConfig::Serial { baud, .. }) => *baud,
@@ -143,10 +151,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{}: config OK (camera {kind}, drive {})", args.config.display(), drive.name());
         return Ok(());
     }
+    // A panic anywhere (a link task, the source thread) latches the drive to stop.
+    crate::drive::thread::install_panic_stop();
     let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
-    let summary = rt.block_on(run_agent(link, source, drive, async {
-        let _ = tokio::signal::ctrl_c().await;
-    }))?;
+    let summary = rt.block_on(async {
+        // Installed before the agent starts: SIGTERM (systemctl stop), SIGINT and
+        // SIGHUP all end the run through its stop path, never by default action.
+        let shutdown = shutdown_signal().context("installing signal handlers")?;
+        run_agent(link, source, drive, shutdown).await.map_err(anyhow::Error::from)
+    })?;
     eprintln!("{}", serde_json::to_string(&summary)?);
     Ok(())
+}
+
+/// Completes on the first SIGTERM, SIGINT or SIGHUP (logged by name).
+fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()>> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate())?;
+    let mut int = signal(SignalKind::interrupt())?;
+    let mut hup = signal(SignalKind::hangup())?;
+    Ok(async move {
+        let name = tokio::select! {
+            _ = term.recv() => "SIGTERM",
+            _ = int.recv() => "SIGINT",
+            _ = hup.recv() => "SIGHUP",
+        };
+        tracing::info!(signal = name, "stopping the rover and shutting down");
+    })
 }

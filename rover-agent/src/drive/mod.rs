@@ -7,6 +7,7 @@
 pub mod log;
 pub mod serial;
 pub mod sim;
+pub mod thread;
 
 use std::path::PathBuf;
 
@@ -28,6 +29,9 @@ pub struct ApplyInfo {
     pub command_sequence: Option<u64>,
     pub frame_sequence: Option<u64>,
     pub reason: Option<SteerReason>,
+    /// When this twist stops being valid on its own (rover clock, µs); None
+    /// for stops. The serial drive sends it as the line's time-to-live.
+    pub valid_until_us: Option<u64>,
 }
 
 /// Something that turns a Twist into wheel motion.
@@ -52,8 +56,14 @@ pub enum DriveConfig {
     Log {
         /// File to append to; `-` writes to stdout.
         path: PathBuf,
+        /// Rotate the file before it passes this many bytes (see [`log::LogLimits`]).
+        #[serde(default = "log::default_max_bytes")]
+        max_bytes: u64,
+        /// Rotated files kept (`PATH.1` … `PATH.keep`).
+        #[serde(default = "log::default_keep")]
+        keep: u32,
     },
-    /// The `V <linear_mps> <angular_radps>` line protocol on a serial port (see [`serial`]).
+    /// The `V <linear_mps> <angular_radps> <ttl_ms>` line protocol on a serial port (see [`serial`]).
     Serial {
         /// Serial device (e.g. /dev/ttyACM0) or any writable file.
         port: PathBuf,
@@ -68,9 +78,10 @@ pub enum DriveConfig {
 impl DriveConfig {
     pub fn validate(&self) -> Result<(), DriveError> {
         match self {
-            DriveConfig::Log { path } if path.as_os_str().is_empty() => {
+            DriveConfig::Log { path, .. } if path.as_os_str().is_empty() => {
                 Err(DriveError::Io { backend: "log", detail: "path must not be empty".into() })
             }
+            DriveConfig::Log { max_bytes, keep, .. } => log::LogLimits { max_bytes: *max_bytes, keep: *keep }.validate(),
             DriveConfig::Serial { baud, .. } if !serial::BAUDS.contains(baud) => {
                 Err(DriveError::Io { backend: "serial", detail: format!("unsupported baud {baud} (one of {:?})", serial::BAUDS) })
             }
@@ -84,7 +95,9 @@ impl DriveConfig {
 pub fn open_backend(cfg: &DriveConfig) -> Result<Box<dyn DriveBackend>, DriveError> {
     cfg.validate()?;
     match cfg {
-        DriveConfig::Log { path } => Ok(Box::new(log::LogDrive::open(path)?)),
+        DriveConfig::Log { path, max_bytes, keep } => {
+            Ok(Box::new(log::LogDrive::open_with(path, log::LogLimits { max_bytes: *max_bytes, keep: *keep })?))
+        }
         DriveConfig::Serial { port, baud } => Ok(Box::new(serial::SerialDrive::open(port, *baud)?)),
         DriveConfig::Sim => Err(DriveError::Io {
             backend: "sim",

@@ -26,7 +26,7 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::Bytes;
@@ -35,12 +35,13 @@ use protocol::messages::{
     CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
 };
 use protocol::session::quic::{TlsFiles, TransportParams};
-use protocol::session::{answer_ping, DriveOutput, FrameAction, RoverSession, RoverSessionConfig};
+use protocol::session::{answer_ping, CommandReject, DriveOutput, FrameAction, RoverSession, RoverSessionConfig};
 use protocol::wire;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, watch};
 
-use crate::drive::{ApplyInfo, DriveBackend};
+use crate::drive::thread::DriveThread;
+use crate::drive::DriveBackend;
 use edge::{MonotonicClock, Record, RecordStream, StreamEnd};
 use crate::source::{Frame, FrameSource, SourceError};
 
@@ -57,6 +58,9 @@ pub enum AgentError {
     Source(#[from] SourceError),
     #[error("endpoint: {0}")]
     Endpoint(String),
+    /// A thread or task of the agent panicked; the drive was stopped first.
+    #[error("{0}")]
+    Panicked(String),
 }
 
 /// Link configuration of the agent (the `[link]` table of `rover.toml`).
@@ -135,8 +139,8 @@ impl AgentConfig {
 
     /// Checks every value, including that the TLS files load.
     pub fn validate(&self) -> Result<(), AgentError> {
-        if self.rover_id.is_empty() || self.rover_id.len() > 63 {
-            return Err(AgentError::Config("rover_id must be 1..=63 characters".into()));
+        if let Err(e) = protocol::messages::check_name(&self.rover_id) {
+            return Err(AgentError::Config(format!("rover_id {:?}: {e}", self.rover_id)));
         }
         if rustls::pki_types::ServerName::try_from(self.server_name.as_str()).is_err() {
             return Err(AgentError::Config(format!("server_name {:?} is not a DNS name", self.server_name)));
@@ -204,56 +208,6 @@ pub struct RunSummary {
 struct Captured {
     frame: Frame,
     at_us: u64,
-}
-
-/// Latest-value slot between the async loop and the drive thread.
-struct DriveSlot {
-    value: Mutex<(Option<(DriveOutput, u64)>, bool)>,
-    ready: Condvar,
-}
-
-impl DriveSlot {
-    fn put(&self, out: DriveOutput, now_us: u64) {
-        let mut v = self.value.lock().expect("drive slot poisoned");
-        v.0 = Some((out, now_us));
-        self.ready.notify_one();
-    }
-    fn close(&self) {
-        self.value.lock().expect("drive slot poisoned").1 = true;
-        self.ready.notify_one();
-    }
-}
-
-fn spawn_drive(mut drive: Box<dyn DriveBackend>) -> (Arc<DriveSlot>, std::thread::JoinHandle<()>) {
-    let slot = Arc::new(DriveSlot { value: Mutex::new((None, false)), ready: Condvar::new() });
-    let s = slot.clone();
-    let h = std::thread::Builder::new()
-        .name("drive".into())
-        .spawn(move || loop {
-            let (item, closed) = {
-                let mut v = s.value.lock().expect("drive slot poisoned");
-                while v.0.is_none() && !v.1 {
-                    v = s.ready.wait(v).expect("drive slot poisoned");
-                }
-                (v.0.take(), v.1)
-            };
-            if let Some((out, now)) = item {
-                let info = ApplyInfo {
-                    state: Some(out.state),
-                    command_sequence: out.command_sequence,
-                    frame_sequence: out.frame_sequence,
-                    reason: out.reason,
-                };
-                if let Err(e) = drive.apply_with(out.twist, now, &info) {
-                    tracing::error!(backend = drive.name(), error = %e, "drive failed");
-                }
-            }
-            if closed {
-                return;
-            }
-        })
-        .expect("spawn drive thread");
-    (slot, h)
 }
 
 enum SourceEvent {
@@ -568,7 +522,10 @@ pub async fn run_agent(
         codecs: config.codecs.clone(),
     };
 
-    let (drive_slot, drive_thread) = spawn_drive(drive);
+    // From here on, however this function ends (return, error, panic, its
+    // future dropped), dropping `drive_thread` stops the motors.
+    let drive_thread = DriveThread::spawn(drive, Arc::new(move || clock.now_us()))
+        .map_err(|e| AgentError::Endpoint(format!("spawn drive thread: {e}")))?;
     let (frame_tx, mut frame_rx) = watch::channel::<Option<Arc<Captured>>>(None);
     let (src_ev_tx, mut src_ev_rx) = mpsc::unbounded_channel();
     let stop_source = Arc::new(AtomicBool::new(false));
@@ -587,6 +544,9 @@ pub async fn run_agent(
     let mut last_apply_us = 0u64;
     let drive_interval_us = config.drive_interval_ms * 1000;
     let mut result: Result<(), AgentError> = Ok(());
+    // Why the rover does not drive, at warn, but not once per datagram.
+    let mut reject_log = edge::LogLimiter::new(2_000_000);
+    let mut connect_log = edge::LogLimiter::new(5_000_000);
     tokio::pin!(shutdown);
 
     loop {
@@ -636,13 +596,18 @@ pub async fn run_agent(
             if last_out.map(|o| o.state) != Some(out.state) {
                 tracing::info!(state = ?out.state, linear = out.twist.linear_mps, angular = out.twist.angular_radps, "drive");
             }
-            drive_slot.put(out, now);
+            drive_thread.put(out, now);
             last_out = Some(out);
             last_apply_us = now;
         }
 
-        // The watchdog needs ~ms resolution; 5 ms wakeups cost nothing next to the frames.
-        let wake = session.next_wakeup_us(now).min(now + 5_000);
+        if drive_thread.latched() {
+            result = Err(AgentError::Panicked(format!("drive thread ({}) stopped: a panic in the agent", drive_thread.backend_name())));
+            break;
+        }
+        // A timer at the session's next deadline (the watchdog and the command's
+        // expiry exactly), or the drive's re-apply interval: no polling.
+        let wake = session.next_wakeup_us(now).min(last_apply_us + drive_interval_us);
         let dialing = async {
             match connecting.as_mut() {
                 Some(f) => f.await,
@@ -657,7 +622,8 @@ pub async fn run_agent(
                     // Source thread gone; its event says why.
                     match src_ev_rx.recv().await {
                         Some(SourceEvent::Failed(e)) => result = Err(AgentError::Source(e)),
-                        _ => summary.source_ended = true,
+                        Some(SourceEvent::Ended) => summary.source_ended = true,
+                        None => result = Err(AgentError::Panicked("the source thread died (panicked)".into())),
                     }
                     break;
                 }
@@ -673,7 +639,8 @@ pub async fn run_agent(
             ev = src_ev_rx.recv() => {
                 match ev {
                     Some(SourceEvent::Failed(e)) => result = Err(AgentError::Source(e)),
-                    _ => summary.source_ended = true,
+                    Some(SourceEvent::Ended) => summary.source_ended = true,
+                    None => result = Err(AgentError::Panicked("the source thread died (panicked)".into())),
                 }
                 break;
             }
@@ -700,7 +667,10 @@ pub async fn run_agent(
                     Err(e) => {
                         summary.connect_failures += 1;
                         session.on_link_lost(now);
-                        tracing::debug!(error = %e, "connect failed");
+                        // TLS refusals land here: say why, not at debug where nobody looks.
+                        if let Some(suppressed) = connect_log.allow(now) {
+                            tracing::warn!(station = %config.station, error = %e, suppressed, "connect failed");
+                        }
                     }
                 }
             }
@@ -711,8 +681,21 @@ pub async fn run_agent(
                 match ev {
                     LinkEvent::Station(StationMessage::Steer(cmd)) => {
                         let seq = cmd.sequence;
-                        if let Err(why) = session.on_command(cmd, now) {
-                            tracing::debug!(seq, %why, "command rejected");
+                        match session.on_command(cmd, now) {
+                            Ok(()) => {}
+                            // Reordered datagrams: harmless, the newer command already applies.
+                            Err(why @ CommandReject::NotNewer { .. }) => tracing::debug!(seq, %why, "command rejected"),
+                            Err(why) => {
+                                if let Some(suppressed) = reject_log.allow(now) {
+                                    let hint = match why {
+                                        CommandReject::ExpiryTooFar { .. } => "the station's command_ttl_ms exceeds this rover's max_command_ttl_ms, or the clock offset is wrong",
+                                        CommandReject::Expired { .. } => "commands arrive after their expiry: link too slow, or the clock offset is wrong",
+                                        CommandReject::BadTwist => "the station commands speeds beyond this rover's max_linear_mps / max_angular_radps",
+                                        _ => "",
+                                    };
+                                    tracing::warn!(seq, %why, hint, suppressed, "command rejected: the rover does not drive on it");
+                                }
+                            }
                         }
                     }
                     LinkEvent::Station(StationMessage::FrameTiming(t)) => session.on_frame_timing(t, now),
@@ -755,18 +738,18 @@ pub async fn run_agent(
         }
     }
 
-    // Leave the rover stopped whatever ended the run.
+    // Leave the rover stopped whatever ended the run: the stop is written
+    // before anything else is torn down.
     let now = clock.now_us();
     session.on_link_lost(now);
-    drive_slot.put(session.drive(now), now);
-    drive_slot.close();
+    drive_thread.put(session.drive(now), now);
+    let _ = tokio::task::spawn_blocking(move || drive_thread.stop_and_join()).await;
     stop_source.store(true, Ordering::Relaxed);
     if let Some(l) = live.take() {
         l.close("rover shutting down");
     }
     endpoint.close(0u32.into(), b"bye");
     let _ = tokio::time::timeout(Duration::from_millis(500), endpoint.wait_idle()).await;
-    let _ = tokio::task::spawn_blocking(move || drive_thread.join()).await;
     let stats = session.stats();
     summary.frames_captured = captured.load(Ordering::Relaxed);
     summary.frames_sent = stats.frames_sent;
