@@ -59,6 +59,8 @@ pub enum PcdError {
     Ascii { point: usize, detail: String },
     #[error("PCD declares {points} points of {point_step} bytes, which does not fit in memory")]
     TooLarge { points: u64, point_step: usize },
+    #[error("PCD binary_compressed data would expand to {bytes} bytes, over the {limit}-byte limit of this reader")]
+    DecompressedTooLarge { bytes: usize, limit: usize },
 }
 
 /// One `FIELDS` entry with its `SIZE`, `TYPE` and `COUNT`.
@@ -98,6 +100,12 @@ struct Coord {
     size: usize,
 }
 
+/// Most bytes `DATA binary_compressed` may expand to (256 MiB: 16 M points
+/// of x y z rgb, 40× an 848×480 frame). A file claiming more is refused before
+/// anything is allocated, so parsing any PCD uses at most about twice this
+/// (the expanded data, then the points) plus the file itself.
+pub const MAX_DECOMPRESSED_BYTES: usize = 256 << 20;
+
 /// Parses a PCD v0.7 (or v0.6/v.5-style) file from its bytes.
 pub fn parse(bytes: &[u8]) -> Result<PointCloud, PcdError> {
     let header = parse_header(bytes)?;
@@ -114,7 +122,12 @@ pub fn parse(bytes: &[u8]) -> Result<PointCloud, PcdError> {
             read_interleaved(&data[..needed], header.points, point_step, &coords)
         }
         DataKind::BinaryCompressed => {
-            let raw = read_compressed(data, checked_len(header.points, point_step)?)?;
+            let expected = checked_len(header.points, point_step)?;
+            // LZF can legally expand ~88×, so the file size bounds nothing useful: the limit does.
+            if expected > MAX_DECOMPRESSED_BYTES {
+                return Err(PcdError::DecompressedTooLarge { bytes: expected, limit: MAX_DECOMPRESSED_BYTES });
+            }
+            let raw = read_compressed(data, expected)?;
             read_planar(&raw, header.points, &header.fields, &coords)
         }
     };
@@ -560,6 +573,22 @@ mod tests {
         buf.extend_from_slice(&(raw.len() as u32).to_le_bytes());
         buf.extend_from_slice(&comp);
         assert_eq!(parse(&buf).unwrap().points, pts.to_vec());
+    }
+
+    #[test]
+    fn compressed_data_past_the_limit_is_refused_before_allocating() {
+        // 32 M points × 12 bytes = 384 MiB claimed by a file of a few hundred bytes.
+        let points = 32 << 20;
+        let mut buf = format!(
+            "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {points}\nHEIGHT 1\nPOINTS {points}\nDATA binary_compressed\n"
+        )
+        .into_bytes();
+        buf.extend_from_slice(&100u32.to_le_bytes());
+        buf.extend_from_slice(&((points * 12) as u32).to_le_bytes());
+        buf.extend_from_slice(&[0u8; 100]);
+        let e = parse(&buf).unwrap_err();
+        assert_eq!(e, PcdError::DecompressedTooLarge { bytes: points * 12, limit: MAX_DECOMPRESSED_BYTES });
+        assert!(e.to_string().contains("limit"), "{e}");
     }
 
     #[test]

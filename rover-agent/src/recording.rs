@@ -130,16 +130,23 @@ impl FrameRecord {
 /// Errors of writing or opening a capture file.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
-    #[error("{path}: {source}")]
-    Io { path: String, source: io::Error },
+    // The io::Error is in the message, not a `source`: a chain printer would repeat it.
+    #[error("{path}: {err}")]
+    Io { path: String, err: io::Error },
     #[error("{path}: not a capture file: {detail}")]
     BadHeader { path: String, detail: String },
     #[error("{path}: capture format version {version} is not supported (this build reads {OLDEST_FORMAT_VERSION}..={FORMAT_VERSION})")]
     Version { path: String, version: u16 },
     #[error("encoding a frame: {0}")]
-    Codec(#[from] CodecError),
+    Codec(CodecError),
     #[error("invalid recording parameter: {0}")]
     Invalid(String),
+}
+
+impl From<CodecError> for RecordingError {
+    fn from(e: CodecError) -> Self {
+        RecordingError::Codec(e)
+    }
 }
 
 /// Why a reader stopped before the end of the file.
@@ -255,7 +262,7 @@ impl RecordingWriter {
         }
         let io_err = |source| RecordingError::Io {
             path: path.display().to_string(),
-            source,
+            err: source,
         };
         let mut file = OpenOptions::new()
             .write(true)
@@ -327,7 +334,7 @@ impl RecordingWriter {
         self.buf.extend_from_slice(&body);
         let io_err = |source| RecordingError::Io {
             path: self.path.display().to_string(),
-            source,
+            err: source,
         };
         // One write of the whole record: a killed process leaves whole frames plus at most one partial.
         self.file.write_all(&self.buf).map_err(io_err)?;
@@ -360,7 +367,7 @@ impl RecordingWriter {
         self.buf.extend_from_slice(&(body.len() as u32).to_le_bytes());
         self.buf.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
         self.buf.extend_from_slice(&body);
-        let io_err = |source| RecordingError::Io { path: self.path.display().to_string(), source };
+        let io_err = |source| RecordingError::Io { path: self.path.display().to_string(), err: source };
         self.file.write_all(&self.buf).map_err(io_err)?;
         self.file.sync_data().map_err(io_err)
     }
@@ -400,7 +407,7 @@ impl RecordingReader {
         let p = path.display().to_string();
         let io_err = |source| RecordingError::Io {
             path: p.clone(),
-            source,
+            err: source,
         };
         let bad = |detail: String| RecordingError::BadHeader {
             path: p.clone(),
@@ -495,7 +502,7 @@ impl RecordingReader {
         }
         let io_err = |source| RecordingError::Io {
             path: self.path.display().to_string(),
-            source,
+            err: source,
         };
         if self.closed {
             return Ok(None);

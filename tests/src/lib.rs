@@ -204,6 +204,80 @@ impl Drop for StationProcess {
     }
 }
 
+/// The rover agent as a child process (`test-rover` bin: `rover-agent run`),
+/// so tests can signal it and read its drive log.
+pub struct RoverProcess {
+    pub child: Child,
+}
+
+impl RoverProcess {
+    /// Starts `bin` with `config`, the synthetic camera at 424×240 and the log drive into `log`.
+    pub fn spawn(bin: &Path, config: &Path, log: &Path, env: &[(&str, String)]) -> RoverProcess {
+        let mut cmd = Command::new(bin);
+        cmd.arg("--config").arg(config).args(["--camera", "synthetic", "--drive", "log"]).arg(log);
+        cmd.stdout(Stdio::null()).stderr(Stdio::inherit());
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        RoverProcess { child: cmd.spawn().expect("spawn rover") }
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill").arg(format!("-{sig}")).arg(self.child.id().to_string()).status().unwrap().success();
+        assert!(ok, "kill -{sig} failed");
+    }
+
+    /// Waits up to `timeout` for the process to exit; its status, or None (then it is killed).
+    pub fn wait_exit(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let r = wait_for(timeout, || self.child.try_wait().ok().flatten());
+        if r.is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+        r
+    }
+}
+
+impl Drop for RoverProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Writes a rover TOML for `rover_id` of `p` pointed at `station`; returns its path.
+pub fn write_rover_toml(dir: &Path, p: &Paired, rover_id: &str, station: std::net::SocketAddr) -> PathBuf {
+    let path = dir.join(format!("{rover_id}.toml"));
+    let text = format!(
+        "[link]\nrover_id = \"{rover_id}\"\nstation = \"{station}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n",
+        p.rover.ca_cert, p.rover.cert, p.rover.key
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Watchdog stop latency as the spec states it, on the rover's own clock:
+/// from the arrival of the last command applied before the first stop at or
+/// after `after_unix_us` (the first log line carrying its sequence) to that
+/// stop. Returns (latency µs, the stop line); panics if there is no stop.
+pub fn stop_latency_us(lines: &[LogLine], after_unix_us: u64) -> (u64, LogLine) {
+    let i = lines
+        .iter()
+        .position(|l| l.unix_us >= after_unix_us && l.linear_mps == 0.0 && l.state != Some(protocol::messages::DriveState::Driving))
+        .unwrap_or_else(|| panic!("no stop after {after_unix_us}; last lines: {:?}", lines.iter().rev().take(3).collect::<Vec<_>>()));
+    let stop = lines[i].clone();
+    let last_cmd = lines[..i].iter().rev().find_map(|l| l.command_sequence).expect("a command applied before the stop");
+    let arrival = lines[..i].iter().find(|l| l.command_sequence == Some(last_cmd)).expect("first line of the last command");
+    (stop.t_us.saturating_sub(arrival.t_us), stop)
+}
+
+/// Serialises the tests that measure real-process timing within one test
+/// binary: they run alone, not beside each other.
+pub fn timing_test_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Writes a station TOML for `p` listening on `listen`; returns its path.
 pub fn write_station_toml(dir: &Path, p: &Paired, listen: &str) -> PathBuf {
     let path = dir.join("station.toml");

@@ -16,36 +16,55 @@ async fn run_for(cfg: rover_agent::link::AgentConfig, log: &std::path::Path, d: 
     run_agent(cfg, synthetic(424, 240, 30.0, None), drive, tokio::time::sleep(d)).await.unwrap()
 }
 
-/// A rover whose certificate comes from another station's CA is refused in
-/// the TLS handshake: the station gets no frame, the rover no command.
+/// A rover whose certificate comes from another station's CA: the agent's
+/// own config check names it before dialing, and a client that dials anyway
+/// is refused in the TLS handshake (no frame, no command).
 #[test]
 fn rover_from_another_ca_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let ours = pair_in(&dir.path().join("ours"), "rover-1");
     let theirs = pair_in(&dir.path().join("theirs"), "rover-1");
-    let log = dir.path().join("drive.jsonl");
     rt().block_on(async {
         let server = Server::start(station_config(&ours), decode_factory(Duration::ZERO)).await.unwrap();
         let mut events = server.subscribe();
         let mut cfg = agent_config(&theirs, "rover-1", server.local_addr());
         // Trust our station (so only the client certificate is wrong).
         cfg.tls.ca_cert = ours.rover.ca_cert.clone();
-        let s = run_for(cfg, &log, Duration::from_millis(1500)).await;
-        assert_eq!(s.connections, 0, "{s:?}");
-        assert!(s.connect_failures >= 1, "{s:?}");
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("rover.pem") && e.contains("not issued by this CA"), "{e}");
+        // Past the check, TLS refuses it.
+        let r = paired_connection(server.local_addr(), &cfg.tls).await;
+        let refused_at_tls = match r {
+            Err(_) => true,
+            // The client may finish its side first; the station then closes at once.
+            Ok((_ep, conn)) => tokio::time::timeout(Duration::from_secs(2), conn.closed()).await.is_ok(),
+        };
+        assert!(refused_at_tls, "a rover of another CA got a connection");
         assert_eq!(server.stats().frames_received.load(Ordering::Relaxed), 0);
         assert_eq!(server.stats().connections.load(Ordering::Relaxed), 0);
-        let mut refused = 0;
-        while let Ok(e) = events.try_recv() {
-            refused += matches!(e, ServerEvent::Refused { .. }) as u32;
-        }
-        assert!(refused >= 1, "no refusal reported");
+        let got = wait_for_refusal(&mut events).await;
+        assert!(got, "no refusal reported");
         server.shutdown().await;
     });
-    assert!(log_lines(&log).iter().all(|l| l.linear_mps == 0.0 && l.state != Some(DriveState::Driving)));
 }
 
-/// A station whose certificate comes from another CA is refused by the rover.
+async fn wait_for_refusal(events: &mut tokio::sync::broadcast::Receiver<ServerEvent>) -> bool {
+    tokio::time::timeout(Duration::from_secs(3), async {
+        loop {
+            match events.recv().await {
+                Ok(ServerEvent::Refused { .. }) => return true,
+                Ok(_) => {}
+                Err(_) => return false,
+            }
+        }
+    })
+    .await
+    .unwrap_or(false)
+}
+
+/// A station whose certificate comes from another CA: its own config check
+/// refuses to start it, and an impostor that serves it anyway (plain quinn
+/// with our rovers' CA) is refused by the rover in the TLS handshake.
 #[test]
 fn station_from_another_ca_is_refused() {
     let dir = tempfile::tempdir().unwrap();
@@ -56,29 +75,60 @@ fn station_from_another_ca_is_refused() {
         let mut sc = station_config(&theirs);
         // The impostor trusts our rovers' CA, so only its own certificate is wrong.
         sc.tls.ca_cert = ours.station.ca_cert.clone();
-        let server = Server::start(sc, decode_factory(Duration::ZERO)).await.unwrap();
-        let s = run_for(agent_config(&ours, "rover-1", server.local_addr()), &log, Duration::from_millis(1500)).await;
+        let e = Server::start(sc.clone(), decode_factory(Duration::ZERO)).await.err().expect("station with another CA's certificate started");
+        assert!(e.to_string().contains("not issued by this CA"), "{e}");
+        let qcfg = protocol::session::quic::server_config(rover_agent::link::edge::read_pem_files(&sc.tls).unwrap(), &Default::default()).unwrap();
+        let impostor = quinn::Endpoint::server(qcfg, "127.0.0.1:0".parse().unwrap()).unwrap();
+        let addr = impostor.local_addr().unwrap();
+        let accepted = tokio::spawn(async move {
+            let mut n = 0;
+            while let Some(i) = impostor.accept().await {
+                n += i.await.is_ok() as u32;
+            }
+            n
+        });
+        let s = run_for(agent_config(&ours, "rover-1", addr), &log, Duration::from_millis(1500)).await;
         assert_eq!(s.connections, 0, "{s:?}");
         assert!(s.connect_failures >= 1);
-        assert_eq!(server.stats().frames_received.load(Ordering::Relaxed), 0, "impostor station got a frame");
-        server.shutdown().await;
+        accepted.abort();
     });
     assert!(log_lines(&log).iter().all(|l| l.linear_mps == 0.0));
 }
 
-/// A paired rover cannot claim another rover's id.
+/// A paired rover cannot claim another rover's id, nor its own in another
+/// spelling (DNS names ignore case and a trailing dot: one certificate must
+/// not become several rovers).
 #[test]
 fn hello_must_match_the_certificate() {
     let dir = tempfile::tempdir().unwrap();
-    let a = pair_in(dir.path(), "rover-a");
+    let a = pair_in(dir.path(), "rover-1");
     let _b = pair_in(dir.path(), "rover-b");
-    let log = dir.path().join("drive.jsonl");
     rt().block_on(async {
         let server = Server::start(station_config(&a), decode_factory(Duration::ZERO)).await.unwrap();
-        let s = run_for(agent_config(&a, "rover-b", server.local_addr()), &log, Duration::from_millis(1200)).await;
-        assert_eq!(s.connections, 0, "{s:?}");
-        assert_eq!(server.stats().frames_received.load(Ordering::Relaxed), 0);
-        assert!(server.stats().refused.load(Ordering::Relaxed) >= 1);
+        // The agent's own check names the mismatch before dialing.
+        let e = agent_config(&a, "rover-b", server.local_addr()).validate().unwrap_err().to_string();
+        assert!(e.contains("not issued to rover_id \"rover-b\""), "{e}");
+        for claim in ["rover-b", "ROVER-1", "Rover-1", "rover-1.", "rover-1"] {
+            let (_ep, conn) = paired_connection(server.local_addr(), &a.rover).await.expect("TLS with a paired certificate");
+            let (mut send, recv) = conn.open_bi().await.unwrap();
+            send.write_all(&hello_record(claim.into())).await.unwrap();
+            let mut control = rover_agent::link::edge::RecordStream::new(recv);
+            let rec = tokio::time::timeout(Duration::from_secs(3), control.next_record()).await.expect("a reply").expect("a record");
+            let reply = match protocol::wire::decode_station(&rec).unwrap() {
+                protocol::messages::StationMessage::HelloReply(r) => r,
+                other => panic!("{claim}: {other:?}"),
+            };
+            let accepted = matches!(reply, protocol::messages::HelloReply::Accepted { .. });
+            assert_eq!(accepted, claim == "rover-1", "Hello for {claim:?} with rover-1's certificate: {reply:?}");
+            conn.close(0u32.into(), b"done");
+        }
+        assert_eq!(server.stats().connections.load(Ordering::Relaxed), 1, "only the canonical id is a rover");
+        let refused = tokio::time::timeout(Duration::from_secs(3), async {
+            while server.stats().refused.load(Ordering::Relaxed) < 4 {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        });
+        assert!(refused.await.is_ok(), "refused {}", server.stats().refused.load(Ordering::Relaxed));
         server.shutdown().await;
     });
 }
@@ -282,4 +332,88 @@ async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::q
     })
     .await;
     got == Ok(true)
+}
+
+/// Sends real QUIC Initial packets (a fresh connection each, from quinn-proto's
+/// sans-IO client) at `rate` per second from one UDP socket, and never
+/// answers anything: silent half-open handshakes. Returns how many it sent.
+fn half_open_flood(target: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, rate: u32, until: std::time::Instant) -> u64 {
+    let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(files).unwrap(), &Default::default()).unwrap();
+    let mut ep = quinn_proto::Endpoint::new(Default::default(), None, false, None);
+    let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let local = sock.local_addr().unwrap();
+    let mut sent = 0u64;
+    let mut buf = Vec::new();
+    let t0 = std::time::Instant::now();
+    while std::time::Instant::now() < until {
+        let now = std::time::Instant::now();
+        let (_h, mut conn) = ep.connect(now, ccfg.clone(), target, "station").unwrap();
+        buf.clear();
+        if let Some(t) = conn.poll_transmit(now, 1, &mut buf) {
+            let _ = sock.send_to(&buf[..t.size], t.destination);
+            sent += 1;
+        }
+        let _ = local;
+        // Pace to `rate`; the connection state is dropped: nothing will ever answer the station.
+        let due = t0 + Duration::from_secs_f64(sent as f64 / rate as f64);
+        if let Some(w) = due.checked_duration_since(std::time::Instant::now()) {
+            std::thread::sleep(w);
+        }
+    }
+    sent
+}
+
+/// Silent half-open handshakes at 150 per second (above the ~36–144/s that
+/// kept a paired rover off the station for the whole flood) do not keep a
+/// paired rover out: it connects within 3 s and drives, because handshakes
+/// no longer hold `max_rovers` slots and, past a few unfinished ones, the
+/// station asks for a stateless Retry that a silent flooder never answers.
+#[test]
+fn half_open_handshake_flood_does_not_keep_a_paired_rover_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = pair_in(dir.path(), "rover-1");
+    let evil = pair_in(dir.path(), "evil");
+    let log = dir.path().join("drive.jsonl");
+    let rt = rt();
+    let mut cfg = station_config(&good);
+    cfg.max_rovers = 4;
+    let server = rt.block_on(Server::start(cfg, decode_factory(Duration::ZERO))).unwrap();
+    let addr = server.local_addr();
+    let flood_for = Duration::from_secs(6);
+    let until = std::time::Instant::now() + flood_for;
+    let flood = std::thread::spawn({
+        let files = evil.rover.clone();
+        move || half_open_flood(addr, &files, 150, until)
+    });
+    // Let the flood build up (at 150/s, 2 s of handshake timeout is ~300 half-open).
+    std::thread::sleep(Duration::from_millis(1500));
+    let mut events = server.subscribe();
+    let t = std::time::Instant::now();
+    let agent = rt.spawn({
+        let (cfg, log) = (agent_config(&good, "rover-1", addr), log.clone());
+        async move { run_for(cfg, &log, Duration::from_secs(4)).await }
+    });
+    let connected = rt.block_on(async {
+        tokio::time::timeout(Duration::from_secs(3), async {
+            loop {
+                match events.recv().await {
+                    Ok(ServerEvent::RoverConnected { rover_id, .. }) if rover_id == "rover-1" => return,
+                    Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
+                    Err(_) => std::future::pending::<()>().await,
+                }
+            }
+        })
+        .await
+        .is_ok()
+    });
+    let took = t.elapsed();
+    let still_flooding = std::time::Instant::now() < until;
+    let summary = rt.block_on(agent).unwrap();
+    let sent = flood.join().unwrap();
+    println!("flood: {sent} Initials in {flood_for:?}; paired rover connected after {took:?}; {summary:?}");
+    assert!(sent as f64 >= 100.0 * flood_for.as_secs_f64(), "the flood itself was too slow ({sent} packets) to mean anything");
+    assert!(connected, "paired rover not connected within 3 s during the flood");
+    assert!(still_flooding, "the flood had ended before the rover connected: inconclusive");
+    assert!(log_lines(&log).iter().any(|l| l.state == Some(DriveState::Driving)), "connected but never drove");
+    rt.block_on(server.shutdown());
 }

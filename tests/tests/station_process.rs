@@ -1,35 +1,34 @@
 //! The station as a separate process (the `test-station` bin: the real link
-//! server): SIGSTOP (a hang), SIGCONT, SIGKILL (a crash) and a restart.
+//! server) and the agent as another (`test-rover`: `rover-agent run`):
+//! SIGSTOP (a hang), SIGCONT, SIGKILL (a crash) and a restart.
 //!
-//! Stop deadline: the watchdog trips `command_timeout` = 250 ms after the last
-//! valid command, which arrived before the signal, so the stop is due within
-//! 250 ms of it. The tolerance covers the agent loop's 5 ms wake-up, the hand-off
-//! to the drive thread and the log write (< 10 ms together when idle) plus OS
-//! scheduling on a loaded 2-core CI runner shared with the station, agent and
-//! compiler jobs: 100 ms. Through the impairment relay, add one impaired one-way
-//! delay (20 + 10 ms): a command issued just before the signal lands that much
-//! later and restarts the watchdog. The measured figure is printed.
+//! Stop deadline, measured the way it is specified: on the rover's own clock,
+//! from the arrival of the last command it applied (the first drive-log line
+//! of that command) to the stop. The watchdog is a timer at arrival +
+//! `command_timeout` (250 ms), so the figure is 250 ms plus the timer's
+//! lateness and the hand-off to the drive thread (a few ms when idle). The
+//! tolerance, 100 ms, is for OS scheduling on a loaded 2-core CI runner; it
+//! does not depend on when the signal was sent or how long a command was in
+//! flight. The two tests run alone (`timing_test_lock`), each agent in its own
+//! process. The measured figures are printed.
 
 use std::time::Duration;
 
 use integration_tests::*;
 use protocol::messages::DriveState;
-use rover_agent::drive::log::LogDrive;
-use rover_agent::link::run_agent;
 
+const COMMAND_TIMEOUT_US: u64 = 250_000;
 const TOLERANCE_US: u64 = 100_000;
 
+/// The stop latency after `t`, checking that nothing drives until the station is back.
 fn stop_after(log: &std::path::Path, t: u64) -> u64 {
     let lines = log_lines(log);
-    let stop = lines
-        .iter()
-        .find(|l| l.unix_us >= t && l.state != Some(DriveState::Driving))
-        .unwrap_or_else(|| panic!("no stop after the signal; last lines: {:?}", lines.iter().rev().take(3).collect::<Vec<_>>()));
+    let (latency, stop) = stop_latency_us(&lines, t);
     assert!(
         lines.iter().filter(|l| l.unix_us > stop.unix_us && l.unix_us < t + 600_000).all(|l| l.linear_mps == 0.0),
         "moved again before the station was back"
     );
-    stop.unix_us - t
+    latency
 }
 
 fn driving_after(log: &std::path::Path, t: u64) -> usize {
@@ -48,23 +47,21 @@ fn frozen_killed_and_restarted_station_over_lossy_link() {
 }
 
 fn frozen_killed_restarted(with_relay: bool) {
-    let bin = std::path::PathBuf::from(env!("CARGO_BIN_EXE_test-station"));
+    let _alone = timing_test_lock();
+    let station_bin = std::path::PathBuf::from(env!("CARGO_BIN_EXE_test-station"));
+    let rover_bin = std::path::PathBuf::from(env!("CARGO_BIN_EXE_test-rover"));
     let dir = tempfile::tempdir().unwrap();
     let paired = pair_in(dir.path(), "rover-1");
     let log = dir.path().join("drive.jsonl");
-    let station = StationProcess::spawn(&bin, &write_station_toml(dir.path(), &paired, "127.0.0.1:0"));
+    let station = StationProcess::spawn(&station_bin, &write_station_toml(dir.path(), &paired, "127.0.0.1:0"));
     let addr = station.addr;
     let rt = rt();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let relay = with_relay.then(|| {
         rt.block_on(integration_tests::relay::Relay::start(addr, integration_tests::relay::Impairment::lossy_wifi(), 11)).unwrap()
     });
-    let cfg = agent_config(&paired, "rover-1", relay.as_ref().map_or(addr, |r| r.local_addr()));
-    let drive = Box::new(LogDrive::open(&log).unwrap());
-    let agent = rt.spawn(run_agent(cfg, synthetic(424, 240, 30.0, None), drive, async {
-        let _ = stop_rx.await;
-    }));
-    assert!(wait_for(Duration::from_secs(10), || (driving_after(&log, 0) > 10).then_some(())).is_some(), "never drove");
+    let target = relay.as_ref().map_or(addr, |r| r.local_addr());
+    let mut rover = RoverProcess::spawn(&rover_bin, &write_rover_toml(dir.path(), &paired, "rover-1", target), &log, &[]);
+    assert!(wait_for(Duration::from_secs(20), || (driving_after(&log, 0) > 10).then_some(())).is_some(), "never drove");
 
     // Hang: SIGSTOP for 1 s (shorter than the 2 s idle timeout: the connection survives).
     let t = unix_us();
@@ -82,25 +79,23 @@ fn frozen_killed_restarted(with_relay: bool) {
     let killed = stop_after(&log, t);
 
     // Restart on the same port: the agent's backoff (≤ 2 s) finds it.
-    let station2 = StationProcess::spawn(&bin, &write_station_toml(dir.path(), &paired, &addr.to_string()));
+    let station2 = StationProcess::spawn(&station_bin, &write_station_toml(dir.path(), &paired, &addr.to_string()));
     let t_up = unix_us();
-    assert!(wait_for(Duration::from_secs(8), || (driving_after(&log, t_up) > 5).then_some(())).is_some(), "did not drive after restart");
-    stop_tx.send(()).unwrap();
-    let summary = rt.block_on(agent).unwrap().unwrap();
+    let resumed = wait_for(Duration::from_secs(8), || {
+        log_lines(&log).iter().find(|l| l.unix_us > t_up && l.state == Some(DriveState::Driving)).map(|l| l.unix_us - t_up)
+    });
+    assert!(resumed.is_some(), "did not drive after restart");
+    rover.signal("TERM");
+    assert!(rover.wait_exit(Duration::from_secs(10)).is_some_and(|s| s.success()), "agent did not exit cleanly on SIGTERM");
     drop(station2);
     drop(relay);
-    println!("relay {with_relay}: stop after SIGSTOP: {} ms, after SIGKILL: {} ms; {summary:?}", frozen / 1000, killed / 1000);
-    // Through the relay a command issued just before the signal is still in
-    // flight for up to one impaired one-way delay, and it is valid when it
-    // lands: the watchdog's 250 ms start from its arrival.
-    let in_flight_us = if with_relay {
-        let i = integration_tests::relay::Impairment::lossy_wifi();
-        (i.delay + i.jitter).as_micros() as u64
-    } else {
-        0
-    };
-    let budget = 250_000 + in_flight_us + TOLERANCE_US;
-    assert!(frozen <= budget, "stop {} ms after SIGSTOP", frozen / 1000);
-    assert!(killed <= budget, "stop {} ms after SIGKILL", killed / 1000);
-    assert!(summary.connections >= 2, "{summary:?}");
+    println!(
+        "relay {with_relay}: stop {} ms after the last command (SIGSTOP), {} ms (SIGKILL); driving {} ms after the restart",
+        frozen / 1000,
+        killed / 1000,
+        resumed.unwrap_or(0) / 1000
+    );
+    let budget = COMMAND_TIMEOUT_US + TOLERANCE_US;
+    assert!(frozen <= budget, "stop {} ms after the last command (SIGSTOP)", frozen / 1000);
+    assert!(killed <= budget, "stop {} ms after the last command (SIGKILL)", killed / 1000);
 }

@@ -19,11 +19,15 @@ pub struct Args {
     /// DNS name in the station's certificate; rovers' `server_name` must match.
     #[arg(long, default_value = "station")]
     pub server_name: String,
+    /// Replace an existing station certificate (for a new --server-name);
+    /// without it, a directory whose station certificate names another server is refused.
+    #[arg(long)]
+    pub reissue_station: bool,
 }
 
 /// Runs `ground-station pair`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let p = crate::link::pairing::pair(&args.out, &args.server_name, &args.rover_id)
+    let p = crate::link::pairing::pair_with(&args.out, &args.server_name, &args.rover_id, args.reissue_station)
         .with_context(|| format!("pairing rover {:?} in {}", args.rover_id, args.out.display()))?;
     println!("station CA:          {}", p.station.ca_cert.display());
     println!("station certificate: {} (key {})", p.station.cert.display(), p.station.key.display());

@@ -52,9 +52,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
     let file = load(&args.config)?;
+    let warnings = file.link.warnings();
     if args.check_config {
+        for w in &warnings {
+            println!("{}: warning: [link].{w}", args.config.display());
+        }
         println!("{}: config OK", args.config.display());
         return Ok(());
+    }
+    for w in &warnings {
+        tracing::warn!(config = %args.config.display(), "[link].{w}");
     }
     let pcfg = file.processor;
     let factory: ProcessorFactory = Arc::new(move |hello| {

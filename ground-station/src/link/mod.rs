@@ -23,10 +23,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMessage, Telemetry};
+use protocol::session::pki::Role;
 use protocol::session::quic::{TlsFiles, TransportParams};
 // The link I/O edge both ends share (PEM files, the clock, the control-stream tasks).
 use rover_agent::link::edge::{
-    bind_endpoint, read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, LogLimiter, MonotonicClock,
+    bind_endpoint, load_checked_identity, read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, LogLimiter, MonotonicClock,
     Record, RecordStream, StreamEnd,
 };
 use protocol::frame_fec::FrameAssembler;
@@ -43,7 +44,8 @@ use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
 pub enum LinkError {
     #[error("config: {0}")]
     Config(String),
-    #[error("tls: {0}")]
+    // The inner error says "tls: …" itself.
+    #[error(transparent)]
     Tls(#[from] protocol::session::quic::QuicConfigError),
     #[error("bind {addr}: {detail}")]
     Bind { addr: SocketAddr, detail: String },
@@ -120,8 +122,12 @@ impl ServerConfig {
 
     /// Checks every value, including that the TLS files load.
     pub fn validate(&self) -> Result<(), LinkError> {
-        if self.station_id.is_empty() {
-            return Err(LinkError::Config("station_id must not be empty".into()));
+        // It travels in every HelloReply (and into rovers' logs): a short printable name.
+        if self.station_id.is_empty() || self.station_id.chars().count() > 64 || self.station_id.chars().any(char::is_control) {
+            return Err(LinkError::Config(format!(
+                "station_id must be 1..=64 printable characters (got {} characters)",
+                self.station_id.chars().count()
+            )));
         }
         if !(1..=1024).contains(&self.max_rovers) {
             return Err(LinkError::Config(format!("max_rovers = {} must be in 1..=1024", self.max_rovers)));
@@ -140,8 +146,17 @@ impl ServerConfig {
         }
         self.transport.validate()?;
         self.session.validate().map_err(|e| LinkError::Config(format!("session: {e}")))?;
-        read_pem_files(&self.tls)?;
+        load_checked_identity(&self.tls, Role::Station { server_name: None })?;
         Ok(())
+    }
+
+    /// Valid but unsafe values and certificates close to expiry, in words.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w: Vec<String> = self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect();
+        if let Ok((_, id)) = load_checked_identity(&self.tls, Role::Station { server_name: None }) {
+            w.extend(id);
+        }
+        w
     }
 
     /// Parses TOML text (`what` names the source in errors).

@@ -12,6 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use protocol::session::quic::TlsFiles;
+use rustls::pki_types::pem::PemObject;
 use rcgen::{
     BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair,
     KeyUsagePurpose,
@@ -24,6 +25,8 @@ pub enum PairingError {
     Io { path: String, detail: String },
     #[error("certificate generation: {0}")]
     Cert(String),
+    #[error("{path} is issued for another server name than {wanted:?}; rovers paired for {wanted:?} would fail TLS. Use the old name, or --reissue-station to replace the station certificate (then set server_name = {wanted:?} on every rover)")]
+    StationNameMismatch { path: String, wanted: String },
     #[error("invalid name {name:?}: {detail}")]
     BadName { name: String, detail: protocol::messages::NameError },
 }
@@ -150,10 +153,31 @@ pub struct Paired {
 /// One-call pairing, for the CLI, the demo and tests: opens or creates the CA
 /// in `dir`, issues the station certificate for `server_name` if there is none
 /// yet, and issues a certificate for `rover_id`.
+///
+/// An existing station certificate for another `server_name` is an error
+/// (rovers expecting the new name would all fail TLS): pass
+/// `reissue_station` to replace it on purpose.
 pub fn pair(dir: &Path, server_name: &str, rover_id: &str) -> Result<Paired, PairingError> {
+    pair_with(dir, server_name, rover_id, false)
+}
+
+/// [`pair`], optionally re-issuing the station certificate for `server_name`.
+pub fn pair_with(dir: &Path, server_name: &str, rover_id: &str, reissue_station: bool) -> Result<Paired, PairingError> {
+    validate_name(server_name)?;
+    validate_name(rover_id)?;
     let ca = StationCa::open_or_create(dir)?;
-    let station = if dir.join("station.pem").exists() && dir.join("station.key").exists() {
-        TlsFiles { ca_cert: ca.ca_cert_path(), cert: dir.join("station.pem"), key: dir.join("station.key") }
+    let existing = TlsFiles { ca_cert: ca.ca_cert_path(), cert: dir.join("station.pem"), key: dir.join("station.key") };
+    let station = if !reissue_station && existing.cert.exists() && existing.key.exists() {
+        let pem = std::fs::read(&existing.cert).map_err(|e| io_err(&existing.cert, e))?;
+        let der = rustls::pki_types::CertificateDer::from_pem_slice(&pem)
+            .map_err(|e| io_err(&existing.cert, format!("not a PEM certificate: {e}")))?;
+        let ee = webpki::EndEntityCert::try_from(&der).map_err(|e| io_err(&existing.cert, format!("unusable certificate: {e}")))?;
+        let name = rustls::pki_types::ServerName::try_from(server_name)
+            .map_err(|_| PairingError::BadName { name: server_name.into(), detail: protocol::messages::NameError::Characters })?;
+        if ee.verify_is_valid_for_subject_name(&name).is_err() {
+            return Err(PairingError::StationNameMismatch { path: existing.cert.display().to_string(), wanted: server_name.into() });
+        }
+        existing
     } else {
         ca.issue_station(server_name)?
     };
@@ -176,6 +200,26 @@ mod tests {
             rover_agent::link::edge::read_pem_files(f).unwrap();
         }
         assert!(b.rover.cert.ends_with("rovers/rover-2/rover.pem"));
+    }
+
+    #[test]
+    fn another_server_name_is_refused_unless_reissued() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = pair(dir.path(), "station", "rover-1").unwrap();
+        let before = std::fs::read(&a.station.cert).unwrap();
+        let e = pair(dir.path(), "base-1", "rover-2").unwrap_err();
+        assert!(matches!(e, PairingError::StationNameMismatch { .. }), "{e}");
+        assert!(e.to_string().contains("--reissue-station"), "{e}");
+        assert_eq!(std::fs::read(&a.station.cert).unwrap(), before, "station certificate changed");
+        assert!(!dir.path().join("rovers/rover-2").exists(), "rover issued despite the refusal");
+        let b = pair_with(dir.path(), "base-1", "rover-2", true).unwrap();
+        assert_ne!(std::fs::read(&b.station.cert).unwrap(), before);
+        let id = rover_agent::link::edge::read_pem_files(&b.station).unwrap();
+        id.check(protocol::session::pki::Role::Station { server_name: Some("base-1") }, rustls::pki_types::UnixTime::now()).unwrap();
+        // The same name again is fine and keeps the certificate.
+        let after = std::fs::read(&b.station.cert).unwrap();
+        pair(dir.path(), "base-1", "rover-3").unwrap();
+        assert_eq!(std::fs::read(&b.station.cert).unwrap(), after);
     }
 
     #[test]

@@ -15,9 +15,13 @@
 //!   stale-frame stops.
 //! - [`loss_tolerant`] (feature `quic`): a congestion-controller wrapper that
 //!   does not take random radio loss for congestion.
+//! - [`pki`] (feature `quic`): checks a pairing identity can work (chain,
+//!   role, names, expiry, key) before any handshake is tried.
 
 #[cfg(feature = "quic")]
 pub mod loss_tolerant;
+#[cfg(feature = "quic")]
+pub mod pki;
 #[cfg(feature = "quic")]
 pub mod quic;
 
@@ -353,6 +357,27 @@ impl RoverSessionConfig {
             }
         }
         self.degrade.validate()
+    }
+
+    /// Valid values that are far from safe, in words (for `--check-config` and start-up logs).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if self.command_timeout_ms > SAFE_COMMAND_TIMEOUT_MS {
+            w.push(format!(
+                "command_timeout_ms = {}: the rover keeps driving that long on its last command after the link dies (default 250)",
+                self.command_timeout_ms
+            ));
+        }
+        if self.camera_stall_ms > 1000 {
+            w.push(format!("camera_stall_ms = {}: the rover drives that long on a frozen camera (default 500)", self.camera_stall_ms));
+        }
+        if self.max_command_ttl_ms > 2000 {
+            w.push(format!("max_command_ttl_ms = {}: commands stamped by a wrong clock offset live that long (default 1000)", self.max_command_ttl_ms));
+        }
+        if self.max_linear_mps > 3.0 {
+            w.push(format!("max_linear_mps = {}: faster than a small rover can stop within its camera's range", self.max_linear_mps));
+        }
+        w
     }
 }
 
@@ -956,7 +981,16 @@ impl StationSessionConfig {
         // 20 Hz is the floor the rover's 250 ms watchdog is designed around.
         in_range("command_interval_ms", self.command_interval_ms, 5, 50)?;
         in_range("fresh_repeat_ms", self.fresh_repeat_ms, 1, self.command_interval_ms)?;
-        in_range("command_ttl_ms", self.command_ttl_ms, self.command_interval_ms, 5000)?;
+        // A rover refuses commands that live longer than its max_command_ttl_ms:
+        // past the default one, every command would be refused.
+        let rover_max = RoverSessionConfig::default().max_command_ttl_ms;
+        if self.command_ttl_ms > rover_max {
+            return Err(SessionError::Config(format!(
+                "command_ttl_ms = {} exceeds {rover_max}, the rovers' default max_command_ttl_ms: they would refuse every command",
+                self.command_ttl_ms
+            )));
+        }
+        in_range("command_ttl_ms", self.command_ttl_ms, self.command_interval_ms, rover_max)?;
         in_range("command_timeout_ms", self.command_timeout_ms, 2 * self.command_interval_ms, 5000)?;
         in_range("frame_fresh_ms", self.frame_fresh_ms, 20, 10_000)?;
         in_range("stale_stop_ms", self.stale_stop_ms, 0, 60_000)?;
@@ -968,9 +1002,32 @@ impl StationSessionConfig {
         if self.codecs.is_empty() {
             return Err(SessionError::Config("codecs must not be empty".into()));
         }
+        if self.codecs.iter().all(|c| *c == CodecId::QuantizedPoints) {
+            return Err(SessionError::Config(
+                "codecs: rovers send depth frames (lossless, sensor-precision, raw16); quantized-points alone leaves no codec in common".into(),
+            ));
+        }
         Ok(())
     }
+
+    /// Valid values that are far from safe, in words (for `--check-config` and start-up logs).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if self.command_timeout_ms > SAFE_COMMAND_TIMEOUT_MS {
+            w.push(format!(
+                "command_timeout_ms = {}: a rover keeps driving that long on its last command after the link dies (default 250)",
+                self.command_timeout_ms
+            ));
+        }
+        if self.max_frame_age_ms > 500 {
+            w.push(format!("max_frame_age_ms = {}: steering on frames that old is steering blind (default 150)", self.max_frame_age_ms));
+        }
+        w
+    }
 }
+
+/// Watchdog timeouts above this draw a warning: at 1 m/s that is half a metre driven blind.
+pub const SAFE_COMMAND_TIMEOUT_MS: u64 = 500;
 
 /// Whether a received frame should be processed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -223,6 +223,8 @@ pub struct Identity {
     pub chain: Vec<CertificateDer<'static>>,
     pub key: PrivateKeyDer<'static>,
     pub roots: rustls::RootCertStore,
+    /// The CA certificates `roots` was built from (for [`Identity::check`]).
+    pub ca_certs: Vec<CertificateDer<'static>>,
 }
 
 impl Identity {
@@ -243,17 +245,24 @@ impl Identity {
         let ca = certs(PemPart::Ca, ca_pem)?;
         let key = PrivateKeyDer::from_pem_slice(key_pem).map_err(|e| err(PemPart::Key, format!("not a PEM private key: {e}")))?;
         let mut roots = rustls::RootCertStore::empty();
+        let ca_list = ca.clone();
         for c in ca {
             roots.add(c).map_err(|e| err(PemPart::Ca, format!("unusable CA certificate: {e}")))?;
         }
-        Ok(Identity { chain, key, roots })
+        Ok(Identity { chain, key, roots, ca_certs: ca_list })
+    }
+
+    /// Checks this identity can work for `role` at `now` (see [`super::pki`]);
+    /// returns warnings, such as a certificate close to expiry.
+    pub fn check(&self, role: super::pki::Role<'_>, now: rustls::pki_types::UnixTime) -> Result<Vec<String>, QuicConfigError> {
+        super::pki::check_identity(&self.chain, &self.key, &self.ca_certs, role, now)
     }
 }
 
 // The workspace builds rustls with ring only (no aws-lc toolchain on the rover);
 // rustls deprecates ring's provider solely for lacking post-quantum key exchange.
 #[allow(deprecated)]
-fn provider() -> Arc<rustls::crypto::CryptoProvider> {
+pub(crate) fn provider() -> Arc<rustls::crypto::CryptoProvider> {
     Arc::new(rustls::crypto::ring::default_provider())
 }
 

@@ -147,9 +147,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (source, open_backend(&drive_cfg)?)
         }
     };
+    let warnings = link.warnings();
     if args.check_config {
+        for w in &warnings {
+            println!("{}: warning: [link].{w}", args.config.display());
+        }
         println!("{}: config OK (camera {kind}, drive {})", args.config.display(), drive.name());
         return Ok(());
+    }
+    for w in &warnings {
+        tracing::warn!(config = %args.config.display(), "[link].{w}");
     }
     // A panic anywhere (a link task, the source thread) latches the drive to stop.
     crate::drive::thread::install_panic_stop();

@@ -32,6 +32,18 @@ pub fn read_pem_files(files: &TlsFiles) -> Result<Identity, QuicConfigError> {
     })
 }
 
+/// Reads the PEM files and checks the identity can work for `role` now
+/// (`protocol::session::pki`): errors name the file at fault; returns the
+/// identity and any warnings (a certificate close to expiry).
+pub fn load_checked_identity(files: &TlsFiles, role: protocol::session::pki::Role<'_>) -> Result<(Identity, Vec<String>), QuicConfigError> {
+    let id = read_pem_files(files)?;
+    let warnings = id.check(role, rustls::pki_types::UnixTime::now()).map_err(|e| match e {
+        QuicConfigError::Pem { part, detail } => QuicConfigError::File { path: files.path_of(part).display().to_string(), detail },
+        other => other,
+    })?;
+    Ok((id, warnings))
+}
+
 /// A monotonic microsecond clock from an arbitrary origin: the `now_us` the
 /// sessions are driven by. Each process has its own; Ping/Pong relates them.
 #[derive(Debug, Clone, Copy)]

@@ -52,15 +52,23 @@ pub mod edge;
 pub enum AgentError {
     #[error("config: {0}")]
     Config(String),
-    #[error("tls: {0}")]
+    // The inner error says "tls: …" itself.
+    #[error(transparent)]
     Tls(#[from] protocol::session::quic::QuicConfigError),
+    // Not `#[from]`: that makes it the error's source, and a chain printer repeats it.
     #[error("source: {0}")]
-    Source(#[from] SourceError),
+    Source(SourceError),
     #[error("endpoint: {0}")]
     Endpoint(String),
     /// A thread or task of the agent panicked; the drive was stopped first.
     #[error("{0}")]
     Panicked(String),
+}
+
+impl From<SourceError> for AgentError {
+    fn from(e: SourceError) -> Self {
+        AgentError::Source(e)
+    }
 }
 
 /// Link configuration of the agent (the `[link]` table of `rover.toml`).
@@ -154,11 +162,23 @@ impl AgentConfig {
         if !(5..=100).contains(&self.drive_interval_ms) {
             return Err(AgentError::Config("drive_interval_ms must be in 5..=100".into()));
         }
+        if self.station.port() == 0 || self.station.ip().is_unspecified() {
+            return Err(AgentError::Config(format!("station = \"{}\": not an address a station can listen on (port 0 or an unspecified IP)", self.station)));
+        }
         self.fec.validate().map_err(AgentError::Config)?;
         self.transport.validate()?;
         self.session.validate().map_err(|e| AgentError::Config(format!("session: {e}")))?;
-        edge::read_pem_files(&self.tls)?;
+        edge::load_checked_identity(&self.tls, protocol::session::pki::Role::Rover { rover_id: &self.rover_id })?;
         Ok(())
+    }
+
+    /// Valid but unsafe values and certificates close to expiry, in words.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w: Vec<String> = self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect();
+        if let Ok((_, id)) = edge::load_checked_identity(&self.tls, protocol::session::pki::Role::Rover { rover_id: &self.rover_id }) {
+            w.extend(id);
+        }
+        w
     }
 }
 

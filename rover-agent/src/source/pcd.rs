@@ -88,18 +88,22 @@ impl PcdFrame {
             sv += v;
             syv += b * v;
         }
-        let fit = |s: f64, ss: f64, t: f64, st: f64| -> Option<(f64, f64)> {
+        // Says what is wrong: too few points, or points that do not spread across the image.
+        let fit = |s: f64, ss: f64, t: f64, st: f64, axis: &str| -> Result<(f64, f64), String> {
+            if n < 3.0 {
+                return Err(format!("only {n} valid points (x, y, z finite, z > 0); 3 are needed to estimate the intrinsics"));
+            }
             let det = n * ss - s * s;
-            if n < 3.0 || det.abs() < 1e-12 * n * n {
-                return None;
+            if det.abs() < 1e-12 * n * n {
+                return Err(format!(
+                    "all {n} valid points lie on one ray in {axis} ({axis}/z does not vary): the camera's intrinsics cannot be estimated from them"
+                ));
             }
             let f = (n * st - s * t) / det;
-            Some((f, (t - f * s) / n))
+            Ok((f, (t - f * s) / n))
         };
-        let (fx, ppx) =
-            fit(sx, sxx, su, sxu).ok_or("too few valid points to estimate intrinsics")?;
-        let (fy, ppy) =
-            fit(sy, syy, sv, syv).ok_or("too few valid points to estimate intrinsics")?;
+        let (fx, ppx) = fit(sx, sxx, su, sxu, "x")?;
+        let (fy, ppy) = fit(sy, syy, sv, syv, "y")?;
         if !(fx > 0.0 && fy > 0.0 && fx.is_finite() && fy.is_finite()) {
             return Err(format!(
                 "points do not fit a forward-looking pinhole camera (fx {fx:.1}, fy {fy:.1})"

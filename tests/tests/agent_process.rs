@@ -1,0 +1,67 @@
+//! The agent as a process (`test-rover`: `rover-agent run`) against a real
+//! station process: every way the agent can end commands a stop to the drive
+//! first — SIGTERM (`systemctl stop`), SIGINT, SIGHUP, and a panic in a
+//! thread outside the drive path. Each test runs alone (`timing_test_lock`).
+
+use std::time::Duration;
+
+use integration_tests::*;
+use protocol::messages::DriveState;
+
+fn bins() -> (std::path::PathBuf, std::path::PathBuf) {
+    (std::path::PathBuf::from(env!("CARGO_BIN_EXE_test-station")), std::path::PathBuf::from(env!("CARGO_BIN_EXE_test-rover")))
+}
+
+fn driving(log: &std::path::Path) -> usize {
+    log_lines(log).iter().filter(|l| l.state == Some(DriveState::Driving)).count()
+}
+
+/// Starts a station and a rover, waits until it drives; returns both and the log path.
+fn driving_rover(dir: &std::path::Path, env: &[(&str, String)]) -> (StationProcess, RoverProcess, std::path::PathBuf) {
+    let (station_bin, rover_bin) = bins();
+    let paired = pair_in(dir, "rover-1");
+    let station = StationProcess::spawn(&station_bin, &write_station_toml(dir, &paired, "127.0.0.1:0"));
+    let log = dir.join("drive.jsonl");
+    let rover = RoverProcess::spawn(&rover_bin, &write_rover_toml(dir, &paired, "rover-1", station.addr), &log, env);
+    assert!(wait_for(Duration::from_secs(20), || (driving(&log) > 10).then_some(())).is_some(), "never drove");
+    (station, rover, log)
+}
+
+#[test]
+fn every_signal_that_ends_the_agent_stops_the_motors_first() {
+    let _alone = timing_test_lock();
+    for sig in ["TERM", "INT", "HUP"] {
+        let dir = tempfile::tempdir().unwrap();
+        let (_station, mut rover, log) = driving_rover(dir.path(), &[]);
+        let t = unix_us();
+        rover.signal(sig);
+        let status = rover.wait_exit(Duration::from_secs(10)).unwrap_or_else(|| panic!("SIG{sig}: agent did not exit"));
+        assert!(status.success(), "SIG{sig}: exit {status}");
+        let lines = log_lines(&log);
+        let last = lines.last().unwrap();
+        assert_eq!((last.linear_mps, last.angular_radps), (0.0, 0.0), "SIG{sig}: last line {last:?}");
+        assert_ne!(last.state, Some(DriveState::Driving), "SIG{sig}: {last:?}");
+        // Once stopped, never driving again.
+        let first_stop = lines.iter().position(|l| l.unix_us >= t && l.linear_mps == 0.0).unwrap();
+        assert!(lines[first_stop..].iter().all(|l| l.linear_mps == 0.0), "SIG{sig}: drove after the stop");
+        println!("SIG{sig}: stop {} ms after the signal", (lines[first_stop].unix_us - t) / 1000);
+    }
+}
+
+#[test]
+fn a_panic_outside_the_drive_path_stops_the_motors_and_ends_the_run() {
+    let _alone = timing_test_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let trigger = dir.path().join("panic-now");
+    let env = [("TEST_ROVER_PANIC_WHEN", trigger.display().to_string())];
+    let (_station, mut rover, log) = driving_rover(dir.path(), &env);
+    std::fs::write(&trigger, b"").unwrap();
+    let status = rover.wait_exit(Duration::from_secs(30)).expect("agent kept running after a panic");
+    assert!(!status.success(), "a panicked agent exited 0");
+    let lines = log_lines(&log);
+    assert!(lines.iter().any(|l| l.state == Some(DriveState::Driving)), "never drove before the panic");
+    let last = lines.last().unwrap();
+    assert_eq!((last.linear_mps, last.angular_radps), (0.0, 0.0), "last line {last:?}");
+    let first_stop_after_driving = lines.iter().rposition(|l| l.state == Some(DriveState::Driving)).unwrap() + 1;
+    assert!(lines[first_stop_after_driving..].iter().all(|l| l.linear_mps == 0.0));
+}
