@@ -1979,10 +1979,22 @@ pub fn decode_points(payload: &[u8]) -> Result<Vec<[f32; 3]>, CodecError> {
             "quantized-points count exceeds the limit",
         ));
     }
-    // Each coordinate delta is at most 5 varint bytes (|delta| < 2^32).
+    // Each coordinate delta is 1..=5 varint bytes (|delta| < 2^32). The zstd
+    // frame states its decompressed size: checked against the count before
+    // anything is allocated, so a lying header costs nothing.
     let cap = (count as usize * 15).max(1);
-    let raw = zstd::bulk::decompress(&payload[9..], cap)
+    let stated = match zstd::zstd_safe::get_frame_content_size(&payload[9..]) {
+        Ok(Some(n)) => n,
+        _ => return Err(CodecError::Corrupt("quantized-points zstd stream has no content size")),
+    };
+    if stated > cap as u64 || stated < count * 3 {
+        return Err(CodecError::Corrupt("quantized-points zstd content size does not match the point count"));
+    }
+    let raw = zstd::bulk::decompress(&payload[9..], stated as usize)
         .map_err(|_| CodecError::Corrupt("quantized-points zstd stream"))?;
+    if (raw.len() as u64) < count * 3 {
+        return Err(CodecError::Truncated("quantized-points data"));
+    }
     let mut pts = Vec::with_capacity(count as usize);
     let mut prev = [0i64; 3];
     let mut pos = 0usize;

@@ -71,6 +71,7 @@ pub struct Hello {
     /// Metres per depth unit of the frames this rover sends.
     pub depth_unit_m: f32,
     /// Codecs the rover can send, preferred first.
+    #[serde(deserialize_with = "crate::wire::short_seq")]
     pub codecs: Vec<CodecId>,
 }
 

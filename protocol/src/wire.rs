@@ -3,8 +3,9 @@
 //! This is the only module that knows the byte layout of link messages: every
 //! message is `[WIRE_TAG, WIRE_VERSION]` followed by its bincode 2 (standard
 //! config, varint) body. Decoders are given a hostile peer's bytes, so each
-//! one is bounded (bincode's `with_limit`, checked before any allocation),
-//! rejects trailing bytes, and returns a [`WireError`] rather than panicking.
+//! one is bounded (the message size, then a bincode limit sized to the input:
+//! [`decode_sized`]), rejects trailing bytes, and returns a [`WireError`]
+//! rather than panicking.
 //!
 //! Three carriers use it:
 //! - a QUIC uni stream carries exactly one [`RoverMessage::Frame`]
@@ -91,6 +92,32 @@ pub fn describe_decode_error(e: &bincode::error::DecodeError) -> String {
     }
 }
 
+/// Deserializes a sequence without trusting its declared length for the
+/// allocation: serde pre-sizes a `Vec` up to 1 MiB from the length prefix
+/// alone, which bincode does not check against the bytes left. For short
+/// lists in messages (a Hello's codecs).
+pub fn short_seq<'de, D, T>(d: D) -> Result<Vec<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    struct V<T>(std::marker::PhantomData<T>);
+    impl<'de, T: serde::Deserialize<'de>> serde::de::Visitor<'de> for V<T> {
+        type Value = Vec<T>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a short list")
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<T>, A::Error> {
+            let mut v = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(16));
+            while let Some(x) = seq.next_element()? {
+                v.push(x);
+            }
+            Ok(v)
+        }
+    }
+    d.deserialize_seq(V(std::marker::PhantomData))
+}
+
 fn encode_with<T: Serialize, C: bincode::config::Config>(msg: &T, config: C, limit: usize) -> Result<Vec<u8>, WireError> {
     let mut out = vec![WIRE_TAG, WIRE_VERSION];
     bincode::serde::encode_into_std_write(msg, &mut out, config).map_err(|e| match e {
@@ -103,7 +130,29 @@ fn encode_with<T: Serialize, C: bincode::config::Config>(msg: &T, config: C, lim
     Ok(out)
 }
 
-fn decode_with<T: DeserializeOwned, C: bincode::config::Config>(bytes: &[u8], config: C, limit: usize) -> Result<T, WireError> {
+/// Decodes bincode `body` with a limit sized to it: 16× its length (at least
+/// 4 KiB), in tiers up to 64 MiB. bincode allocates a declared string or
+/// byte length after checking it only against the config's limit, not
+/// against the bytes left, so a fixed 32 MiB limit let a 9-byte message
+/// allocate 32 MiB; now what a length prefix can make the decoder allocate
+/// is bounded by 16× the input (what a legitimate message holds in memory
+/// is at most 8× its varint bytes). Every bincode decoder of ours (link
+/// messages, recordings) goes through this.
+pub fn decode_sized<T: DeserializeOwned>(body: &[u8]) -> Result<(T, usize), bincode::error::DecodeError> {
+    use bincode::config::standard;
+    let need = body.len().saturating_mul(16).max(4096);
+    macro_rules! tiers {
+        ($($n:expr),*) => {
+            $(if need <= $n {
+                return bincode::serde::decode_from_slice(body, standard().with_limit::<{ $n }>());
+            })*
+        };
+    }
+    tiers!(4096, 64 << 10, 1 << 20, 8 << 20, 64 << 20);
+    bincode::serde::decode_from_slice(body, standard().with_limit::<{ 1 << 30 }>())
+}
+
+fn decode_with<T: DeserializeOwned>(bytes: &[u8], limit: usize) -> Result<T, WireError> {
     if bytes.len() > limit {
         return Err(WireError::TooLarge { len: bytes.len(), limit });
     }
@@ -114,11 +163,11 @@ fn decode_with<T: DeserializeOwned, C: bincode::config::Config>(bytes: &[u8], co
         _ => {}
     }
     let body = &bytes[2..];
-    let (msg, used): (T, usize) = bincode::serde::decode_from_slice(body, config).map_err(|e| match e {
+    let (msg, used): (T, usize) = decode_sized(body).map_err(|e| match e {
         bincode::error::DecodeError::UnexpectedEnd { additional } => {
             WireError::Truncated(format!("needs at least {additional} more bytes"))
         }
-        bincode::error::DecodeError::LimitExceeded => WireError::TooLarge { len: bytes.len(), limit },
+        // A length inside the message claims more than it can hold (the message itself was within `limit`).
         other => WireError::Malformed(describe_decode_error(&other)),
     })?;
     if used != body.len() {
@@ -134,7 +183,7 @@ pub fn encode_rover(msg: &RoverMessage) -> Result<Vec<u8>, WireError> {
 
 /// Decodes a rover control message (datagram or one length-prefixed record).
 pub fn decode_rover(bytes: &[u8]) -> Result<RoverMessage, WireError> {
-    decode_with(bytes, CONTROL_CONFIG, MAX_CONTROL_MESSAGE)
+    decode_with(bytes, MAX_CONTROL_MESSAGE)
 }
 
 /// Encodes a station message (datagram or one length-prefixed record).
@@ -144,7 +193,7 @@ pub fn encode_station(msg: &StationMessage) -> Result<Vec<u8>, WireError> {
 
 /// Decodes a station message.
 pub fn decode_station(bytes: &[u8]) -> Result<StationMessage, WireError> {
-    decode_with(bytes, CONTROL_CONFIG, MAX_CONTROL_MESSAGE)
+    decode_with(bytes, MAX_CONTROL_MESSAGE)
 }
 
 /// Encodes a frame as the whole content of one uni stream.
@@ -161,7 +210,7 @@ pub fn encode_frame_stream(frame: &CloudFrame) -> Result<Vec<u8>, WireError> {
 
 /// Decodes the content of one frame stream; anything but a frame is an error.
 pub fn decode_frame_stream(bytes: &[u8]) -> Result<CloudFrame, WireError> {
-    match decode_with::<RoverMessage, _>(bytes, FRAME_CONFIG, MAX_FRAME_MESSAGE)? {
+    match decode_with::<RoverMessage>(bytes, MAX_FRAME_MESSAGE)? {
         RoverMessage::Frame(f) => Ok(f),
         _ => Err(WireError::NotAFrame),
     }

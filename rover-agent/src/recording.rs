@@ -86,6 +86,8 @@ pub struct FrameRecord {
     pub width: u32,
     pub height: u32,
     pub odometry: Option<Pose2D>,
+    // serde_bytes: the same bytes in the file as a plain Vec<u8>, without serde pre-sizing from the length.
+    #[serde(with = "serde_bytes")]
     pub payload: Vec<u8>,
 }
 
@@ -448,7 +450,7 @@ impl RecordingReader {
             return Err(bad("header checksum mismatch".into()));
         }
         let (header, used): (RecordingHeader, usize) =
-            bincode::serde::decode_from_slice(&body, bincode_cfg())
+            protocol::wire::decode_sized(&body)
                 .map_err(|e| bad(format!("header: {}", protocol::wire::describe_decode_error(&e))))?;
         if used != body.len() {
             return Err(bad("header has trailing bytes".into()));
@@ -567,7 +569,7 @@ impl RecordingReader {
             );
         }
         if is_end {
-            let end: EndRecord = match bincode::serde::decode_from_slice(&body, bincode_cfg()) {
+            let end: EndRecord = match protocol::wire::decode_sized(&body) {
                 Ok((end, used)) if used == body.len() => end,
                 _ => return stop(self, DamageKind::Undecodable("end record does not parse".into())),
             };
@@ -581,7 +583,7 @@ impl RecordingReader {
             self.closed = true;
             return Ok(None);
         }
-        let rec: FrameRecord = match bincode::serde::decode_from_slice(&body, bincode_cfg()) {
+        let rec: FrameRecord = match protocol::wire::decode_sized(&body) {
             Ok((rec, used)) if used == body.len() => rec,
             Ok(_) => return stop(self, DamageKind::Undecodable("trailing bytes".into())),
             Err(e) => return stop(self, DamageKind::Undecodable(protocol::wire::describe_decode_error(&e))),

@@ -363,3 +363,24 @@ fn real_time_replay_clamps_a_jump_in_capture_times() {
     assert!(took >= rover_agent::recording::MAX_REPLAY_GAP, "{took:?}");
     assert!(took < rover_agent::recording::MAX_REPLAY_GAP * 3, "slept through the jump: {took:?}");
 }
+
+/// Error text names the input and the problem once (no path or OS message twice).
+#[test]
+fn cli_errors_say_what_is_wrong_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("missing.rvr");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rover-agent")).arg("info").arg(&missing).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("missing.rvr").count(), 1, "{err}");
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
+    // A cut recording: `info` tells a missing end record from a clean close.
+    let path = dir.path().join("cut.rvr");
+    write(&path, 3, CodecId::DepthLossless);
+    let offsets = frame_offsets(&path);
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..*offsets.last().unwrap() as usize]).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rover-agent")).arg("info").arg(&path).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("no end record"), "{text}");
+}

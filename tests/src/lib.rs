@@ -2,6 +2,7 @@
 //! dir, a frame processor that exercises the real decode path, the station
 //! child process, log-drive readers and the UDP impairment relay.
 
+pub mod fuzz;
 pub mod relay;
 
 use std::path::{Path, PathBuf};
@@ -166,8 +167,14 @@ pub struct StationProcess {
 impl StationProcess {
     /// Starts `bin` with `config` (TOML, `[link]` table) and waits for its "listening" line.
     pub fn spawn(bin: &Path, config: &Path) -> StationProcess {
+        Self::spawn_with_env(bin, config, &[])
+    }
+
+    /// [`StationProcess::spawn`] with extra environment variables.
+    pub fn spawn_with_env(bin: &Path, config: &Path, env: &[(&str, String)]) -> StationProcess {
         use std::io::BufRead;
         let mut child = Command::new(bin)
+            .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
             .arg(config)
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -213,9 +220,14 @@ pub struct RoverProcess {
 impl RoverProcess {
     /// Starts `bin` with `config`, the synthetic camera at 424×240 and the log drive into `log`.
     pub fn spawn(bin: &Path, config: &Path, log: &Path, env: &[(&str, String)]) -> RoverProcess {
+        Self::spawn_with_stderr(bin, config, log, env, Stdio::inherit())
+    }
+
+    /// [`RoverProcess::spawn`] with its stderr (the agent's log) sent to `stderr`.
+    pub fn spawn_with_stderr(bin: &Path, config: &Path, log: &Path, env: &[(&str, String)], stderr: Stdio) -> RoverProcess {
         let mut cmd = Command::new(bin);
         cmd.arg("--config").arg(config).args(["--camera", "synthetic", "--drive", "log"]).arg(log);
-        cmd.stdout(Stdio::null()).stderr(Stdio::inherit());
+        cmd.stdout(Stdio::null()).stderr(stderr);
         for (k, v) in env {
             cmd.env(k, v);
         }
@@ -266,9 +278,15 @@ pub fn stop_latency_us(lines: &[LogLine], after_unix_us: u64) -> (u64, LogLine) 
         .position(|l| l.unix_us >= after_unix_us && l.linear_mps == 0.0 && l.state != Some(protocol::messages::DriveState::Driving))
         .unwrap_or_else(|| panic!("no stop after {after_unix_us}; last lines: {:?}", lines.iter().rev().take(3).collect::<Vec<_>>()));
     let stop = lines[i].clone();
-    let last_cmd = lines[..i].iter().rev().find_map(|l| l.command_sequence).expect("a command applied before the stop");
-    let arrival = lines[..i].iter().find(|l| l.command_sequence == Some(last_cmd)).expect("first line of the last command");
-    (stop.t_us.saturating_sub(arrival.t_us), stop)
+    let last = lines[..i].iter().rposition(|l| l.command_sequence.is_some()).expect("a command applied before the stop");
+    let seq = lines[last].command_sequence;
+    // Its arrival: the first of the consecutive lines re-applying it (sequences
+    // restart on every connection, so an earlier run of the same number is another command).
+    let mut first = last;
+    while first > 0 && lines[first - 1].command_sequence == seq {
+        first -= 1;
+    }
+    (stop.t_us.saturating_sub(lines[first].t_us), stop)
 }
 
 /// Serialises the tests that measure real-process timing within one test

@@ -1,6 +1,7 @@
 //! A UDP impairment relay on loopback: sits between one client and one
-//! server and applies loss, delay, jitter, reordering, duplication, a
-//! bandwidth cap and blackouts, per direction, from a seeded RNG.
+//! server and applies loss (independent or bursty, Gilbert–Elliott), delay,
+//! jitter, reordering, duplication, a bandwidth cap and blackouts, per
+//! direction, from a seeded RNG.
 //!
 //! ```text
 //! client ──▶ relay.local_addr() ──[impair]──▶ upstream (server)
@@ -33,16 +34,49 @@ pub struct Impairment {
     pub reorder: f64,
     /// Probability a packet is delivered twice.
     pub duplicate: f64,
+    /// Extra delay of the second copy: a replay of an old datagram when long.
+    pub duplicate_delay: Duration,
     /// Bandwidth cap in bit/s (None = unlimited); the queue in front of it holds `queue_ms` worth.
     pub rate_bps: Option<u64>,
     pub queue_ms: u64,
     /// Drop everything (a radio blackout).
     pub blackout: bool,
+    /// Bursty loss on top of `loss` (None = independent losses only).
+    pub burst: Option<GilbertElliott>,
+}
+
+/// Gilbert–Elliott bursty loss: a two-state Markov chain stepped once per
+/// packet; in the bad state packets are lost with `loss_bad`, in the good
+/// state with `loss_good`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GilbertElliott {
+    pub p_good_to_bad: f64,
+    pub p_bad_to_good: f64,
+    pub loss_good: f64,
+    pub loss_bad: f64,
+}
+
+impl GilbertElliott {
+    /// Bursts of `mean_burst` packets on average, losing `loss_bad` of them,
+    /// placed so the long-run loss is `average` (none in the good state).
+    pub fn with_average(average: f64, mean_burst: f64, loss_bad: f64) -> Self {
+        let p_bad_to_good = 1.0 / mean_burst.max(1.0);
+        // Stationary share of the bad state: average / loss_bad = p_gb / (p_gb + p_bg).
+        let pi_bad = (average / loss_bad).clamp(0.0, 0.99);
+        let p_good_to_bad = pi_bad * p_bad_to_good / (1.0 - pi_bad);
+        GilbertElliott { p_good_to_bad, p_bad_to_good, loss_good: 0.0, loss_bad }
+    }
+
+    /// The long-run loss rate.
+    pub fn average(&self) -> f64 {
+        let pi_bad = self.p_good_to_bad / (self.p_good_to_bad + self.p_bad_to_good);
+        pi_bad * self.loss_bad + (1.0 - pi_bad) * self.loss_good
+    }
 }
 
 impl Default for Impairment {
     fn default() -> Self {
-        Impairment { loss: 0.0, delay: Duration::ZERO, jitter: Duration::ZERO, reorder: 0.0, duplicate: 0.0, rate_bps: None, queue_ms: 100, blackout: false }
+        Impairment { loss: 0.0, delay: Duration::ZERO, jitter: Duration::ZERO, reorder: 0.0, duplicate: 0.0, duplicate_delay: Duration::ZERO, rate_bps: None, queue_ms: 100, blackout: false, burst: None }
     }
 }
 
@@ -50,6 +84,11 @@ impl Impairment {
     /// The Wi-Fi profile of the issue: 5 % loss, 20 ± 10 ms delay.
     pub fn lossy_wifi() -> Self {
         Impairment { loss: 0.05, delay: Duration::from_millis(20), jitter: Duration::from_millis(10), ..Default::default() }
+    }
+
+    /// Bursty Wi-Fi: 5 % loss on average in bursts of ~5 packets (Gilbert–Elliott), 20 ± 10 ms.
+    pub fn bursty_wifi() -> Self {
+        Impairment { loss: 0.0, burst: Some(GilbertElliott::with_average(0.05, 5.0, 0.6)), ..Self::lossy_wifi() }
     }
 }
 
@@ -72,6 +111,8 @@ struct Dir {
     link_free_at: Option<Instant>,
     /// Departure of the last in-order packet (FIFO under jitter).
     last_departure: Option<Instant>,
+    /// Gilbert–Elliott state: in the bad state.
+    bad: bool,
 }
 
 struct Shared {
@@ -107,6 +148,10 @@ impl PartialOrd for Scheduled {
 }
 
 impl Dir {
+    fn new(imp: Impairment, seed: u64) -> Self {
+        Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None, last_departure: None, bad: false }
+    }
+
     /// Departure times for a packet (empty = dropped; two = duplicated).
     fn schedule(&mut self, len: usize, now: Instant) -> Vec<Instant> {
         self.stats.received += 1;
@@ -115,7 +160,14 @@ impl Dir {
             self.stats.blackout_dropped += 1;
             return vec![];
         }
-        if self.rng.gen_bool(imp.loss.clamp(0.0, 1.0)) {
+        let burst_loss = imp.burst.is_some_and(|g| {
+            let flip = if self.bad { g.p_bad_to_good } else { g.p_good_to_bad };
+            if self.rng.gen_bool(flip.clamp(0.0, 1.0)) {
+                self.bad = !self.bad;
+            }
+            self.rng.gen_bool((if self.bad { g.loss_bad } else { g.loss_good }).clamp(0.0, 1.0))
+        });
+        if burst_loss || self.rng.gen_bool(imp.loss.clamp(0.0, 1.0)) {
             self.stats.lost += 1;
             return vec![];
         }
@@ -148,7 +200,7 @@ impl Dir {
         let mut out = vec![one(rng)];
         if rng.gen_bool(imp.duplicate.clamp(0.0, 1.0)) {
             self.stats.duplicated += 1;
-            out.push(one(rng));
+            out.push(one(rng) + imp.duplicate_delay);
         }
         self.stats.delivered += out.len() as u64;
         out
@@ -167,8 +219,8 @@ impl Relay {
         let back = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
         let local_addr = front.local_addr()?;
         let shared = Arc::new(Shared {
-            up: Mutex::new(Dir { imp: up, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None, last_departure: None }),
-            down: Mutex::new(Dir { imp: down, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed), link_free_at: None, last_departure: None }),
+            up: Mutex::new(Dir::new(up, seed)),
+            down: Mutex::new(Dir::new(down, seed ^ 0x5eed)),
             client: Mutex::new(None),
         });
         let (up_tx, up_rx) = tokio::sync::mpsc::unbounded_channel::<Scheduled>();
@@ -270,7 +322,7 @@ mod tests {
 
     #[test]
     fn schedule_is_seeded_and_applies_loss_and_cap() {
-        let mk = |imp| Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(7), link_free_at: None, last_departure: None };
+        let mk = |imp| Dir::new(imp, 7);
         let now = Instant::now();
         let mut a = mk(Impairment::lossy_wifi());
         let mut b = mk(Impairment::lossy_wifi());
@@ -294,5 +346,20 @@ mod tests {
         assert!((10..=12).contains(&sent), "{sent} packets passed the cap");
         let mut d = mk(Impairment { blackout: true, ..Default::default() });
         assert!(d.schedule(10, now).is_empty());
+    }
+
+    #[test]
+    fn gilbert_elliott_loss_is_bursty_at_the_stated_average() {
+        let g = GilbertElliott::with_average(0.05, 5.0, 0.6);
+        assert!((g.average() - 0.05).abs() < 1e-9, "{g:?}");
+        let mut d = Dir::new(Impairment { burst: Some(g), ..Default::default() }, 3);
+        let now = Instant::now();
+        let lost: Vec<bool> = (0..200_000).map(|_| d.schedule(100, now).is_empty()).collect();
+        let rate = lost.iter().filter(|&&l| l).count() as f64 / lost.len() as f64;
+        assert!((0.045..=0.055).contains(&rate), "average loss {rate}");
+        // Bursty: a loss is followed by another far more often than the average rate.
+        let pairs = lost.windows(2).filter(|w| w[0]).count() as f64;
+        let follow = lost.windows(2).filter(|w| w[0] && w[1]).count() as f64 / pairs;
+        assert!(follow > 0.3, "P(loss | loss) = {follow}: not bursty");
     }
 }

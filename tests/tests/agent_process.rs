@@ -65,3 +65,40 @@ fn a_panic_outside_the_drive_path_stops_the_motors_and_ends_the_run() {
     let first_stop_after_driving = lines.iter().rposition(|l| l.state == Some(DriveState::Driving)).unwrap() + 1;
     assert!(lines[first_stop_after_driving..].iter().all(|l| l.linear_mps == 0.0));
 }
+
+/// A rover that does not drive says why at the default log level: commands
+/// it refuses (here: faster than its max_linear_mps) are warned about with the
+/// reason, rate-limited; a station it cannot reach too.
+#[test]
+fn the_reason_a_rover_does_not_drive_is_logged_at_warn() {
+    let _alone = timing_test_lock();
+    let dir = tempfile::tempdir().unwrap();
+    let (station_bin, rover_bin) = bins();
+    let paired = pair_in(dir.path(), "rover-1");
+    let station = StationProcess::spawn(&station_bin, &write_station_toml(dir.path(), &paired, "127.0.0.1:0"));
+    let toml = write_rover_toml(dir.path(), &paired, "rover-1", station.addr);
+    // DecodeProcessor commands 0.2-0.27 m/s: every command is beyond this limit.
+    let mut text = std::fs::read_to_string(&toml).unwrap();
+    text.push_str("[link.session]\nmax_linear_mps = 0.1\n");
+    std::fs::write(&toml, text).unwrap();
+    let err_path = dir.path().join("agent.log");
+    let log = dir.path().join("drive.jsonl");
+    let mut rover = RoverProcess::spawn_with_stderr(&rover_bin, &toml, &log, &[], std::fs::File::create(&err_path).unwrap().into());
+    let warned = wait_for(Duration::from_secs(20), || {
+        let t = std::fs::read_to_string(&err_path).unwrap_or_default();
+        (t.contains("WARN") && t.contains("command rejected")).then_some(t)
+    });
+    // Long enough for several rejections: the warning is rate-limited, not repeated per command.
+    std::thread::sleep(Duration::from_millis(2500));
+    drop(station);
+    std::thread::sleep(Duration::from_millis(1500));
+    rover.signal("TERM");
+    rover.wait_exit(Duration::from_secs(10));
+    let text = warned.expect("no warning for the rejected commands");
+    assert!(text.contains("max_linear_mps"), "{text}");
+    let all = std::fs::read_to_string(&err_path).unwrap();
+    let n = all.matches("command rejected").count();
+    assert!((1..=4).contains(&n), "{n} rejection warnings in ~3 s: not rate-limited\n{all}");
+    assert!(all.contains("suppressed"), "{all}");
+    assert!(log_lines(&log).iter().all(|l| l.state != Some(DriveState::Driving)), "drove on a refused command");
+}

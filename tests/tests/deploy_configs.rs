@@ -17,6 +17,7 @@ fn station_toml_shows_the_defaults() {
     assert_eq!(c.session, StationSessionConfig::default());
     let d = ground_station::link::ServerConfig::new(c.tls.clone());
     assert_eq!((c.listen, c.max_rovers, c.handshake_timeout_ms, &c.station_id), (d.listen, d.max_rovers, d.handshake_timeout_ms, &d.station_id));
+    assert_eq!((c.handshake_retry_above, c.max_handshakes), (d.handshake_retry_above, d.max_handshakes));
     assert!(c.tls.ca_cert.ends_with("pairing/ca.pem"));
 }
 

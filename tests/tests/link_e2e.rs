@@ -111,7 +111,7 @@ fn station_restart_stops_then_reconnects() {
         let first_stop = lines.iter().find(|l| l.unix_us >= t_down && l.state != Some(DriveState::Driving)).expect("no stop");
         assert!(first_stop.unix_us - t_down < 250_000, "stop {} ms after shutdown", (first_stop.unix_us - t_down) / 1000);
         assert!(lines.iter().filter(|l| l.unix_us > first_stop.unix_us).all(|l| l.linear_mps == 0.0), "moved with no station");
-        // Station back on the same port: the agent reconnects within its backoff (≤ 2 s) and drives.
+        // Station back on the same port: the agent reconnects within its backoff (≤ 500 ms, plus an unanswered attempt) and drives.
         let mut c2 = station_config(&paired);
         c2.listen = addr;
         let server2 = Server::start(c2, decode_factory(Duration::ZERO)).await.unwrap();

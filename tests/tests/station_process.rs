@@ -78,7 +78,7 @@ fn frozen_killed_restarted(with_relay: bool) {
     std::thread::sleep(Duration::from_millis(1000));
     let killed = stop_after(&log, t);
 
-    // Restart on the same port: the agent's backoff (≤ 2 s) finds it.
+    // Restart on the same port: the agent's backoff (≤ 500 ms, plus an unanswered attempt) finds it.
     let station2 = StationProcess::spawn(&station_bin, &write_station_toml(dir.path(), &paired, &addr.to_string()));
     let t_up = unix_us();
     let resumed = wait_for(Duration::from_secs(8), || {

@@ -72,7 +72,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     rt.block_on(async {
         let server = Server::start(file.link, factory).await?;
         println!("listening {}", server.local_addr());
-        tokio::signal::ctrl_c().await.context("waiting for Ctrl-C")?;
+        // SIGTERM (systemctl stop) and SIGINT both close every connection first:
+        // each rover then stops at once rather than at its watchdog.
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).context("installing signal handlers")?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
+            _ = term.recv() => {}
+        }
         tracing::info!("shutting down");
         server.shutdown().await;
         anyhow::Ok(())

@@ -252,8 +252,10 @@ impl Server {
     /// Validates the config, binds and starts accepting rovers.
     pub async fn start(config: ServerConfig, factory: ProcessorFactory) -> Result<Server, LinkError> {
         config.validate()?;
-        let qcfg = protocol::session::quic::server_config(read_pem_files(&config.tls)?, &config.transport)?;
-        let endpoint = bind_endpoint(config.listen, Some(qcfg), config.transport.udp_buffer_kib as usize * 1024)
+        let id = read_pem_files(&config.tls)?;
+        let ecfg = protocol::session::quic::station_endpoint_config(&id.key);
+        let qcfg = protocol::session::quic::server_config(id, &config.transport)?;
+        let endpoint = bind_endpoint(config.listen, Some(qcfg), Some(ecfg), config.transport.udp_buffer_kib as usize * 1024)
             .map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
         let local_addr = endpoint.local_addr().map_err(|e| LinkError::Bind { addr: config.listen, detail: e.to_string() })?;
         let (events, _) = broadcast::channel(1024);

@@ -323,7 +323,7 @@ impl Default for RoverSessionConfig {
             telemetry_interval_ms: 200,
             handshake_timeout_ms: 2000,
             reconnect_min_ms: 100,
-            reconnect_max_ms: 2000,
+            reconnect_max_ms: 500,
             max_linear_mps: 2.0,
             max_angular_radps: 3.0,
             degrade: DegradePolicy::default(),
@@ -1510,7 +1510,7 @@ mod tests {
         r.on_link_lost(t + 10 * MS);
         assert_eq!(r.drive(t + 10 * MS).twist, Twist::STOP);
         assert!(r.on_command(cmd(2, t + 200 * MS, 0.5), t + 11 * MS).is_err(), "command accepted while disconnected");
-        // Reconnect attempts: 100 ms, then 200, 400, ... up to 2 s.
+        // Reconnect attempts: 100 ms, then 200, 400, capped at 500 ms.
         let mut now = t + 10 * MS;
         let mut delays = vec![];
         for _ in 0..7 {
@@ -1524,7 +1524,7 @@ mod tests {
             now = due;
             r.on_link_lost(now); // dial failed
         }
-        assert_eq!(delays, vec![100, 200, 400, 800, 1600, 2000, 2000]);
+        assert_eq!(delays, vec![100, 200, 400, 500, 500, 500, 500]);
         // A successful handshake resets the backoff; sequence numbering restarts per connection.
         now += 2000 * MS;
         assert!(r.poll_connect(now));

@@ -285,6 +285,25 @@ pub fn server_config(id: Identity, transport: &TransportParams) -> Result<quinn_
     Ok(cfg)
 }
 
+/// The station's endpoint config: its stateless-reset key and connection-id
+/// key are derived from the station's private key, so they are the same
+/// after a restart. A rover still
+/// sending on a connection the crashed station had then gets a valid
+/// stateless reset from the new process at its first packet, and redials at
+/// once instead of waiting out its idle timeout.
+pub fn station_endpoint_config(key: &PrivateKeyDer<'_>) -> quinn_proto::EndpointConfig {
+    let mut ctx = ring::digest::Context::new(&ring::digest::SHA256);
+    ctx.update(b"rover-link stateless reset key v1\0");
+    ctx.update(key.secret_der());
+    let secret = ctx.finish();
+    let mut cfg = quinn_proto::EndpointConfig::new(Arc::new(ring::hmac::Key::new(ring::hmac::HMAC_SHA256, secret.as_ref())));
+    // The connection ids must validate after a restart too, or the new process
+    // drops the rover's packets as foreign before it would answer with a reset.
+    let cid_key = u64::from_le_bytes(secret.as_ref()[..8].try_into().expect("SHA-256 is 32 bytes"));
+    cfg.cid_generator(move || Box::new(quinn_proto::HashedConnectionIdGenerator::from_key(cid_key)));
+    cfg
+}
+
 /// Client (rover) config: verifies the station against the CA only, and
 /// authenticates with the rover's CA-issued certificate.
 pub fn client_config(id: Identity, transport: &TransportParams) -> Result<quinn_proto::ClientConfig, QuicConfigError> {

@@ -3,9 +3,11 @@
 //!
 //! Line format (one object per line):
 //! `{"t_us":…,"unix_us":…,"linear_mps":…,"angular_radps":…,"state":"Driving"|…|null,
-//!   "command_sequence":…|null,"frame_sequence":…|null,"reason":"Clear"|…|null}`
+//!   "command_sequence":…|null,"frame_sequence":…|null,"reason":"Clear"|…|null,
+//!   "valid_until_us":…|null}`
 //! `t_us` is the rover's monotonic clock; `unix_us` the wall clock (for
-//! comparing with events in other processes).
+//! comparing with events in other processes); `valid_until_us` (rover clock)
+//! is when the twist would stop by itself (watchdog or command expiry).
 //!
 //! At ~20 lines a second the log grows ~10 kB/s, so a file is rotated when it
 //! would pass [`LogLimits::max_bytes`]: `drive.jsonl` becomes `drive.jsonl.1`,
@@ -31,6 +33,9 @@ pub struct LogLine {
     pub command_sequence: Option<u64>,
     pub frame_sequence: Option<u64>,
     pub reason: Option<SteerReason>,
+    /// When this twist stops being valid on its own (rover clock, µs); absent in older logs.
+    #[serde(default)]
+    pub valid_until_us: Option<u64>,
 }
 
 /// How large a drive log may grow.
@@ -179,6 +184,7 @@ impl DriveBackend for LogDrive {
             command_sequence: info.command_sequence,
             frame_sequence: info.frame_sequence,
             reason: info.reason,
+            valid_until_us: info.valid_until_us,
         };
         let mut s = serde_json::to_string(&line).map_err(|e| err(e.to_string()))?;
         s.push('\n');

@@ -74,12 +74,21 @@ pub fn install_panic_stop() {
 
 /// Latches every live drive thread to stop (what the panic hook does).
 pub fn latch_all() {
-    // try_lock: a panic while this very thread registers a slot must not deadlock.
-    if let Ok(live) = LIVE.try_lock() {
-        for s in live.iter().filter_map(Weak::upgrade) {
-            s.latched.store(true, Ordering::SeqCst);
-            s.ready.notify_all();
+    // try_lock, retried: another thread may be registering a slot (microseconds),
+    // and blocking here could deadlock a panic in this very thread.
+    for _ in 0..10_000 {
+        match LIVE.try_lock() {
+            Ok(live) => return latch(&live),
+            Err(std::sync::TryLockError::Poisoned(p)) => return latch(p.get_ref()),
+            Err(std::sync::TryLockError::WouldBlock) => std::thread::yield_now(),
         }
+    }
+}
+
+fn latch(slots: &[Weak<Slot>]) {
+    for s in slots.iter().filter_map(Weak::upgrade) {
+        s.latched.store(true, Ordering::SeqCst);
+        s.ready.notify_all();
     }
 }
 

@@ -117,7 +117,13 @@ pub fn spawn_control_writer(mut send: quinn::SendStream) -> (mpsc::Sender<Vec<u8
 /// Binds a QUIC endpoint (a server when `server` is given) on a UDP socket
 /// whose kernel buffers are raised to `buffer_bytes`, best effort: the kernel
 /// caps them at `net.core.rmem_max` / `wmem_max`, which is logged.
-pub fn bind_endpoint(addr: SocketAddr, server: Option<quinn::ServerConfig>, buffer_bytes: usize) -> std::io::Result<quinn::Endpoint> {
+/// `endpoint` defaults to quinn's (a random stateless-reset key).
+pub fn bind_endpoint(
+    addr: SocketAddr,
+    server: Option<quinn::ServerConfig>,
+    endpoint: Option<quinn::EndpointConfig>,
+    buffer_bytes: usize,
+) -> std::io::Result<quinn::Endpoint> {
     let socket = std::net::UdpSocket::bind(addr)?;
     let sock = socket2::SockRef::from(&socket);
     let _ = sock.set_recv_buffer_size(buffer_bytes);
@@ -127,7 +133,7 @@ pub fn bind_endpoint(addr: SocketAddr, server: Option<quinn::ServerConfig>, buff
         tracing::warn!(%addr, asked_kib = buffer_bytes / 1024, got_kib = got / 1024,
             "UDP receive buffer capped by the kernel (raise net.core.rmem_max): frame bursts may be dropped");
     }
-    quinn::Endpoint::new(quinn::EndpointConfig::default(), server, socket, std::sync::Arc::new(quinn::TokioRuntime))
+    quinn::Endpoint::new(endpoint.unwrap_or_default(), server, socket, std::sync::Arc::new(quinn::TokioRuntime))
 }
 
 /// Sends one encoded message as a datagram when `prefer_datagram`, the peer

@@ -513,7 +513,7 @@ fn client_endpoint(station: SocketAddr, buffer_bytes: usize) -> Result<quinn::En
     }
     .parse()
     .expect("literal");
-    edge::bind_endpoint(bind, None, buffer_bytes).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
+    edge::bind_endpoint(bind, None, None, buffer_bytes).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
 }
 
 /// Runs the agent until `shutdown` completes, the source ends, or the source

@@ -248,6 +248,18 @@ mod tests {
     }
 
     #[test]
+    fn a_cloud_that_cannot_give_intrinsics_says_why() {
+        // 640×480 identical valid points: plenty of points, all on one ray.
+        let pts = vec![[0.1f32, 0.2, 1.0]; 640 * 480];
+        let e = PcdFrame::from_points(640, 480, &pts, 0.001).err().unwrap();
+        assert!(e.contains("307200 valid points lie on one ray") && !e.contains("too few"), "{e}");
+        let mut few = vec![[f32::NAN; 3]; 4 * 3];
+        few[0] = [0.1, 0.2, 1.0];
+        let e = PcdFrame::from_points(4, 3, &few, 0.001).err().unwrap();
+        assert!(e.contains("only 1 valid points"), "{e}");
+    }
+
+    #[test]
     fn intrinsics_are_recovered_from_a_pinhole_cloud() {
         let intr = Intrinsics {
             ppx: 300.5,

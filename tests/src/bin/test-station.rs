@@ -1,6 +1,7 @@
 //! A station process for the kill/freeze tests: the real link server
 //! (`ground_station::link`) with the [`integration_tests::DecodeProcessor`].
 //! Usage: `test-station STATION.toml`; prints `listening ADDR` when ready.
+//! SIGTERM shuts the server down gracefully (connections closed), as `serve` does.
 
 use std::io::Write;
 
@@ -12,7 +13,9 @@ fn main() -> anyhow::Result<()> {
         let server = ground_station::link::Server::start(config, integration_tests::decode_factory(Default::default())).await?;
         println!("listening {}", server.local_addr());
         std::io::stdout().flush()?;
-        std::future::pending::<()>().await;
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        term.recv().await;
+        server.shutdown().await;
         anyhow::Ok(())
     })
 }
