@@ -326,11 +326,13 @@ async fn accept_loop(endpoint: quinn::Endpoint, shared: Arc<Shared>, mut stop: w
                 continue;
             }
         }
+        // Counted here, before the task runs, so a burst cannot outrun the bound.
+        shared.handshaking.fetch_add(1, Ordering::Relaxed);
         let shared = shared.clone();
         let stop = stop.clone();
         tokio::spawn(async move {
             // Released on drop, so even a panicking connection task frees its place.
-            let handshake = Slot::take(&shared.handshaking);
+            let handshake = Slot::taken(&shared.handshaking);
             let r = handle_connection(incoming, &shared, stop, handshake).await;
             match r {
                 Ok(()) => {}
@@ -345,8 +347,8 @@ async fn accept_loop(endpoint: quinn::Endpoint, shared: Arc<Shared>, mut stop: w
 struct Slot<'a>(&'a AtomicU64);
 
 impl<'a> Slot<'a> {
-    fn take(count: &'a AtomicU64) -> Self {
-        count.fetch_add(1, Ordering::Relaxed);
+    /// The guard of a place already counted in `count`.
+    fn taken(count: &'a AtomicU64) -> Self {
         Slot(count)
     }
     /// Takes a place only if fewer than `max` are taken.

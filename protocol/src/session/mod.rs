@@ -362,12 +362,7 @@ impl RoverSessionConfig {
     /// Valid values that are far from safe, in words (for `--check-config` and start-up logs).
     pub fn warnings(&self) -> Vec<String> {
         let mut w = Vec::new();
-        if self.command_timeout_ms > SAFE_COMMAND_TIMEOUT_MS {
-            w.push(format!(
-                "command_timeout_ms = {}: the rover keeps driving that long on its last command after the link dies (default 250)",
-                self.command_timeout_ms
-            ));
-        }
+        w.extend(command_timeout_warning(self.command_timeout_ms));
         if self.camera_stall_ms > 1000 {
             w.push(format!("camera_stall_ms = {}: the rover drives that long on a frozen camera (default 500)", self.camera_stall_ms));
         }
@@ -1013,12 +1008,7 @@ impl StationSessionConfig {
     /// Valid values that are far from safe, in words (for `--check-config` and start-up logs).
     pub fn warnings(&self) -> Vec<String> {
         let mut w = Vec::new();
-        if self.command_timeout_ms > SAFE_COMMAND_TIMEOUT_MS {
-            w.push(format!(
-                "command_timeout_ms = {}: a rover keeps driving that long on its last command after the link dies (default 250)",
-                self.command_timeout_ms
-            ));
-        }
+        w.extend(command_timeout_warning(self.command_timeout_ms));
         if self.max_frame_age_ms > 500 {
             w.push(format!("max_frame_age_ms = {}: steering on frames that old is steering blind (default 150)", self.max_frame_age_ms));
         }
@@ -1028,6 +1018,12 @@ impl StationSessionConfig {
 
 /// Watchdog timeouts above this draw a warning: at 1 m/s that is half a metre driven blind.
 pub const SAFE_COMMAND_TIMEOUT_MS: u64 = 500;
+
+/// The warning for a watchdog timeout far from safe (either end's config may set it).
+fn command_timeout_warning(ms: u64) -> Option<String> {
+    (ms > SAFE_COMMAND_TIMEOUT_MS)
+        .then(|| format!("command_timeout_ms = {ms}: a rover keeps driving that long on its last command after the link dies (default 250)"))
+}
 
 /// Whether a received frame should be processed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

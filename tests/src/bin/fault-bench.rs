@@ -150,7 +150,10 @@ struct Trial {
     resumed_ms: Option<f64>,
 }
 
-fn judge(lines: &[LogLine], fault_at_unix: u64, lifted_at_unix: u64) -> Trial {
+/// Judges the drive log; lines from `end_unix` on (the trial's own shutdown stop) are left out.
+fn judge(lines: &[LogLine], fault_at_unix: u64, lifted_at_unix: u64, end_unix: u64) -> Trial {
+    let lines: Vec<LogLine> = lines.iter().filter(|l| l.unix_us < end_unix).cloned().collect();
+    let lines = &lines[..];
     let mut t = Trial::default();
     let driving = |l: &LogLine| l.state == Some(DriveState::Driving);
     let mut last_frame = None::<u64>;
@@ -260,11 +263,15 @@ fn trial(s: &Scenario, seed: u64, station_bin: &Path, rover_bin: &Path) -> anyho
         Fault::WallClock { offset_s, .. } => {
             std::fs::write(&clock_file, format!("{offset_s:+}\n"))?;
             std::thread::sleep(s.hold);
+            // And back: a second jump, the other way.
+            std::fs::write(&clock_file, "+0\n")?;
         }
     }
     let lifted_at = unix_us();
-    // Resumes by itself: the agent's backoff is ≤ 2 s; give it 6.
+    // Resumes by itself (the agent's backoff is ≤ 500 ms); give it 6 s, and watch 1 s more.
     let _ = wait_for(Duration::from_secs(6), || drives(&log, lifted_at).then_some(()));
+    std::thread::sleep(Duration::from_secs(1));
+    let end_at = unix_us();
     let _ = stop_tx.send(());
     if let Some(agent) = agent {
         agent_rt.block_on(agent)??;
@@ -281,15 +288,7 @@ fn trial(s: &Scenario, seed: u64, station_bin: &Path, rover_bin: &Path) -> anyho
             l.unix_us = l.unix_us.wrapping_sub((offset_s * 1_000_000) as u64);
         }
     }
-    Ok(judge(&lines, fault_at, lifted_at))
-}
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    Some(v[v.len() / 2])
+    Ok(judge(&lines, fault_at, lifted_at, end_at))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -361,7 +360,7 @@ fn main() -> anyhow::Result<()> {
                 max_stop.map_or("–".into(), |m| format!("{m:.1}")),
                 resumed.len(),
                 rs.len(),
-                median(resumed.clone()).map_or("–".into(), |m| format!("{m:.0}")),
+                (!resumed.is_empty()).then(|| percentile(&mut resumed.clone(), 0.5)).map_or("–".into(), |m| format!("{m:.0}")),
                 resumed.iter().cloned().fold(None::<f64>, |m, x| Some(m.map_or(x, |m| m.max(x)))).map_or("–".into(), |m| format!("{m:.0}")),
             );
         }

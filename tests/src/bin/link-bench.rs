@@ -98,14 +98,6 @@ fn parse() -> anyhow::Result<Opts> {
     Ok(o)
 }
 
-fn pct(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p).round() as usize]
-}
-
 struct Row {
     name: &'static str,
     transport: FrameTransport,
@@ -241,14 +233,14 @@ async fn scenario(
         fps: recs.len() as f64 / o.seconds,
         dropped: summary.frames_dropped,
         reset: summary.frames_reset,
-        sent_p50: pct(&mut sent, 0.5),
-        sent_p99: pct(&mut sent, 0.99),
-        rx_p50: pct(&mut rx, 0.5),
-        rx_p99: pct(&mut rx, 0.99),
-        cmd_p50: pct(&mut cmd, 0.5),
-        cmd_p99: pct(&mut cmd, 0.99),
-        applied_p50: pct(&mut applied, 0.5),
-        applied_p99: pct(&mut applied, 0.99),
+        sent_p50: percentile(&mut sent, 0.5),
+        sent_p99: percentile(&mut sent, 0.99),
+        rx_p50: percentile(&mut rx, 0.5),
+        rx_p99: percentile(&mut rx, 0.99),
+        cmd_p50: percentile(&mut cmd, 0.5),
+        cmd_p99: percentile(&mut cmd, 0.99),
+        applied_p50: percentile(&mut applied, 0.5),
+        applied_p99: percentile(&mut applied, 0.99),
         max_age,
         max_age_at_start,
         mean_kib,

@@ -20,14 +20,6 @@ use integration_tests::*;
 use rover_agent::drive::log::LogDrive;
 use rover_agent::link::run_agent;
 
-fn pct(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p).round() as usize]
-}
-
 struct RoverRow {
     fps: f64,
     p99: f64,
@@ -79,7 +71,7 @@ async fn run(n: usize, seconds: f64, detect: bool) -> anyhow::Result<Vec<RoverRo
         .zip(levels)
         .map(|(id, max_level)| {
             let mut v = recs.remove(id).unwrap_or_default();
-            RoverRow { fps: v.len() as f64 / seconds, p99: pct(&mut v, 0.99), max_level }
+            RoverRow { fps: v.len() as f64 / seconds, p99: percentile(&mut v, 0.99), max_level }
         })
         .collect())
 }
@@ -110,15 +102,15 @@ fn main() -> anyhow::Result<()> {
         let mut fps: Vec<f64> = rows.iter().map(|r| r.fps).collect();
         let mut p99: Vec<f64> = rows.iter().map(|r| r.p99).collect();
         let mut lv: Vec<f64> = rows.iter().map(|r| r.max_level as f64).collect();
-        let med_fps = pct(&mut fps, 0.5);
+        let med_fps = percentile(&mut fps, 0.5);
         println!(
             "| {n} | {:.1} / {:.1} | {:.1} / {:.1} | {:.0} / {:.0} | {} |",
             med_fps,
             fps[0],
-            pct(&mut p99.clone(), 0.5),
-            pct(&mut p99, 1.0),
-            pct(&mut lv.clone(), 0.5),
-            pct(&mut lv, 1.0),
+            percentile(&mut p99.clone(), 0.5),
+            percentile(&mut p99, 1.0),
+            percentile(&mut lv.clone(), 0.5),
+            percentile(&mut lv, 1.0),
             if med_fps < 27.0 { "yes" } else { "no" }
         );
     }

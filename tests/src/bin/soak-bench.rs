@@ -24,14 +24,6 @@ fn rss_kib(pid: u32) -> Option<u64> {
     s.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
 }
 
-fn pct(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p).round() as usize]
-}
-
 fn main() -> anyhow::Result<()> {
     let mut minutes = 10u64;
     let mut blackout_s = 3.0f64;
@@ -102,7 +94,7 @@ fn main() -> anyhow::Result<()> {
     let f = frames.lock().unwrap().clone();
     let first_b = blackouts.first().map_or(f64::MAX, |b| b.0);
     let mut base: Vec<f64> = f.iter().filter(|(t, _)| *t > 10.0 && *t < first_b).map(|(_, c)| *c).collect();
-    let (base_p50, base_p99) = (pct(&mut base, 0.5), pct(&mut base, 0.99));
+    let (base_p50, base_p99) = (percentile(&mut base, 0.5), percentile(&mut base, 0.99));
     println!("{minutes} min at 30 fps (848×480) through 5 % loss + 20 ± 10 ms, {blackout_s} s blackout every minute");
     println!("processed frames: {} ({:.1} fps overall); agent exit on SIGTERM: {status:?}", f.len(), f.len() as f64 / t0.elapsed().as_secs_f64());
     println!("baseline capture→command before the first blackout: p50 {base_p50:.1} ms, p99 {base_p99:.1} ms");
@@ -117,7 +109,7 @@ fn main() -> anyhow::Result<()> {
         let after: Vec<&(f64, f64)> = f.iter().filter(|(t, _)| t > end).collect();
         let normal = after.windows(10).find(|w| {
             let mut v: Vec<f64> = w.iter().map(|(_, c)| *c).collect();
-            pct(&mut v, 0.5) <= 1.5 * base_p50 && v.iter().all(|c| *c <= 1.5 * base_p99)
+            percentile(&mut v, 0.5) <= 1.5 * base_p50 && v.iter().all(|c| *c <= 1.5 * base_p99)
         });
         let back_ms = normal.map(|w| (w[0].0 - end) * 1000.0);
         worst = worst.max(back_ms.unwrap_or(f64::INFINITY));
