@@ -301,6 +301,11 @@ pub struct RoverSessionConfig {
     pub telemetry_interval_ms: u64,
     /// Give up a connection whose handshake takes longer than this (ms).
     pub handshake_timeout_ms: u64,
+    /// A connection that brought nothing from the station for this long (ms) is
+    /// given up and redialed: the station sends commands at ≥ 20 Hz and pings,
+    /// so this silence means it is gone. Without it a crashed station is noticed
+    /// only at the idle timeout, and after quinn's probe backoff.
+    pub link_silence_ms: u64,
     /// First reconnect delay (ms); doubles per failure up to `reconnect_max_ms`.
     pub reconnect_min_ms: u64,
     pub reconnect_max_ms: u64,
@@ -322,6 +327,7 @@ impl Default for RoverSessionConfig {
             ping_interval_ms: 250,
             telemetry_interval_ms: 200,
             handshake_timeout_ms: 2000,
+            link_silence_ms: 1000,
             reconnect_min_ms: 100,
             reconnect_max_ms: 500,
             max_linear_mps: 2.0,
@@ -349,6 +355,7 @@ impl RoverSessionConfig {
         in_range("ping_interval_ms", self.ping_interval_ms, 10, 10_000)?;
         in_range("telemetry_interval_ms", self.telemetry_interval_ms, 10, 60_000)?;
         in_range("handshake_timeout_ms", self.handshake_timeout_ms, 100, 60_000)?;
+        in_range("link_silence_ms", self.link_silence_ms, self.command_timeout_ms, 60_000)?;
         in_range("reconnect_min_ms", self.reconnect_min_ms, 1, 60_000)?;
         in_range("reconnect_max_ms", self.reconnect_max_ms, self.reconnect_min_ms, 600_000)?;
         for (name, v) in [("max_linear_mps", self.max_linear_mps), ("max_angular_radps", self.max_angular_radps)] {
@@ -471,6 +478,8 @@ pub struct RoverSession {
     last_latency: Option<FrameLatency>,
     next_telemetry_us: u64,
     stats: LinkStats,
+    /// When anything last arrived from the station on this connection.
+    last_station_rx_us: u64,
     applied: Twist,
     drive_state: DriveState,
 }
@@ -510,6 +519,7 @@ impl RoverSession {
             last_latency: None,
             next_telemetry_us: now_us,
             stats: LinkStats::default(),
+            last_station_rx_us: now_us,
             applied: Twist::STOP,
             drive_state: DriveState::WatchdogStop,
         })
@@ -571,6 +581,7 @@ impl RoverSession {
         }
         if self.state == RoverLinkState::Connected {
             t = t.min(self.clock.next_ping_us()).min(self.next_telemetry_us);
+            t = t.min(self.last_station_rx_us + self.cfg.link_silence_ms * 1000 + 1);
             if let Some(f) = self.in_flight {
                 t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000);
             }
@@ -612,6 +623,7 @@ impl RoverSession {
                 self.station_codec = codec;
                 self.state = RoverLinkState::Connected;
                 self.backoff.reset();
+                self.last_station_rx_us = now_us;
                 Ok(codec)
             }
             HelloReply::Rejected { reason } => {
@@ -627,6 +639,22 @@ impl RoverSession {
         self.state = RoverLinkState::Disconnected { retry_at_us: now_us + delay };
         self.active = None;
         self.in_flight = None;
+    }
+
+    /// Something arrived from the station (any message on any carrier).
+    pub fn on_station_activity(&mut self, now_us: u64) {
+        self.last_station_rx_us = self.last_station_rx_us.max(now_us);
+    }
+
+    /// True if the connection brought nothing for `link_silence_ms`: the I/O
+    /// layer must close it (the session already counts it as lost and stopped).
+    pub fn poll_link_silence(&mut self, now_us: u64) -> bool {
+        if self.state == RoverLinkState::Connected && now_us.saturating_sub(self.last_station_rx_us) > self.cfg.link_silence_ms * 1000 {
+            self.on_link_lost(now_us);
+            true
+        } else {
+            false
+        }
     }
 
     /// True if the handshake has taken too long: the I/O layer should drop the connection
@@ -1444,6 +1472,23 @@ mod tests {
         assert_eq!(w, now + 120 * MS);
         // Stops carry no validity.
         assert_eq!(r.drive(w).valid_until_us, None);
+    }
+
+    #[test]
+    fn a_silent_station_is_given_up_at_link_silence_and_not_before() {
+        let (mut r, t) = connected_rover();
+        r.on_command(cmd(1, t + 200 * MS, 0.5), t).unwrap();
+        // Pings or commands keep it alive.
+        r.on_station_activity(t + 900 * MS);
+        assert!(!r.poll_link_silence(t + 1_900 * MS));
+        assert_eq!(r.state(), RoverLinkState::Connected);
+        // Then silence: a wakeup just past the limit, and the link is dropped there.
+        let due = r.next_wakeup_us(t + 1_900 * MS);
+        assert!(due <= t + 1_900 * MS + 1, "{}", due - t);
+        assert!(r.poll_link_silence(t + 1_900 * MS + 1));
+        assert!(matches!(r.state(), RoverLinkState::Disconnected { .. }));
+        assert_eq!(r.drive(t + 1_900 * MS + 1).twist, Twist::STOP);
+        assert!(!r.poll_link_silence(t + 5_000 * MS), "a lost link is not lost twice");
     }
 
     #[test]

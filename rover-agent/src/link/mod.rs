@@ -581,6 +581,13 @@ pub async fn run_agent(
             summary.connect_failures += 1;
             tracing::warn!("handshake timed out");
         }
+        if live.is_some() && session.poll_link_silence(now) {
+            tracing::warn!(silence_ms = config.session.link_silence_ms, "nothing from the station: redialing");
+            pending = None;
+            if let Some(l) = live.take() {
+                l.close("silent");
+            }
+        }
         if let Some(l) = live.as_mut() {
             if let Some(FrameAction::Reset(seq)) = session.poll_frame_deadline(now) {
                 if let Some((s, cancel)) = l.in_flight.take() {
@@ -698,6 +705,9 @@ pub async fn run_agent(
                 let Some((g, ev)) = ev else { continue };
                 let now = clock.now_us();
                 let Some(l) = live.as_mut().filter(|l| l.generation == g) else { continue };
+                if matches!(ev, LinkEvent::Station(_)) {
+                    session.on_station_activity(now);
+                }
                 match ev {
                     LinkEvent::Station(StationMessage::Steer(cmd)) => {
                         let seq = cmd.sequence;
