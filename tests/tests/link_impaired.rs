@@ -54,8 +54,8 @@ fn lossy_link_still_drives_in_order() {
 }
 
 /// A 1 s blackout stops the rover within the watchdog timeout and it resumes
-/// on the same connection; a 3 s one outlives the 2 s idle timeout, and the
-/// rover reconnects and drives.
+/// (on the same connection, or a redialed one: 1 s is the link-silence limit);
+/// a 3 s one outlives the limit, and the rover redials and drives.
 #[test]
 fn blackouts_stop_then_recover() {
     let dir = tempfile::tempdir().unwrap();

@@ -63,7 +63,7 @@ fn frozen_killed_restarted(with_relay: bool) {
     let mut rover = RoverProcess::spawn(&rover_bin, &write_rover_toml(dir.path(), &paired, "rover-1", target), &log, &[]);
     assert!(wait_for(Duration::from_secs(20), || (driving_after(&log, 0) > 10).then_some(())).is_some(), "never drove");
 
-    // Hang: SIGSTOP for 1 s (shorter than the 2 s idle timeout: the connection survives).
+    // Hang: SIGSTOP for 1 s (at the rover's 1 s link-silence limit: it may redial).
     let t = unix_us();
     station.signal("STOP");
     std::thread::sleep(Duration::from_millis(1000));

@@ -306,6 +306,10 @@ pub struct RoverSessionConfig {
     /// so this silence means it is gone. Without it a crashed station is noticed
     /// only at the idle timeout, and after quinn's probe backoff.
     pub link_silence_ms: u64,
+    /// A dial attempt the station has not answered at all within this (ms) is
+    /// given up and made afresh (the handshake may then take up to
+    /// `handshake_timeout_ms`).
+    pub dial_answer_ms: u64,
     /// First reconnect delay (ms); doubles per failure up to `reconnect_max_ms`.
     pub reconnect_min_ms: u64,
     pub reconnect_max_ms: u64,
@@ -328,6 +332,7 @@ impl Default for RoverSessionConfig {
             telemetry_interval_ms: 200,
             handshake_timeout_ms: 2000,
             link_silence_ms: 1000,
+            dial_answer_ms: 400,
             reconnect_min_ms: 100,
             reconnect_max_ms: 500,
             max_linear_mps: 2.0,
@@ -356,6 +361,7 @@ impl RoverSessionConfig {
         in_range("telemetry_interval_ms", self.telemetry_interval_ms, 10, 60_000)?;
         in_range("handshake_timeout_ms", self.handshake_timeout_ms, 100, 60_000)?;
         in_range("link_silence_ms", self.link_silence_ms, self.command_timeout_ms, 60_000)?;
+        in_range("dial_answer_ms", self.dial_answer_ms, 50, self.handshake_timeout_ms)?;
         in_range("reconnect_min_ms", self.reconnect_min_ms, 1, 60_000)?;
         in_range("reconnect_max_ms", self.reconnect_max_ms, self.reconnect_min_ms, 600_000)?;
         for (name, v) in [("max_linear_mps", self.max_linear_mps), ("max_angular_radps", self.max_angular_radps)] {
@@ -637,6 +643,16 @@ impl RoverSession {
     pub fn on_link_lost(&mut self, now_us: u64) {
         let delay = self.backoff.next_delay();
         self.state = RoverLinkState::Disconnected { retry_at_us: now_us + delay };
+        self.active = None;
+        self.in_flight = None;
+    }
+
+    /// A dial the station did not answer at all: redial after `reconnect_min_ms`
+    /// without growing the backoff. The backoff spares a station that refuses
+    /// us; an unanswered attempt costs it nothing, and redialing finds it as
+    /// soon as it (or the radio) is back.
+    pub fn on_dial_unanswered(&mut self, now_us: u64) {
+        self.state = RoverLinkState::Disconnected { retry_at_us: now_us + self.cfg.reconnect_min_ms * 1000 };
         self.active = None;
         self.in_flight = None;
     }
@@ -1489,6 +1505,26 @@ mod tests {
         assert!(matches!(r.state(), RoverLinkState::Disconnected { .. }));
         assert_eq!(r.drive(t + 1_900 * MS + 1).twist, Twist::STOP);
         assert!(!r.poll_link_silence(t + 5_000 * MS), "a lost link is not lost twice");
+    }
+
+    #[test]
+    fn unanswered_dials_retry_at_the_minimum_delay_refusals_back_off() {
+        let mut r = RoverSession::new(RoverSessionConfig::default(), 30.0, 0).unwrap();
+        let mut now = 0;
+        for _ in 0..5 {
+            assert!(r.poll_connect(now));
+            r.on_dial_unanswered(now + 400 * MS);
+            now += 400 * MS;
+            assert_eq!(r.state(), RoverLinkState::Disconnected { retry_at_us: now + 100 * MS });
+            now += 100 * MS;
+        }
+        // A refusal still backs off from where the backoff stood (it was never grown above).
+        assert!(r.poll_connect(now));
+        r.on_link_lost(now);
+        assert_eq!(r.state(), RoverLinkState::Disconnected { retry_at_us: now + 100 * MS });
+        assert!(r.poll_connect(now + 100 * MS));
+        r.on_link_lost(now + 100 * MS);
+        assert_eq!(r.state(), RoverLinkState::Disconnected { retry_at_us: now + 300 * MS });
     }
 
     #[test]

@@ -297,8 +297,18 @@ async fn dial(
     addr: SocketAddr,
     server_name: String,
     hello: Hello,
-) -> Result<Dialed, String> {
-    let conn = endpoint.connect_with(cfg, addr, &server_name).map_err(|e| e.to_string())?.await.map_err(|e| e.to_string())?;
+    answer_within: Duration,
+) -> Result<Dialed, DialError> {
+    let mut connecting = endpoint.connect_with(cfg, addr, &server_name).map_err(|e| e.to_string())?;
+    // quinn retransmits an unanswered Initial with exponential backoff, so an
+    // attempt made while the station was down (or the radio out) would find it
+    // back late: an attempt with no answer at all is given up early and redialed.
+    match tokio::time::timeout(answer_within, connecting.handshake_data()).await {
+        Err(_) => return Err(DialError::Unanswered(answer_within)),
+        Ok(Err(e)) => return Err(e.to_string().into()),
+        Ok(Ok(_)) => {}
+    }
+    let conn = connecting.await.map_err(|e| e.to_string())?;
     let (mut send, recv) = conn.open_bi().await.map_err(|e| e.to_string())?;
     let hello = wire::encode_rover(&RoverMessage::Hello(hello)).map_err(|e| e.to_string())?;
     send.write_all(&wire::length_prefixed(&hello)).await.map_err(|e| e.to_string())?;
@@ -313,7 +323,35 @@ async fn dial(
     }
 }
 
-type DialFuture = Pin<Box<dyn Future<Output = Result<Dialed, String>> + Send>>;
+/// Why a dial failed: no answer at all (redial soon), or anything else (back off).
+#[derive(Debug)]
+enum DialError {
+    Unanswered(Duration),
+    Failed(String),
+}
+
+impl From<String> for DialError {
+    fn from(s: String) -> Self {
+        DialError::Failed(s)
+    }
+}
+
+impl From<&str> for DialError {
+    fn from(s: &str) -> Self {
+        DialError::Failed(s.into())
+    }
+}
+
+impl std::fmt::Display for DialError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DialError::Unanswered(d) => write!(f, "no answer from the station within {} ms", d.as_millis()),
+            DialError::Failed(s) => f.write_str(s),
+        }
+    }
+}
+
+type DialFuture = Pin<Box<dyn Future<Output = Result<Dialed, DialError>> + Send>>;
 
 /// A live connection and its tasks.
 struct Live {
@@ -574,7 +612,8 @@ pub async fn run_agent(
         if live.is_none() && connecting.is_none() && session.poll_connect(now) {
             let h = session.on_connected(hello.clone(), now);
             tracing::debug!(station = %config.station, "dialing");
-            connecting = Some(Box::pin(dial(endpoint.clone(), client_cfg.clone(), config.station, config.server_name.clone(), h)));
+            let answer_within = Duration::from_millis(config.session.dial_answer_ms);
+            connecting = Some(Box::pin(dial(endpoint.clone(), client_cfg.clone(), config.station, config.server_name.clone(), h, answer_within)));
         }
         if connecting.is_some() && session.poll_handshake_timeout(now) {
             connecting = None;
@@ -693,7 +732,10 @@ pub async fn run_agent(
                     }
                     Err(e) => {
                         summary.connect_failures += 1;
-                        session.on_link_lost(now);
+                        match e {
+                            DialError::Unanswered(_) => session.on_dial_unanswered(now),
+                            DialError::Failed(_) => session.on_link_lost(now),
+                        }
                         // TLS refusals land here: say why, not at debug where nobody looks.
                         if let Some(suppressed) = connect_log.allow(now) {
                             tracing::warn!(station = %config.station, error = %e, suppressed, "connect failed");
