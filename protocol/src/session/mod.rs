@@ -360,7 +360,7 @@ impl RoverSessionConfig {
         in_range("ping_interval_ms", self.ping_interval_ms, 10, 10_000)?;
         in_range("telemetry_interval_ms", self.telemetry_interval_ms, 10, 60_000)?;
         in_range("handshake_timeout_ms", self.handshake_timeout_ms, 100, 60_000)?;
-        in_range("link_silence_ms", self.link_silence_ms, self.command_timeout_ms, 60_000)?;
+        in_range("link_silence_ms", self.link_silence_ms, 100, 60_000)?;
         in_range("dial_answer_ms", self.dial_answer_ms, 50, self.handshake_timeout_ms)?;
         in_range("reconnect_min_ms", self.reconnect_min_ms, 1, 60_000)?;
         in_range("reconnect_max_ms", self.reconnect_max_ms, self.reconnect_min_ms, 600_000)?;
