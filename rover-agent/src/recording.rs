@@ -327,19 +327,11 @@ impl RecordingWriter {
                 body.len()
             )));
         }
-        self.buf.clear();
-        self.buf.extend_from_slice(&FRAME_MARK);
-        self.buf
-            .extend_from_slice(&(body.len() as u32).to_le_bytes());
-        self.buf
-            .extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
-        self.buf.extend_from_slice(&body);
+        self.write_record(FRAME_MARK, &body)?;
         let io_err = |source| RecordingError::Io {
             path: self.path.display().to_string(),
             err: source,
         };
-        // One write of the whole record: a killed process leaves whole frames plus at most one partial.
-        self.file.write_all(&self.buf).map_err(io_err)?;
         self.frames += 1;
         self.unsynced += 1;
         if self.unsynced >= self.sync.every_frames {
@@ -348,6 +340,17 @@ impl RecordingWriter {
         }
         self.bytes += self.buf.len() as u64;
         Ok(self.buf.len() as u64)
+    }
+
+    /// Writes `mark len crc body` in one `write`: a killed process leaves whole
+    /// records plus at most one partial.
+    fn write_record(&mut self, mark: [u8; 4], body: &[u8]) -> Result<(), RecordingError> {
+        self.buf.clear();
+        self.buf.extend_from_slice(&mark);
+        self.buf.extend_from_slice(&(body.len() as u32).to_le_bytes());
+        self.buf.extend_from_slice(&crc32fast::hash(body).to_le_bytes());
+        self.buf.extend_from_slice(body);
+        self.file.write_all(&self.buf).map_err(|err| RecordingError::Io { path: self.path.display().to_string(), err })
     }
 
     /// Frames written so far.
@@ -364,14 +367,8 @@ impl RecordingWriter {
     pub fn finish(mut self) -> Result<(), RecordingError> {
         let body = bincode::serde::encode_to_vec(EndRecord { frames: self.frames }, bincode_cfg())
             .map_err(|e| RecordingError::Invalid(format!("end record: {e}")))?;
-        self.buf.clear();
-        self.buf.extend_from_slice(&END_MARK);
-        self.buf.extend_from_slice(&(body.len() as u32).to_le_bytes());
-        self.buf.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
-        self.buf.extend_from_slice(&body);
-        let io_err = |source| RecordingError::Io { path: self.path.display().to_string(), err: source };
-        self.file.write_all(&self.buf).map_err(io_err)?;
-        self.file.sync_data().map_err(io_err)
+        self.write_record(END_MARK, &body)?;
+        self.file.sync_data().map_err(|err| RecordingError::Io { path: self.path.display().to_string(), err })
     }
 }
 
@@ -489,11 +486,6 @@ impl RecordingReader {
     /// True once the end record was read: the writer closed the file cleanly.
     pub fn closed(&self) -> bool {
         self.closed
-    }
-
-    /// The file's format version (1 has no end records).
-    pub fn version(&self) -> u16 {
-        self.version
     }
 
     /// The next complete, checksummed frame; `None` at the end of the file or at damage
@@ -696,7 +688,7 @@ pub struct ReplaySource {
     reader: RecordingReader,
     pacing: Pacing,
     /// When the previous frame was due, and its capture time (real-time pacing).
-    start: Option<(Instant, u64)>,
+    prev: Option<(Instant, u64)>,
     ended: bool,
 }
 
@@ -705,7 +697,7 @@ impl ReplaySource {
         Ok(ReplaySource {
             reader: RecordingReader::open(path)?,
             pacing,
-            start: None,
+            prev: None,
             ended: false,
         })
     }
@@ -758,11 +750,11 @@ impl FrameSource for ReplaySource {
             .map_err(|e| input(format!("frame {}: {e}", rec.sequence)))?;
         if self.pacing == Pacing::RealTime {
             let now = Instant::now();
-            let due = match self.start {
+            let due = match self.prev {
                 None => now,
                 Some((prev_due, prev_capture)) => prev_due + replay_gap(prev_capture, rec.capture_us),
             };
-            self.start = Some((due, rec.capture_us));
+            self.prev = Some((due, rec.capture_us));
             if let Some(wait) = due.checked_duration_since(now) {
                 std::thread::sleep(wait);
             }

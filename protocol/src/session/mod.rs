@@ -577,7 +577,7 @@ impl RoverSession {
         // The stop deadlines are timers at the exact instant, not polls: the
         // watchdog (arrival + timeout), the command's own expiry, the camera stall.
         if let Some((c, at)) = &self.active {
-            t = t.min(at + self.command_timeout_us).min(c.expires_rover_us);
+            t = t.min(self.valid_until_us(c, *at));
         }
         if let Some(f) = self.last_frame_at_us {
             let stall_at = f + self.cfg.camera_stall_ms * 1000;
@@ -642,9 +642,20 @@ impl RoverSession {
     /// The connection failed or closed: stop at once and schedule a reconnect.
     pub fn on_link_lost(&mut self, now_us: u64) {
         let delay = self.backoff.next_delay();
-        self.state = RoverLinkState::Disconnected { retry_at_us: now_us + delay };
+        self.disconnect(now_us + delay);
+    }
+
+    /// Drops the connection's command and frame in flight; redial at `retry_at_us`.
+    fn disconnect(&mut self, retry_at_us: u64) {
+        self.state = RoverLinkState::Disconnected { retry_at_us };
         self.active = None;
         self.in_flight = None;
+    }
+
+    /// When the command that arrived at `arrived_us` stops being valid: the
+    /// watchdog deadline or its own expiry, whichever is first.
+    fn valid_until_us(&self, cmd: &SteerCommand, arrived_us: u64) -> u64 {
+        (arrived_us + self.command_timeout_us).min(cmd.expires_rover_us)
     }
 
     /// A dial the station did not answer at all: redial after `reconnect_min_ms`
@@ -652,9 +663,7 @@ impl RoverSession {
     /// us; an unanswered attempt costs it nothing, and redialing finds it as
     /// soon as it (or the radio) is back.
     pub fn on_dial_unanswered(&mut self, now_us: u64) {
-        self.state = RoverLinkState::Disconnected { retry_at_us: now_us + self.cfg.reconnect_min_ms * 1000 };
-        self.active = None;
-        self.in_flight = None;
+        self.disconnect(now_us + self.cfg.reconnect_min_ms * 1000);
     }
 
     /// Something arrived from the station (any message on any carrier).
@@ -761,9 +770,7 @@ impl RoverSession {
     /// command arrives; it also records latency the first time a frame's command applies.
     pub fn drive(&mut self, now_us: u64) -> DriveOutput {
         let stalled = self.last_frame_at_us.is_some_and(|t| now_us.saturating_sub(t) > self.cfg.camera_stall_ms * 1000);
-        let valid = self.active.as_ref().filter(|(c, at)| {
-            now_us < at + self.command_timeout_us && now_us < c.expires_rover_us
-        });
+        let valid = self.active.as_ref().filter(|(c, at)| now_us < self.valid_until_us(c, *at));
         let out = match (stalled, valid) {
             (true, _) => DriveOutput { twist: Twist::STOP, state: DriveState::CameraStall, command_sequence: None, frame_sequence: None, reason: None, valid_until_us: None },
             (false, None) => DriveOutput { twist: Twist::STOP, state: DriveState::WatchdogStop, command_sequence: None, frame_sequence: None, reason: None, valid_until_us: None },
@@ -775,7 +782,7 @@ impl RoverSession {
                     command_sequence: Some(c.sequence),
                     frame_sequence: Some(c.frame_sequence),
                     reason: Some(c.reason),
-                    valid_until_us: Some((at + self.command_timeout_us).min(c.expires_rover_us)),
+                    valid_until_us: Some(self.valid_until_us(c, *at)),
                 }
             }
         };

@@ -5,7 +5,7 @@
 //! backend never delays a stop behind older twists. The stop guarantee:
 //! - dropping the [`DriveThread`] (a normal return, an error return, a panic
 //!   unwinding through the loop, a runtime dropping the loop's future)
-//!   commands a stop and waits for the thread to write it;
+//!   closes the slot and waits for the thread to write its final stop;
 //! - a panic *inside* the backend unwinds through [`StopOnDrop`], which tries
 //!   one last stop on the same backend;
 //! - a panic anywhere else in the process (a tokio task, the source thread)
@@ -55,7 +55,6 @@ struct Slot {
     /// Set by the panic hook: apply a stop, then nothing else. An atomic, so
     /// the hook never takes a lock a panicking thread may hold.
     latched: AtomicBool,
-    clock: Clock,
 }
 
 /// Every live slot, for the panic hook.
@@ -73,7 +72,7 @@ pub fn install_panic_stop() {
 }
 
 /// Latches every live drive thread to stop (what the panic hook does).
-pub fn latch_all() {
+fn latch_all() {
     // try_lock, retried: another thread may be registering a slot (microseconds),
     // and blocking here could deadlock a panic in this very thread.
     for _ in 0..10_000 {
@@ -109,14 +108,18 @@ impl StopOnDrop {
     pub fn name(&self) -> &'static str {
         self.backend.name()
     }
+    /// Commands a stop, stamped with the clock.
+    pub fn stop(&mut self) {
+        let stop = stop_output();
+        if let Err(e) = self.backend.apply_with(stop.twist, (self.now_us)(), &info_of(&stop)) {
+            tracing::error!(backend = self.backend.name(), error = %e, "stop failed");
+        }
+    }
 }
 
 impl Drop for StopOnDrop {
     fn drop(&mut self) {
-        let stop = stop_output();
-        if let Err(e) = self.backend.apply_with(stop.twist, (self.now_us)(), &info_of(&stop)) {
-            tracing::error!(backend = self.backend.name(), error = %e, "final stop failed");
-        }
+        self.stop();
     }
 }
 
@@ -130,7 +133,7 @@ pub struct DriveThread {
 impl DriveThread {
     /// Starts the thread; `clock` stamps the stops it writes by itself.
     pub fn spawn(backend: Box<dyn DriveBackend>, clock: Clock) -> std::io::Result<Self> {
-        let slot = Arc::new(Slot { value: Mutex::new((None, false)), ready: Condvar::new(), latched: AtomicBool::new(false), clock: clock.clone() });
+        let slot = Arc::new(Slot { value: Mutex::new((None, false)), ready: Condvar::new(), latched: AtomicBool::new(false) });
         if let Ok(mut live) = LIVE.lock() {
             live.retain(|w| w.strong_count() > 0);
             live.push(Arc::downgrade(&slot));
@@ -152,24 +155,19 @@ impl DriveThread {
                     }
                     (v.0.take(), v.1)
                 };
-                let item = if s.latched.load(Ordering::SeqCst) {
-                    if latched_applied {
-                        None
-                    } else {
+                if closed {
+                    return; // `drive` drops here: its final stop, after anything still pending.
+                }
+                if s.latched.load(Ordering::SeqCst) {
+                    if !latched_applied {
                         latched_applied = true;
                         tracing::error!(backend = drive.name(), "panic in the agent: drive latched to stop");
-                        Some((stop_output(), (s.clock)()))
+                        drive.stop();
                     }
-                } else {
-                    item
-                };
-                if let Some((out, now)) = item {
+                } else if let Some((out, now)) = item {
                     if let Err(e) = drive.apply(&out, now) {
                         tracing::error!(backend = drive.name(), error = %e, "drive failed");
                     }
-                }
-                if closed {
-                    return; // `drive` drops here: its final stop.
                 }
             }
         })?;
@@ -194,15 +192,13 @@ impl DriveThread {
         self.name
     }
 
-    /// Commands a stop, lets the thread write it and joins it.
+    /// Closes the slot, lets the thread write its final stop and joins it.
     pub fn stop_and_join(mut self) {
         self.finish();
     }
 
     fn finish(&mut self) {
-        let now = (self.slot.clock)();
         if let Ok(mut v) = self.slot.value.lock() {
-            v.0 = Some((stop_output(), now));
             v.1 = true;
         }
         self.slot.ready.notify_all();

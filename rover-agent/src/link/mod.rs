@@ -235,6 +235,19 @@ enum SourceEvent {
     Failed(SourceError),
 }
 
+/// How the run ends when the source thread is gone: its last event says why;
+/// none at all means it panicked.
+fn source_gone(ev: Option<SourceEvent>, summary: &mut RunSummary) -> Result<(), AgentError> {
+    match ev {
+        Some(SourceEvent::Ended) => {
+            summary.source_ended = true;
+            Ok(())
+        }
+        Some(SourceEvent::Failed(e)) => Err(AgentError::Source(e)),
+        None => Err(AgentError::Panicked("the source thread died (panicked)".into())),
+    }
+}
+
 fn spawn_source(
     mut source: Box<dyn FrameSource>,
     clock: MonotonicClock,
@@ -374,6 +387,15 @@ impl Live {
         for t in self.tasks {
             t.abort();
         }
+    }
+}
+
+/// Closes the live connection (the session already counts it lost) and
+/// forgets the frame waiting for it.
+fn drop_live(live: &mut Option<Live>, pending: &mut Option<Arc<Captured>>, why: &str) {
+    *pending = None;
+    if let Some(l) = live.take() {
+        l.close(why);
     }
 }
 
@@ -622,10 +644,7 @@ pub async fn run_agent(
         }
         if live.is_some() && session.poll_link_silence(now) {
             tracing::warn!(silence_ms = config.session.link_silence_ms, "nothing from the station: redialing");
-            pending = None;
-            if let Some(l) = live.take() {
-                l.close("silent");
-            }
+            drop_live(&mut live, &mut pending, "silent");
         }
         if let Some(l) = live.as_mut() {
             if let Some(FrameAction::Reset(seq)) = session.poll_frame_deadline(now) {
@@ -686,11 +705,7 @@ pub async fn run_agent(
             r = frame_rx.changed() => {
                 if r.is_err() {
                     // Source thread gone; its event says why.
-                    match src_ev_rx.recv().await {
-                        Some(SourceEvent::Failed(e)) => result = Err(AgentError::Source(e)),
-                        Some(SourceEvent::Ended) => summary.source_ended = true,
-                        None => result = Err(AgentError::Panicked("the source thread died (panicked)".into())),
-                    }
+                    result = source_gone(src_ev_rx.recv().await, &mut summary);
                     break;
                 }
                 let Some(c) = frame_rx.borrow_and_update().clone() else { continue };
@@ -703,11 +718,7 @@ pub async fn run_agent(
                 pending = if live.is_some() { Some(c) } else { None };
             }
             ev = src_ev_rx.recv() => {
-                match ev {
-                    Some(SourceEvent::Failed(e)) => result = Err(AgentError::Source(e)),
-                    Some(SourceEvent::Ended) => summary.source_ended = true,
-                    None => result = Err(AgentError::Panicked("the source thread died (panicked)".into())),
-                }
+                result = source_gone(ev, &mut summary);
                 break;
             }
             r = dialing => {
@@ -800,10 +811,7 @@ pub async fn run_agent(
                     LinkEvent::Closed(why) => {
                         tracing::warn!(%why, "link lost");
                         session.on_link_lost(now);
-                        pending = None;
-                        if let Some(l) = live.take() {
-                            l.close("lost");
-                        }
+                        drop_live(&mut live, &mut pending, "lost");
                     }
                 }
             }
@@ -812,9 +820,7 @@ pub async fn run_agent(
 
     // Leave the rover stopped whatever ended the run: the stop is written
     // before anything else is torn down.
-    let now = clock.now_us();
-    session.on_link_lost(now);
-    drive_thread.put(session.drive(now), now);
+    session.on_link_lost(clock.now_us());
     let _ = tokio::task::spawn_blocking(move || drive_thread.stop_and_join()).await;
     stop_source.store(true, Ordering::Relaxed);
     if let Some(l) = live.take() {
