@@ -5,6 +5,7 @@
 use std::time::Instant;
 
 use protocol::camera::{deproject, DepthImage, RangeLimits};
+use protocol::config::ConfigError;
 use protocol::depth_codec::{decode_frame_into, decode_points, DepthDecoder};
 use protocol::messages::{CloudFrame, CodecId};
 use serde::{Deserialize, Serialize};
@@ -42,30 +43,33 @@ impl Default for DetectAndPlanConfig {
     }
 }
 
-/// Errors in a [`DetectAndPlanConfig`].
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ConfigError {
-    #[error(transparent)]
-    Pipeline(#[from] PipelineError),
-    #[error(transparent)]
-    Planner(#[from] PlannerParamError),
-    #[error("{0}")]
-    Invalid(String),
+impl From<PipelineError> for ConfigError {
+    fn from(e: PipelineError) -> Self {
+        match e {
+            PipelineError::Param { name, problem } => ConfigError::new(name, problem).within("pipeline"),
+            other => ConfigError::new("pipeline", other.to_string()),
+        }
+    }
+}
+
+impl From<PlannerParamError> for ConfigError {
+    fn from(e: PlannerParamError) -> Self {
+        ConfigError::new(e.name, e.problem).within("planner")
+    }
 }
 
 impl DetectAndPlanConfig {
+    /// Checks every value; keys are relative to the `[processor]` table.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.pipeline.validate()?;
         self.planner.validate()?;
-        if !(1..=16).contains(&self.decimation) {
-            return Err(ConfigError::Invalid(format!("decimation must be 1..=16 (got {})", self.decimation)));
-        }
+        protocol::config::in_range("decimation", self.decimation, 1, 16)?;
         if !(self.range.min_m >= 0.0 && self.range.max_m > self.range.min_m && self.range.max_m.is_finite()) {
-            return Err(ConfigError::Invalid(format!("range {}..{} m is not a valid interval", self.range.min_m, self.range.max_m)));
+            return Err(ConfigError::new("range", format!("{}..{} m is not a valid interval", self.range.min_m, self.range.max_m)));
         }
         if let Some(l) = self.fixed_latency_s {
             if !(l.is_finite() && l >= 0.0) {
-                return Err(ConfigError::Invalid(format!("fixed_latency_s must be >= 0 (got {l})")));
+                return Err(ConfigError::new("fixed_latency_s", format!("must be >= 0 (got {l})")));
             }
         }
         Ok(())
@@ -330,6 +334,6 @@ mod tests {
         assert!(DetectAndPlan::new(c).is_err());
         let mut c = DetectAndPlanConfig::default();
         c.planner.decel_mps2 = -1.0;
-        assert!(matches!(DetectAndPlan::new(c), Err(ConfigError::Planner(_))));
+        assert!(DetectAndPlan::new(c).err().unwrap().key.starts_with("planner."));
     }
 }

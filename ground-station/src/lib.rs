@@ -1,6 +1,6 @@
 //! Ground station: the detection pipeline, the steering planner and the link server.
 
-pub mod cli;
+pub mod config;
 pub mod detect_and_plan;
 pub mod link;
 pub mod pipeline;

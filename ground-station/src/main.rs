@@ -1,7 +1,9 @@
 //! `ground-station`: runs the detection pipeline and serves rovers over QUIC.
+//! The subcommands (`cli/`) belong to this binary; the library returns its own errors.
 
 use clap::{Parser, Subcommand};
-use ground_station::cli;
+
+mod cli;
 
 #[derive(Parser, Debug)]
 #[command(name = "ground-station", version, about = "Obstacle detection and steering for rovers, over QUIC")]
@@ -18,8 +20,6 @@ enum Command {
     Serve(cli::serve::Args),
     /// Create the station's CA and issue rover certificates.
     Pair(cli::pair::Args),
-    /// Run a simulated rover through the real station over QUIC on loopback.
-    Demo(cli::demo::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -28,7 +28,6 @@ fn main() -> std::process::ExitCode {
         Command::Detect(a) => cli::detect::run(a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Pair(a) => cli::pair::run(a),
-        Command::Demo(a) => cli::demo::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -18,6 +18,7 @@
 //!
 //! The erasure code is `reed-solomon-simd` (GF(2^16) Leopard-RS, O(n log n)).
 
+use crate::config::{in_range, ConfigError};
 use reed_solomon_simd::{ReedSolomonDecoder, ReedSolomonEncoder};
 use serde::{Deserialize, Serialize};
 
@@ -75,18 +76,17 @@ impl Default for FecParams {
 }
 
 impl FecParams {
-    pub fn validate(&self) -> Result<(), String> {
-        if self.min_recovery > 1024 {
-            return Err(format!("fec.min_recovery = {} must be at most 1024", self.min_recovery));
-        }
+    /// Checks every value; keys are relative to the `fec` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        in_range("min_recovery", self.min_recovery, 0, 1024)?;
         if !(self.max_recovery_fraction.is_finite() && (0.0..=1.0).contains(&self.max_recovery_fraction)) {
-            return Err(format!("fec.max_recovery_fraction = {} must be in 0..=1", self.max_recovery_fraction));
+            return Err(ConfigError::new("max_recovery_fraction", format!("must be in 0..=1 (got {})", self.max_recovery_fraction)));
         }
         if !(self.target_frame_loss.is_finite() && self.target_frame_loss > 0.0 && self.target_frame_loss < 1.0) {
-            return Err(format!("fec.target_frame_loss = {} must be in (0, 1)", self.target_frame_loss));
+            return Err(ConfigError::new("target_frame_loss", format!("must be in (0, 1) (got {})", self.target_frame_loss)));
         }
         if !(self.loss_floor.is_finite() && (0.0..0.5).contains(&self.loss_floor)) {
-            return Err(format!("fec.loss_floor = {} must be in 0..0.5", self.loss_floor));
+            return Err(ConfigError::new("loss_floor", format!("must be in 0..0.5 (got {})", self.loss_floor)));
         }
         Ok(())
     }
@@ -483,7 +483,7 @@ mod tests {
             FecParams { min_recovery: 5000, ..Default::default() },
         ] {
             let e = bad.validate().unwrap_err();
-            assert!(e.starts_with("fec."), "{e}");
+            assert!(!e.key.is_empty() && e.to_string().starts_with(&e.key), "{e}");
         }
     }
 

@@ -6,6 +6,7 @@
 //! `quinn` wraps `quinn-proto`.
 
 pub mod camera;
+pub mod config;
 pub mod depth_codec;
 pub mod frame_fec;
 pub mod messages;

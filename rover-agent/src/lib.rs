@@ -1,9 +1,11 @@
-//! Rover agent: frame sources, cloud building, recording, drive backends, link client.
+//! Rover agent: frame sources, cloud building, recording, drive backends, the
+//! link client, the checked `rover.toml` and the `run` program. The other
+//! subcommands live in the binary (`src/cli/`).
 
-pub mod cli;
 pub mod cloud;
+pub mod config;
 pub mod drive;
 pub mod link;
 pub mod recording;
-pub mod sim;
+pub mod runner;
 pub mod source;

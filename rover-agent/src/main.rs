@@ -1,7 +1,8 @@
 //! `rover-agent`: captures depth on the rover, streams it to the station, drives.
 
 use clap::{Parser, Subcommand};
-use rover_agent::cli;
+
+mod cli;
 
 #[derive(Parser, Debug)]
 #[command(name = "rover-agent", version, about = "Depth capture, streaming and driving on the rover")]
@@ -13,7 +14,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Connect to the station, stream frames and drive on its commands.
-    Run(cli::run::Args),
+    Run(rover_agent::runner::RunOptions),
     /// Record frames from a source into a crash-safe capture file.
     Record(cli::record::Args),
     /// Summarise a capture file.

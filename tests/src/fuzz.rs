@@ -546,7 +546,7 @@ pub fn targets() -> Vec<Target> {
         },
         Target {
             name: "config-rover",
-            about: "rover_agent::link::load_config (temp file)",
+            about: "rover_agent::config::RoverConfig::parse of a temp file's text",
             bound_formula: "64n + 1 MiB",
             bound: |n, _| 64 * n + MIB,
             seeds_as_is: true,
@@ -556,7 +556,7 @@ pub fn targets() -> Vec<Target> {
         },
         Target {
             name: "config-station",
-            about: "ground_station::link::load_config (temp file) and ServerConfig::from_toml of its [link] text",
+            about: "ground_station::config::StationConfig::parse of a temp file's text, and its [link] text as a ServerConfig",
             bound_formula: "64n + 1 MiB",
             bound: |n, _| 64 * n + MIB,
             seeds_as_is: true,
@@ -1323,13 +1323,17 @@ impl Config {
     }
 
     fn load(&self) -> Outcome {
+        let text = match std::fs::read_to_string(&self.path) {
+            Ok(t) => t,
+            Err(e) => return Outcome::from(Err::<(), _>(e)),
+        };
         if self.rover {
-            return Outcome::from(rover_agent::link::load_config(&self.path));
+            return Outcome::from(rover_agent::config::RoverConfig::parse(&text, &self.path));
         }
-        let mut out = Outcome::from(ground_station::link::load_config(&self.path));
-        // The same [link] table through from_toml (what `ServerConfig` is parsed from).
-        if let Ok(text) = std::fs::read_to_string(&self.path) {
-            if let Err(e) = ground_station::link::ServerConfig::from_toml(&link_table_text(&text), "fuzz") {
+        let mut out = Outcome::from(ground_station::config::StationConfig::parse(&text, &self.path));
+        // The same [link] table on its own (what `ServerConfig` is parsed from).
+        {
+            if let Err(e) = link_io::config_file::parse_toml::<ground_station::link::ServerConfig>(&link_table_text(&text)) {
                 if out.ok {
                     out.ok = false;
                 }

@@ -366,3 +366,19 @@ pub fn recorded_stream(dir: &Path, width: u32, height: u32, frames: u64) -> Box<
     w.finish().expect("finish capture");
     Box::new(rover_agent::source::ReplaySource::open(&path, Pacing::RealTime).expect("open capture"))
 }
+
+/// A binary of another workspace package (`ground-station`, `rover-agent`),
+/// as `cargo test --workspace` builds it: beside this test's `deps/` folder.
+/// Cargo's `CARGO_BIN_EXE_*` only names a package's own binaries, and these
+/// tests run the real programs the user runs.
+pub fn workspace_bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>");
+    let bin = dir.join(name);
+    assert!(
+        bin.exists(),
+        "{} not built: run the workspace's tests (`cargo test --workspace`, as scripts/test.sh does) or `cargo build -p {name}` first",
+        bin.display()
+    );
+    bin
+}

@@ -1,5 +1,6 @@
 //! What `--check-config` refuses and warns about, on both ends (the same
-//! `validate` / `warnings` the binaries call), and through `rover-agent run
+//! `validate` (pure) + `load_identity` (the pairing files) / `warnings` the
+//! checked configs are built from), and through `rover-agent run
 //! --check-config` itself.
 
 use integration_tests::*;
@@ -25,7 +26,7 @@ fn station_configs_that_can_never_work_are_refused() {
     for (what, change, needle) in cases {
         let mut c = station_config(&p);
         change(&mut c);
-        let e = c.validate().err().unwrap_or_else(|| panic!("{what}: accepted")).to_string();
+        let e = c.validate().and_then(|()| c.load_identity().map(drop)).err().unwrap_or_else(|| panic!("{what}: accepted")).to_string();
         assert!(e.contains(needle), "{what}: {e}");
         assert!(e.len() < 400, "{what}: error quotes too much ({} bytes)", e.len());
     }
@@ -60,7 +61,7 @@ fn rover_configs_that_can_never_work_are_refused() {
     for (what, change, needle) in cases {
         let mut c = agent_config(&p, "rover-1", addr);
         change(&mut c);
-        let e = c.validate().err().unwrap_or_else(|| panic!("{what}: accepted")).to_string();
+        let e = c.validate().and_then(|()| c.load_identity().map(drop)).err().unwrap_or_else(|| panic!("{what}: accepted")).to_string();
         assert!(e.contains(needle), "{what}: {e}");
     }
     let mut c = agent_config(&p, "rover-1", addr);

@@ -12,7 +12,8 @@ fn deploy(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn station_toml_shows_the_defaults() {
-    let c = ground_station::link::load_config(&deploy("station.toml")).unwrap();
+    let path = deploy("station.toml");
+    let c = ground_station::config::StationConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap().link;
     assert_eq!(c.transport, TransportParams::default());
     assert_eq!(c.session, StationSessionConfig::default());
     let d = ground_station::link::ServerConfig::new(c.tls.clone());
@@ -23,7 +24,8 @@ fn station_toml_shows_the_defaults() {
 
 #[test]
 fn rover_toml_shows_the_defaults() {
-    let c = rover_agent::link::load_config(&deploy("rover.toml")).unwrap();
+    let path = deploy("rover.toml");
+    let c = rover_agent::config::RoverConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap().link;
     assert_eq!(c.transport, TransportParams::default());
     assert_eq!(c.session, RoverSessionConfig::default());
     let d = rover_agent::link::AgentConfig::new(&c.rover_id, c.station, c.tls.clone());

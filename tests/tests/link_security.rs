@@ -77,7 +77,7 @@ fn station_from_another_ca_is_refused() {
         sc.tls.ca_cert = ours.station.ca_cert.clone();
         let e = Server::start(sc.clone(), decode_factory(Duration::ZERO)).await.err().expect("station with another CA's certificate started");
         assert!(e.to_string().contains("not issued by this CA"), "{e}");
-        let qcfg = protocol::session::quic::server_config(rover_agent::link::edge::read_pem_files(&sc.tls).unwrap(), &Default::default()).unwrap();
+        let qcfg = protocol::session::quic::server_config(link_io::pem::read_pem_files(&sc.tls).unwrap(), &Default::default()).unwrap();
         let impostor = quinn::Endpoint::server(qcfg, "127.0.0.1:0".parse().unwrap()).unwrap();
         let addr = impostor.local_addr().unwrap();
         let accepted = tokio::spawn(async move {
@@ -112,7 +112,7 @@ fn hello_must_match_the_certificate() {
             let (_ep, conn) = paired_connection(server.local_addr(), &a.rover).await.expect("TLS with a paired certificate");
             let (mut send, recv) = conn.open_bi().await.unwrap();
             send.write_all(&hello_record(claim.into())).await.unwrap();
-            let mut control = rover_agent::link::edge::RecordStream::new(recv);
+            let mut control = link_io::control::RecordStream::new(recv);
             let rec = tokio::time::timeout(Duration::from_secs(3), control.next_record()).await.expect("a reply").expect("a record");
             let reply = match protocol::wire::decode_station(&rec).unwrap() {
                 protocol::messages::StationMessage::HelloReply(r) => r,
@@ -249,7 +249,7 @@ fn oversized_rover_id_is_refused_and_frees_its_slot() {
 /// A QUIC connection to the station with a paired identity (the TLS handshake
 /// succeeds; what the peer then says is up to the test).
 async fn paired_connection(addr: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles) -> Result<(quinn::Endpoint, quinn::Connection), quinn::ConnectionError> {
-    let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(files).unwrap(), &Default::default()).unwrap();
+    let ccfg = protocol::session::quic::client_config(link_io::pem::read_pem_files(files).unwrap(), &Default::default()).unwrap();
     let ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
     let conn = ep.connect_with(ccfg, addr, "station").unwrap().await?;
     Ok((ep, conn))
@@ -338,7 +338,7 @@ async fn hostile_client(addr: std::net::SocketAddr, files: &protocol::session::q
 /// sans-IO client) at `rate` per second from one UDP socket, and never
 /// answers anything: silent half-open handshakes. Returns how many it sent.
 fn half_open_flood(target: std::net::SocketAddr, files: &protocol::session::quic::TlsFiles, rate: u32, until: std::time::Instant) -> u64 {
-    let ccfg = protocol::session::quic::client_config(rover_agent::link::edge::read_pem_files(files).unwrap(), &Default::default()).unwrap();
+    let ccfg = protocol::session::quic::client_config(link_io::pem::read_pem_files(files).unwrap(), &Default::default()).unwrap();
     let mut ep = quinn_proto::Endpoint::new(Default::default(), None, false, None);
     let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let local = sock.local_addr().unwrap();

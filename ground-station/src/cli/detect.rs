@@ -5,9 +5,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use serde_json::json;
 
-use crate::pipeline::euclidean_clusters::NeighbourSearch;
-use crate::pipeline::pass_through::{Axis, PassThroughParams};
-use crate::pipeline::{Detection, Pipeline, PipelineParams, StageTimes};
+use ground_station::pipeline::euclidean_clusters::NeighbourSearch;
+use ground_station::pipeline::pass_through::{Axis, PassThroughParams};
+use ground_station::pipeline::{Detection, Pipeline, PipelineParams, StageTimes};
 use protocol::pcd;
 
 /// Arguments of `ground-station detect`. Unset options keep the values of

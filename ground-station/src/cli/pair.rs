@@ -27,7 +27,7 @@ pub struct Args {
 
 /// Runs `ground-station pair`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let p = crate::link::pairing::pair_with(&args.out, &args.server_name, &args.rover_id, args.reissue_station)
+    let p = ground_station::link::pairing::pair_with(&args.out, &args.server_name, &args.rover_id, args.reissue_station)
         .with_context(|| format!("pairing rover {:?} in {}", args.rover_id, args.out.display()))?;
     println!("station CA:          {}", p.station.ca_cert.display());
     println!("station certificate: {} (key {})", p.station.cert.display(), p.station.key.display());

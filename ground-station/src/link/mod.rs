@@ -17,19 +17,19 @@ pub mod pairing;
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use protocol::messages::{CloudFrame, Hello, HelloReply, RoverMessage, StationMessage, Telemetry};
 use protocol::session::pki::Role;
-use protocol::session::quic::{TlsFiles, TransportParams};
+use protocol::config::{in_range, ConfigError};
+use protocol::session::quic::{Identity, TlsFiles, TransportParams};
 // The link I/O edge both ends share (PEM files, the clock, the control-stream tasks).
-use rover_agent::link::edge::{
-    bind_endpoint, load_checked_identity, read_pem_files, send_datagram_or_control, spawn_control_writer, spawn_record_reader, LogLimiter, MonotonicClock,
-    Record, RecordStream, StreamEnd,
-};
+use link_io::control::{send_datagram_or_control, spawn_control_writer, spawn_record_reader, Record, RecordStream, StreamEnd};
+use link_io::endpoint::bind_endpoint;
+use link_io::pem::load_checked_identity;
+use link_io::{LogLimiter, MonotonicClock};
 use protocol::frame_fec::FrameAssembler;
 use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
 use protocol::wire;
@@ -43,7 +43,7 @@ use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     #[error("config: {0}")]
-    Config(String),
+    Config(#[from] ConfigError),
     // The inner error says "tls: …" itself.
     #[error(transparent)]
     Tls(#[from] protocol::session::quic::QuicConfigError),
@@ -120,48 +120,38 @@ impl ServerConfig {
         }
     }
 
-    /// Checks every value, including that the TLS files load.
-    pub fn validate(&self) -> Result<(), LinkError> {
+    /// Checks every value (pure: the pairing files are read by
+    /// [`load_identity`](Self::load_identity)); keys are relative to `[link]`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         // It travels in every HelloReply (and into rovers' logs): a short printable name.
         if self.station_id.is_empty() || self.station_id.chars().count() > 64 || self.station_id.chars().any(char::is_control) {
-            return Err(LinkError::Config(format!(
-                "station_id must be 1..=64 printable characters (got {} characters)",
-                self.station_id.chars().count()
-            )));
+            return Err(ConfigError::new(
+                "station_id",
+                format!("must be 1..=64 printable characters (got {} characters)", self.station_id.chars().count()),
+            ));
         }
-        if !(1..=1024).contains(&self.max_rovers) {
-            return Err(LinkError::Config(format!("max_rovers = {} must be in 1..=1024", self.max_rovers)));
-        }
-        if !(100..=60_000).contains(&self.handshake_timeout_ms) {
-            return Err(LinkError::Config("handshake_timeout_ms must be in 100..=60000".into()));
-        }
-        if !(1..=4096).contains(&self.max_handshakes) {
-            return Err(LinkError::Config(format!("max_handshakes = {} must be in 1..=4096", self.max_handshakes)));
-        }
+        in_range("max_rovers", self.max_rovers, 1, 1024)?;
+        in_range("handshake_timeout_ms", self.handshake_timeout_ms, 100, 60_000)?;
+        in_range("max_handshakes", self.max_handshakes, 1, 4096)?;
         if self.handshake_retry_above > self.max_handshakes {
-            return Err(LinkError::Config(format!(
-                "handshake_retry_above = {} must be at most max_handshakes = {}",
-                self.handshake_retry_above, self.max_handshakes
-            )));
+            return Err(ConfigError::new(
+                "handshake_retry_above",
+                format!("must be at most max_handshakes = {} (got {})", self.max_handshakes, self.handshake_retry_above),
+            ));
         }
-        self.transport.validate()?;
-        self.session.validate().map_err(|e| LinkError::Config(format!("session: {e}")))?;
-        load_checked_identity(&self.tls, Role::Station { server_name: None })?;
+        self.transport.validate().map_err(|e| e.within("transport"))?;
+        self.session.validate().map_err(|e| ConfigError::new("", e.to_string()).within("session"))?;
         Ok(())
     }
 
-    /// Valid but unsafe values and certificates close to expiry, in words.
-    pub fn warnings(&self) -> Vec<String> {
-        let mut w: Vec<String> = self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect();
-        if let Ok((_, id)) = load_checked_identity(&self.tls, Role::Station { server_name: None }) {
-            w.extend(id);
-        }
-        w
+    /// Reads the pairing files and checks them for the station's role.
+    pub fn load_identity(&self) -> Result<(Identity, Vec<String>), ConfigError> {
+        load_checked_identity(&self.tls, Role::Station { server_name: None }).map_err(|e| ConfigError::new("tls", e.to_string()))
     }
 
-    /// Parses TOML text (`what` names the source in errors).
-    pub fn from_toml(text: &str, what: &str) -> Result<Self, LinkError> {
-        toml::from_str(text).map_err(|e| LinkError::Config(format!("{what}: {e}")))
+    /// Valid but unsafe values, in words, each naming its key (within `[link]`).
+    pub fn warnings(&self) -> Vec<String> {
+        self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect()
     }
 }
 
@@ -249,10 +239,15 @@ struct Shared {
 }
 
 impl Server {
-    /// Validates the config, binds and starts accepting rovers.
+    /// Validates the config, loads the pairing identity, binds and starts accepting rovers.
     pub async fn start(config: ServerConfig, factory: ProcessorFactory) -> Result<Server, LinkError> {
         config.validate()?;
-        let id = read_pem_files(&config.tls)?;
+        let (id, _) = config.load_identity()?;
+        Server::start_with(config, id, factory).await
+    }
+
+    /// [`start`](Self::start) for a config already checked (`StationConfig::load`).
+    pub async fn start_with(config: ServerConfig, id: Identity, factory: ProcessorFactory) -> Result<Server, LinkError> {
         let ecfg = protocol::session::quic::station_endpoint_config(&id.key);
         let qcfg = protocol::session::quic::server_config(id, &config.transport)?;
         let endpoint = bind_endpoint(config.listen, Some(qcfg), Some(ecfg), config.transport.udp_buffer_kib as usize * 1024)
@@ -748,22 +743,4 @@ fn malformed(session: &mut StationSession, shared: &Shared, rover_id: &str, deta
     tracing::debug!(rover = %rover_id, %detail, "malformed message");
     let _ = shared.events.send(ServerEvent::Malformed { rover_id: rover_id.to_string(), detail });
     session.on_malformed(now)
-}
-
-/// Reads the `[link]` table of a `station.toml` as a [`ServerConfig`]; other
-/// tables (pipeline, planner) belong to their own modules. Relative TLS paths
-/// are taken relative to the config file's directory.
-pub fn load_config(path: &Path) -> Result<ServerConfig, LinkError> {
-    let err = |e: String| LinkError::Config(format!("{}: {e}", path.display()));
-    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-    let table: toml::Table = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
-    let link = table.get("link").cloned().ok_or_else(|| err("no [link] table".into()))?;
-    let mut cfg: ServerConfig = link.try_into().map_err(|e: toml::de::Error| err(format!("[link]: {e}")))?;
-    let base = path.parent().unwrap_or(Path::new("."));
-    for p in [&mut cfg.tls.ca_cert, &mut cfg.tls.cert, &mut cfg.tls.key] {
-        if p.is_relative() {
-            *p = base.join(&*p);
-        }
-    }
-    Ok(cfg)
 }

@@ -197,7 +197,7 @@ mod tests {
         let b = pair(dir.path(), "station", "rover-2").unwrap();
         assert_eq!(ca1, std::fs::read_to_string(&b.station.ca_cert).unwrap(), "CA re-created");
         for f in [&a.rover, &b.rover, &a.station] {
-            rover_agent::link::edge::read_pem_files(f).unwrap();
+            link_io::pem::read_pem_files(f).unwrap();
         }
         assert!(b.rover.cert.ends_with("rovers/rover-2/rover.pem"));
     }
@@ -214,7 +214,7 @@ mod tests {
         assert!(!dir.path().join("rovers/rover-2").exists(), "rover issued despite the refusal");
         let b = pair_with(dir.path(), "base-1", "rover-2", true).unwrap();
         assert_ne!(std::fs::read(&b.station.cert).unwrap(), before);
-        let id = rover_agent::link::edge::read_pem_files(&b.station).unwrap();
+        let id = link_io::pem::read_pem_files(&b.station).unwrap();
         id.check(protocol::session::pki::Role::Station { server_name: Some("base-1") }, rustls::pki_types::UnixTime::now()).unwrap();
         // The same name again is fine and keeps the certificate.
         let after = std::fs::read(&b.station.cert).unwrap();

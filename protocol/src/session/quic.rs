@@ -8,6 +8,7 @@
 //! a `quinn::Endpoint`. It is here so both ends use one copy of the ALPN, the
 //! PEM parsing and the transport settings.
 
+use crate::config::{in_range, ConfigError};
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -109,38 +110,27 @@ impl Default for TransportParams {
 }
 
 impl TransportParams {
-    pub fn validate(&self) -> Result<(), QuicConfigError> {
-        let bad = |m: String| Err(QuicConfigError::Invalid(m));
-        if !(100..=60_000).contains(&self.idle_timeout_ms) {
-            return bad(format!("idle_timeout_ms = {} must be in 100..=60000", self.idle_timeout_ms));
-        }
+    /// Checks every value; keys are relative to the `transport` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        in_range("idle_timeout_ms", self.idle_timeout_ms, 100, 60_000)?;
         if self.keep_alive_ms == 0 || self.keep_alive_ms * 2 > self.idle_timeout_ms {
-            return bad(format!("keep_alive_ms = {} must be > 0 and at most half of idle_timeout_ms", self.keep_alive_ms));
+            return Err(ConfigError::new("keep_alive_ms", format!("must be > 0 and at most half of idle_timeout_ms (got {})", self.keep_alive_ms)));
         }
         if !(self.loss_tolerance.is_finite() && (0.0..=0.5).contains(&self.loss_tolerance)) {
-            return bad(format!("loss_tolerance = {} must be in 0..=0.5", self.loss_tolerance));
+            return Err(ConfigError::new("loss_tolerance", format!("must be in 0..=0.5 (got {})", self.loss_tolerance)));
         }
-        if !(1..=64).contains(&self.max_frame_streams) {
-            return bad("max_frame_streams must be in 1..=64".into());
-        }
-        if !(64..=262_144).contains(&self.stream_window_kib) || !(64..=262_144).contains(&self.send_window_kib) {
-            return bad("stream_window_kib and send_window_kib must be in 64..=262144".into());
-        }
-        if !(16..=16_384).contains(&self.datagram_send_buffer_kib) {
-            return bad(format!("datagram_send_buffer_kib = {} must be in 16..=16384", self.datagram_send_buffer_kib));
-        }
-        if !(64..=262_144).contains(&self.udp_buffer_kib) {
-            return bad(format!("udp_buffer_kib = {} must be in 64..=262144", self.udp_buffer_kib));
-        }
-        if !(1..=5000).contains(&self.initial_rtt_ms) {
-            return bad("initial_rtt_ms must be in 1..=5000".into());
-        }
+        in_range("max_frame_streams", self.max_frame_streams, 1, 64)?;
+        in_range("stream_window_kib", self.stream_window_kib, 64, 262_144)?;
+        in_range("send_window_kib", self.send_window_kib, 64, 262_144)?;
+        in_range("datagram_send_buffer_kib", self.datagram_send_buffer_kib, 16, 16_384)?;
+        in_range("udp_buffer_kib", self.udp_buffer_kib, 64, 262_144)?;
+        in_range("initial_rtt_ms", self.initial_rtt_ms, 1, 5000)?;
         Ok(())
     }
 
     /// The quinn transport config these settings describe.
     pub fn to_quinn(&self) -> Result<quinn_proto::TransportConfig, QuicConfigError> {
-        self.validate()?;
+        self.validate().map_err(|e| QuicConfigError::Invalid(e.to_string()))?;
         let mut t = quinn_proto::TransportConfig::default();
         let idle = quinn_proto::IdleTimeout::try_from(Duration::from_millis(self.idle_timeout_ms))
             .map_err(|e| QuicConfigError::Invalid(format!("idle_timeout_ms: {e}")))?;
@@ -225,6 +215,19 @@ pub struct Identity {
     pub roots: rustls::RootCertStore,
     /// The CA certificates `roots` was built from (for [`Identity::check`]).
     pub ca_certs: Vec<CertificateDer<'static>>,
+}
+
+impl Clone for Identity {
+    fn clone(&self) -> Self {
+        Identity { chain: self.chain.clone(), key: self.key.clone_key(), roots: self.roots.clone(), ca_certs: self.ca_certs.clone() }
+    }
+}
+
+impl std::fmt::Debug for Identity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never the private key.
+        f.debug_struct("Identity").field("chain", &self.chain.len()).field("ca_certs", &self.ca_certs.len()).finish_non_exhaustive()
+    }
 }
 
 impl Identity {
@@ -329,10 +332,10 @@ mod tests {
         TransportParams::default().to_quinn().unwrap();
         let mut t = TransportParams::default();
         t.keep_alive_ms = 5000;
-        assert!(matches!(t.validate(), Err(QuicConfigError::Invalid(m)) if m.contains("keep_alive_ms")));
+        assert_eq!(t.validate().unwrap_err().key, "keep_alive_ms");
         for bad in [-0.1, 0.6, f64::NAN] {
             let t = TransportParams { loss_tolerance: bad, ..Default::default() };
-            assert!(matches!(t.validate(), Err(QuicConfigError::Invalid(m)) if m.contains("loss_tolerance")));
+            assert_eq!(t.validate().unwrap_err().key, "loss_tolerance");
         }
         TransportParams { loss_tolerance: 0.0, congestion: Congestion::Cubic, ..Default::default() }.to_quinn().unwrap();
     }

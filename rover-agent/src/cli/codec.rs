@@ -118,7 +118,7 @@ pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
 pub fn load_frame(path: &Path, size: Option<&str>) -> anyhow::Result<DepthImage> {
     let name = path.to_string_lossy();
     if name.ends_with(".pcd") {
-        let src = crate::source::pcd::PcdFrame::read(path)?;
+        let src = rover_agent::source::pcd::PcdFrame::read(path)?;
         return Ok(src.depth);
     }
     let size = size

@@ -14,7 +14,7 @@ pub struct Args {
 
 /// Runs `rover-agent info`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let s = crate::recording::summarize(&args.file)?;
+    let s = rover_agent::recording::summarize(&args.file)?;
     if args.json {
         println!("{}", serde_json::to_string(&s)?);
         return Ok(());

@@ -6,8 +6,8 @@ use std::time::Instant;
 use anyhow::Context;
 use protocol::messages::CodecId;
 
-use crate::recording::{RecordingWriter, SyncPolicy};
-use crate::source::{FrameSource, Pacing, SourceError};
+use rover_agent::recording::{RecordingWriter, SyncPolicy};
+use rover_agent::source::{FrameSource, Pacing, SourceError};
 
 /// Arguments of `rover-agent record`.
 #[derive(clap::Args, Debug)]
@@ -47,25 +47,25 @@ pub fn open_source(spec: &str, fps: f32, pacing: Pacing) -> anyhow::Result<Box<d
                 Some(s) => super::codec::parse_size(s)?,
                 None => (848, 480),
             };
-            let p = crate::source::synthetic::SyntheticParams { width, height, fps, pacing, ..Default::default() };
-            Box::new(crate::source::synthetic::SyntheticSource::new(p)?)
+            let p = rover_agent::source::synthetic::SyntheticParams { width, height, fps, pacing, ..Default::default() };
+            Box::new(rover_agent::source::synthetic::SyntheticSource::new(p)?)
         }
         "pcd" => {
             let path = arg.context("pcd source needs a path: pcd:PATH")?;
-            Box::new(crate::source::pcd::PcdSequence::open(path.as_ref(), Default::default(), fps, pacing)?)
+            Box::new(rover_agent::source::pcd::PcdSequence::open(path.as_ref(), Default::default(), fps, pacing)?)
         }
         "replay" => {
             let path = arg.context("replay source needs a file: replay:FILE")?;
-            Box::new(crate::source::ReplaySource::open(path.as_ref(), pacing)?)
+            Box::new(rover_agent::source::ReplaySource::open(path.as_ref(), pacing)?)
         }
         #[cfg(feature = "realsense")]
         "realsense" => {
-            let mut p = crate::source::realsense::RealsenseParams::default();
+            let mut p = rover_agent::source::realsense::RealsenseParams::default();
             if let Some(file) = arg {
                 p.playback_file = Some(file.into());
                 p.real_time = pacing == Pacing::RealTime;
             }
-            Box::new(crate::source::realsense::RealsenseSource::open(p)?)
+            Box::new(rover_agent::source::realsense::RealsenseSource::open(p)?)
         }
         #[cfg(not(feature = "realsense"))]
         "realsense" => anyhow::bail!("source {spec:?}: this build has no realsense support (build with --features realsense)"),

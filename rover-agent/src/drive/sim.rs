@@ -3,7 +3,7 @@
 use protocol::messages::Twist;
 
 use super::{ApplyInfo, DriveBackend, DriveError};
-use crate::sim::SimHandle;
+use rover_sim::SimHandle;
 
 /// Drive backend over a shared simulation (pair it with `source::sim::SimCamera`).
 pub struct SimDrive {
@@ -38,8 +38,8 @@ impl DriveBackend for SimDrive {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::world::World;
-    use crate::sim::{SharedSim, Sim, SimConfig};
+    use rover_sim::world::World;
+    use rover_sim::{SharedSim, Sim, SimConfig};
 
     #[test]
     fn applies_reach_the_sim_and_bad_twists_are_refused() {

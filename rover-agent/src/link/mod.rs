@@ -23,7 +23,6 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::path::Path;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -36,22 +35,22 @@ use protocol::messages::{
 };
 use protocol::session::quic::{TlsFiles, TransportParams};
 use protocol::session::{answer_ping, CommandReject, DriveOutput, FrameAction, RoverSession, RoverSessionConfig};
+use protocol::config::ConfigError;
 use protocol::wire;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::drive::thread::DriveThread;
 use crate::drive::DriveBackend;
-use edge::{MonotonicClock, Record, RecordStream, StreamEnd};
+use link_io::control::{self, Record, RecordStream, StreamEnd};
+use link_io::MonotonicClock;
 use crate::source::{Frame, FrameSource, SourceError};
-
-pub mod edge;
 
 /// Errors that end [`run_agent`] (link failures never do: it reconnects).
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
     #[error("config: {0}")]
-    Config(String),
+    Config(#[from] ConfigError),
     // The inner error says "tls: …" itself.
     #[error(transparent)]
     Tls(#[from] protocol::session::quic::QuicConfigError),
@@ -145,57 +144,35 @@ impl AgentConfig {
         }
     }
 
-    /// Checks every value, including that the TLS files load.
-    pub fn validate(&self) -> Result<(), AgentError> {
+    /// Checks every value (pure: the pairing files are read by
+    /// [`load_identity`](Self::load_identity)); keys are relative to `[link]`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if let Err(e) = protocol::messages::check_name(&self.rover_id) {
-            return Err(AgentError::Config(format!("rover_id {:?}: {e}", self.rover_id)));
+            return Err(ConfigError::new("rover_id", format!("{:?}: {e}", self.rover_id)));
         }
         if rustls::pki_types::ServerName::try_from(self.server_name.as_str()).is_err() {
-            return Err(AgentError::Config(format!("server_name {:?} is not a DNS name", self.server_name)));
+            return Err(ConfigError::new("server_name", format!("{:?} is not a DNS name", self.server_name)));
         }
         if self.codecs.is_empty() {
-            return Err(AgentError::Config("codecs must not be empty".into()));
+            return Err(ConfigError::new("codecs", "must not be empty"));
         }
         if self.codecs.contains(&CodecId::QuantizedPoints) {
-            return Err(AgentError::Config("codecs: quantized-points is for unorganized clouds, not depth frames".into()));
+            return Err(ConfigError::new("codecs", "quantized-points is for unorganized clouds, not depth frames"));
         }
-        if !(5..=100).contains(&self.drive_interval_ms) {
-            return Err(AgentError::Config("drive_interval_ms must be in 5..=100".into()));
-        }
+        protocol::config::in_range("drive_interval_ms", self.drive_interval_ms, 5, 100)?;
         if self.station.port() == 0 || self.station.ip().is_unspecified() {
-            return Err(AgentError::Config(format!("station = \"{}\": not an address a station can listen on (port 0 or an unspecified IP)", self.station)));
+            return Err(ConfigError::new("station", format!("\"{}\": not an address a station can listen on (port 0 or an unspecified IP)", self.station)));
         }
-        self.fec.validate().map_err(AgentError::Config)?;
-        self.transport.validate()?;
-        self.session.validate().map_err(|e| AgentError::Config(format!("session: {e}")))?;
-        edge::load_checked_identity(&self.tls, protocol::session::pki::Role::Rover { rover_id: &self.rover_id })?;
+        self.fec.validate().map_err(|e| e.within("fec"))?;
+        self.transport.validate().map_err(|e| e.within("transport"))?;
+        self.session.validate().map_err(|e| ConfigError::new("", e.to_string()).within("session"))?;
         Ok(())
     }
 
-    /// Valid but unsafe values and certificates close to expiry, in words.
+    /// Valid but unsafe values, in words, each naming its key (within `[link]`).
     pub fn warnings(&self) -> Vec<String> {
-        let mut w: Vec<String> = self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect();
-        if let Ok((_, id)) = edge::load_checked_identity(&self.tls, protocol::session::pki::Role::Rover { rover_id: &self.rover_id }) {
-            w.extend(id);
-        }
-        w
+        self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect()
     }
-}
-
-/// Reads the `[link]` table of a rover.toml; relative TLS paths are resolved
-/// against the file's directory. Other tables are left to their owners.
-pub fn load_config(path: &Path) -> Result<AgentConfig, AgentError> {
-    let text = std::fs::read_to_string(path).map_err(|e| AgentError::Config(format!("{}: {e}", path.display())))?;
-    let table: toml::Table = toml::from_str(&text).map_err(|e| AgentError::Config(format!("{}: {e}", path.display())))?;
-    let link = table.get("link").cloned().ok_or_else(|| AgentError::Config(format!("{}: no [link] table", path.display())))?;
-    let mut cfg: AgentConfig = link.try_into().map_err(|e| AgentError::Config(format!("{}: [link]: {e}", path.display())))?;
-    let base = path.parent().unwrap_or(Path::new("."));
-    for p in [&mut cfg.tls.ca_cert, &mut cfg.tls.cert, &mut cfg.tls.key] {
-        if p.is_relative() {
-            *p = base.join(&*p);
-        }
-    }
-    Ok(cfg)
 }
 
 /// What happened during [`run_agent`].
@@ -380,7 +357,7 @@ struct Live {
 impl Live {
     fn send(&self, msg: &RoverMessage, prefer_datagram: bool) {
         let Ok(bytes) = wire::encode_rover(msg) else { return };
-        edge::send_datagram_or_control(&self.conn, &self.ctl_tx, bytes, prefer_datagram);
+        control::send_datagram_or_control(&self.conn, &self.ctl_tx, bytes, prefer_datagram);
     }
     fn close(self, why: &str) {
         self.conn.close(0u32.into(), why.as_bytes());
@@ -401,8 +378,8 @@ fn drop_live(live: &mut Option<Live>, pending: &mut Option<Arc<Captured>>, why: 
 
 fn start_live(d: Dialed, generation: u64, codec: CodecId, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) -> Live {
     let Dialed { conn, send, control, .. } = d;
-    let (ctl_tx, writer) = edge::spawn_control_writer(send);
-    let reader_task = edge::spawn_record_reader(control, wire::decode_station, ev_tx.clone(), move |r| {
+    let (ctl_tx, writer) = control::spawn_control_writer(send);
+    let reader_task = control::spawn_record_reader(control, wire::decode_station, ev_tx.clone(), move |r| {
         let ev = match r {
             Record::Message(m) => LinkEvent::Station(m),
             Record::Malformed(e) => LinkEvent::Malformed(format!("control stream: {e}")),
@@ -573,7 +550,7 @@ fn client_endpoint(station: SocketAddr, buffer_bytes: usize) -> Result<quinn::En
     }
     .parse()
     .expect("literal");
-    edge::bind_endpoint(bind, None, None, buffer_bytes).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
+    link_io::endpoint::bind_endpoint(bind, None, None, buffer_bytes).map_err(|e| AgentError::Endpoint(format!("bind {bind}: {e}")))
 }
 
 /// Runs the agent until `shutdown` completes, the source ends, or the source
@@ -586,12 +563,25 @@ pub async fn run_agent(
     shutdown: impl Future<Output = ()>,
 ) -> Result<RunSummary, AgentError> {
     config.validate()?;
-    let client_cfg = protocol::session::quic::client_config(edge::read_pem_files(&config.tls)?, &config.transport)?;
+    let (identity, _) = config.load_identity()?;
+    run_agent_with(config, identity, source, drive, shutdown).await
+}
+
+/// [`run_agent`] for a config already checked, with its pairing identity
+/// loaded (`RoverConfig::load`): nothing is read or validated again.
+pub async fn run_agent_with(
+    config: AgentConfig,
+    identity: protocol::session::quic::Identity,
+    source: Box<dyn FrameSource>,
+    drive: Box<dyn DriveBackend>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<RunSummary, AgentError> {
+    let client_cfg = protocol::session::quic::client_config(identity, &config.transport)?;
     let endpoint = client_endpoint(config.station, config.transport.udp_buffer_kib as usize * 1024)?;
     let clock = MonotonicClock::new();
     let info = source.info();
     let mut session = RoverSession::new(config.session.clone(), info.fps.unwrap_or(30.0), clock.now_us())
-        .map_err(|e| AgentError::Config(format!("session: {e}")))?;
+        .map_err(|e| AgentError::Config(ConfigError::new("", e.to_string()).within("session")))?;
     let hello = Hello {
         protocol_version: PROTOCOL_VERSION,
         rover_id: config.rover_id.clone(),
@@ -625,8 +615,8 @@ pub async fn run_agent(
     let drive_interval_us = config.drive_interval_ms * 1000;
     let mut result: Result<(), AgentError> = Ok(());
     // Why the rover does not drive, at warn, but not once per datagram.
-    let mut reject_log = edge::LogLimiter::new(2_000_000);
-    let mut connect_log = edge::LogLimiter::new(5_000_000);
+    let mut reject_log = link_io::LogLimiter::new(2_000_000);
+    let mut connect_log = link_io::LogLimiter::new(5_000_000);
     tokio::pin!(shutdown);
 
     loop {

@@ -55,6 +55,7 @@ pub trait FrameSource: Send {
 pub mod pcd;
 #[cfg(feature = "realsense")]
 pub mod realsense;
+#[cfg(feature = "sim")]
 pub mod sim;
 pub mod synthetic;
 

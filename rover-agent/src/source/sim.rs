@@ -1,5 +1,5 @@
 //! The simulator's virtual D435 as a [`FrameSource`]: each frame steps the
-//! shared [`Sim`](crate::sim::Sim) (see `crate::sim` for lock-step timing)
+//! shared [`Sim`](rover_sim::Sim) (see `rover_sim` for lock-step timing)
 //! and renders the camera from the rover's new pose, with odometry.
 
 use std::time::{Duration, Instant};
@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use protocol::camera::DepthImage;
 
 use super::{Frame, FrameSource, SourceError, SourceInfo};
-use crate::sim::SimHandle;
+use rover_sim::SimHandle;
 
 /// Virtual camera over a shared simulation.
 pub struct SimCamera {
@@ -86,8 +86,8 @@ impl FrameSource for SimCamera {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{SharedSim, Sim, SimCameraConfig, SimConfig, SimTiming};
-    use crate::sim::world::World;
+    use rover_sim::{SharedSim, Sim, SimCameraConfig, SimConfig, SimTiming};
+    use rover_sim::world::World;
     use protocol::messages::Twist;
 
     #[test]

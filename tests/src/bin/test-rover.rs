@@ -1,5 +1,5 @@
 //! The rover agent as a process for the signal, panic and stop-latency tests:
-//! exactly `rover-agent run` (the same `rover_agent::cli::run`, with its
+//! exactly `rover-agent run` (the same `rover_agent::runner`, with its
 //! signal handlers and panic hook), plus one fault to inject for tests.
 //! Usage: `test-rover [rover-agent run options]`.
 //!
@@ -13,7 +13,7 @@ use clap::Parser;
 #[command(name = "test-rover")]
 struct Cli {
     #[command(flatten)]
-    run: rover_agent::cli::run::Args,
+    run: rover_agent::runner::RunOptions,
 }
 
 fn main() -> std::process::ExitCode {
@@ -26,7 +26,14 @@ fn main() -> std::process::ExitCode {
             panic!("test-rover: injected panic ({} appeared)", trigger.display());
         });
     }
-    match rover_agent::cli::run::run(cli.run) {
+    let result = rover_agent::runner::prepare(&cli.run).and_then(|p| {
+        if cli.run.check_config {
+            println!("{}", p.check_report(&cli.run.config));
+            return Ok(());
+        }
+        rover_agent::runner::run(p).map(|_| ())
+    });
+    match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

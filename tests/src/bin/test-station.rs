@@ -7,10 +7,10 @@ use std::io::Write;
 
 fn main() -> anyhow::Result<()> {
     let path = std::env::args().nth(1).ok_or_else(|| anyhow::anyhow!("usage: test-station STATION.toml"))?;
-    let config = ground_station::link::load_config(std::path::Path::new(&path))?;
+    let (config, identity) = ground_station::config::StationConfig::load(std::path::Path::new(&path))?.into_parts();
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async {
-        let server = ground_station::link::Server::start(config, integration_tests::decode_factory(Default::default())).await?;
+        let server = ground_station::link::Server::start_with(config.link, identity, integration_tests::decode_factory(Default::default())).await?;
         println!("listening {}", server.local_addr());
         std::io::stdout().flush()?;
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;

@@ -1,8 +1,13 @@
 //! Closed-loop simulator: worlds, a virtual D435 and rover kinematics.
 //!
+//! Its own crate, depending only on `protocol`: the rover's binary does not
+//! carry it (the agent's sim camera and sim drive are thin adapters behind its
+//! `sim` feature), and the demo and the tests use it directly.
+//!
 //! [`Sim`] holds one world, the rover's state and the virtual camera. The sim
-//! camera (`source::sim::SimCamera`) and the sim drive (`drive::sim::SimDrive`)
-//! share it through a [`SimHandle`] (`Arc` of a mutex and a condvar).
+//! camera (`rover_agent::source::sim::SimCamera`) and the sim drive
+//! (`rover_agent::drive::sim::SimDrive`) share it through a [`SimHandle`]
+//! (`Arc` of a mutex and a condvar).
 //!
 //! # Sim time and determinism
 //!
@@ -463,16 +468,6 @@ impl Sim {
         self.stats.frames += 1;
     }
 
-}
-
-/// A simulation with its camera and drive, sharing one state: what a caller
-/// hands to `link::run_agent` (the handle is for watching or ending the run).
-pub fn open(
-    world: World,
-    cfg: SimConfig,
-) -> Result<(SimHandle, crate::source::sim::SimCamera, crate::drive::sim::SimDrive), SimError> {
-    let h = SharedSim::new(Sim::new(world, cfg)?);
-    Ok((h.clone(), crate::source::sim::SimCamera::new(h.clone()), crate::drive::sim::SimDrive::new(h)))
 }
 
 /// A [`Sim`] shared by the sim camera, the sim drive and whoever watches the run.

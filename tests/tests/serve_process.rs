@@ -18,8 +18,8 @@ use rover_agent::drive::log::{read_log, LogDrive, LogLine};
 use rover_agent::link::{run_agent, AgentConfig};
 use rover_agent::source::synthetic::{SyntheticParams, SyntheticSource};
 use rover_agent::source::Pacing;
+use integration_tests::workspace_bin;
 
-const BIN: &str = env!("CARGO_BIN_EXE_ground-station");
 const STOP_DEADLINE_US: u64 = 250_000 + 100_000;
 
 fn unix_us() -> u64 {
@@ -48,7 +48,7 @@ fn station_toml(dir: &Path, name: &str, listen: &str, extra: &str) -> PathBuf {
 }
 
 fn pair(dir: &Path) {
-    let out = Command::new(BIN).args(["pair", "--rover-id", "rover-1", "--out"]).arg(dir.join("pairing")).output().unwrap();
+    let out = Command::new(workspace_bin("ground-station")).args(["pair", "--rover-id", "rover-1", "--out"]).arg(dir.join("pairing")).output().unwrap();
     assert!(out.status.success(), "pair failed: {}", String::from_utf8_lossy(&out.stderr));
 }
 
@@ -57,20 +57,20 @@ fn check_config_accepts_good_and_names_bad_configs() {
     let dir = tempfile::tempdir().unwrap();
     pair(dir.path());
     let good = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
-    let out = Command::new(BIN).args(["serve", "--check-config", "--config"]).arg(&good).output().unwrap();
+    let out = Command::new(workspace_bin("ground-station")).args(["serve", "--check-config", "--config"]).arg(&good).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 
     // A bad value and an unknown table: refused at start, naming the file.
     for extra in ["[link.session]\ncommand_interval_ms = 500\n", "[planer]\nx = 1\n"] {
         let bad = station_toml(dir.path(), "bad-station.toml", "127.0.0.1:0", extra);
-        let out = Command::new(BIN).args(["serve", "--check-config", "--config"]).arg(&bad).output().unwrap();
+        let out = Command::new(workspace_bin("ground-station")).args(["serve", "--check-config", "--config"]).arg(&bad).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "accepted a bad config: {extra}");
         assert!(err.contains("bad-station.toml"), "error does not name the file: {err}");
     }
     // Missing TLS files are named too.
     std::fs::remove_file(dir.path().join("pairing/station.key")).unwrap();
-    let out = Command::new(BIN).args(["serve", "--check-config", "--config"]).arg(&good).output().unwrap();
+    let out = Command::new(workspace_bin("ground-station")).args(["serve", "--check-config", "--config"]).arg(&good).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("station.key"), "{}", String::from_utf8_lossy(&out.stderr));
 }
@@ -80,7 +80,7 @@ fn served_rover_drives_then_stops_when_the_station_dies() {
     let dir = tempfile::tempdir().unwrap();
     pair(dir.path());
     let config = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
-    let mut station = Command::new(BIN)
+    let mut station = Command::new(workspace_bin("ground-station"))
         .args(["serve", "--config"])
         .arg(&config)
         .env("RUST_LOG", "warn")

@@ -628,7 +628,7 @@ fn intersect(p: &Prim, o: [f32; 3], d: [f32; 3]) -> Option<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::world::World;
+    use crate::world::World;
     use protocol::camera::{deproject, DepthImage, RangeLimits};
 
     fn world(obstacles: &str) -> World {

@@ -440,13 +440,13 @@ impl World {
 
 /// Worlds shipped with the agent, by name: the paper's indoor course and the scenario set.
 pub const BUNDLED: &[(&str, &str)] = &[
-    ("indoor_three", include_str!("../../worlds/indoor_three.toml")),
-    ("clutter", include_str!("../../worlds/clutter.toml")),
-    ("narrow_gap", include_str!("../../worlds/narrow_gap.toml")),
-    ("dead_end", include_str!("../../worlds/dead_end.toml")),
-    ("crossing", include_str!("../../worlds/crossing.toml")),
-    ("drop_off", include_str!("../../worlds/drop_off.toml")),
-    ("hill", include_str!("../../worlds/hill.toml")),
+    ("indoor_three", include_str!("../worlds/indoor_three.toml")),
+    ("clutter", include_str!("../worlds/clutter.toml")),
+    ("narrow_gap", include_str!("../worlds/narrow_gap.toml")),
+    ("dead_end", include_str!("../worlds/dead_end.toml")),
+    ("crossing", include_str!("../worlds/crossing.toml")),
+    ("drop_off", include_str!("../worlds/drop_off.toml")),
+    ("hill", include_str!("../worlds/hill.toml")),
 ];
 
 #[cfg(test)]

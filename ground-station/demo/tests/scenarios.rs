@@ -3,8 +3,8 @@
 //! sim drive), in every bundled course. 424×240 keeps CI light; the sim runs
 //! lock-step, so each outcome is the same on every run and machine.
 
-use ground_station::cli::demo::{run_demo, DemoOptions, DemoReport};
-use rover_agent::sim::world::World;
+use rover_demo::{run_demo, DemoOptions, DemoReport};
+use rover_sim::world::World;
 
 fn run(name: &str) -> DemoReport {
     run_with(name, |_| {})

@@ -1,0 +1,25 @@
+//! The I/O edge of the rover link that both ends share, as `quinn` is to
+//! `quinn-proto`: `protocol` decides, this crate moves the bytes and touches
+//! the world (sockets, files, the clock) for it.
+//!
+//! - [`endpoint`]: QUIC endpoints on UDP sockets with raised kernel buffers;
+//! - [`pem`]: the pairing PEM files, read and checked for this end's role;
+//! - [`control`]: the control-stream tasks (length-prefixed writer, record
+//!   reader) and the datagram-or-control send;
+//! - [`config_file`]: reading a TOML config file into one checked type, with
+//!   the `[link]` table's TLS paths resolved against the file;
+//! - [`clock`]: the monotonic microsecond clock the sessions are driven by;
+//! - [`log_limit`]: rate limits for warnings a peer can trigger at will.
+//!
+//! `rover-agent` and `ground-station` both depend on this crate and never on
+//! each other.
+
+pub mod clock;
+pub mod config_file;
+pub mod control;
+pub mod endpoint;
+pub mod log_limit;
+pub mod pem;
+
+pub use clock::MonotonicClock;
+pub use log_limit::LogLimiter;

@@ -1,0 +1,188 @@
+//! `rover.toml`, read once into one checked type: `[link]` (the QUIC client,
+//! [`AgentConfig`]), `[drive]` (the motor backend), `[camera]` (the frame
+//! source) and `[sim]` (the simulator, with the `sim` feature). Every value is
+//! checked by pure `validate()`s; [`RoverConfig::load`] adds the file I/O (the
+//! pairing files) and returns a [`CheckedRoverConfig`], the only form the run
+//! takes. Errors name the file, the key and the problem.
+
+use std::path::{Path, PathBuf};
+
+use protocol::config::ConfigError;
+use protocol::session::pki::Role;
+use protocol::session::quic::Identity;
+use serde::Deserialize;
+
+use crate::drive::DriveConfig;
+use crate::link::AgentConfig;
+use crate::source::Pacing;
+
+/// The whole `rover.toml`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoverConfig {
+    pub link: AgentConfig,
+    /// The motor backend; `--drive` overrides it (log to stdout when neither says).
+    #[serde(default)]
+    pub drive: Option<DriveConfig>,
+    /// The frame source; `--camera` overrides it.
+    #[serde(default)]
+    pub camera: CameraConfig,
+    /// The simulator for `camera.source = "sim"`.
+    #[cfg(feature = "sim")]
+    #[serde(default)]
+    pub sim: Option<rover_sim::SimConfig>,
+    /// Kept only to say that this build cannot use it.
+    #[cfg(not(feature = "sim"))]
+    #[serde(default)]
+    pub sim: Option<toml::Value>,
+}
+
+/// Which frame source feeds the link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraSource {
+    /// The D435 (or a librealsense `.bag` as `file`), with the `realsense` feature.
+    #[default]
+    Realsense,
+    /// A capture from `rover-agent record` (`file`).
+    Replay,
+    /// The simulator's virtual D435 (`world`), with the `sim` feature.
+    Sim,
+    /// A D435-like test pattern, 848×480 @ 30 fps.
+    Synthetic,
+}
+
+impl CameraSource {
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraSource::Realsense => "realsense",
+            CameraSource::Replay => "replay",
+            CameraSource::Sim => "sim",
+            CameraSource::Synthetic => "synthetic",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        [CameraSource::Realsense, CameraSource::Replay, CameraSource::Sim, CameraSource::Synthetic].into_iter().find(|c| c.name() == s)
+    }
+}
+
+/// The `[camera]` table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub source: CameraSource,
+    /// The capture to replay, or a `.bag` for `realsense`; relative to rover.toml.
+    pub file: Option<PathBuf>,
+    /// How a replayed file is paced.
+    pub pacing: Pacing,
+    /// The world for `sim`: a bundled name or a world TOML file.
+    pub world: String,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig { source: CameraSource::Realsense, file: None, pacing: Pacing::RealTime, world: "indoor_three".into() }
+    }
+}
+
+impl CameraConfig {
+    /// Checks that the source can work in this build.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        match self.source {
+            CameraSource::Replay if self.file.is_none() => Err(ConfigError::new("file", "source \"replay\" needs a file")),
+            CameraSource::Realsense if !cfg!(feature = "realsense") => {
+                Err(ConfigError::new("source", "\"realsense\": this build has no RealSense support (build with --features realsense)"))
+            }
+            CameraSource::Sim if !cfg!(feature = "sim") => {
+                Err(ConfigError::new("source", "\"sim\": this build has no simulator (build with --features sim)"))
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+impl RoverConfig {
+    /// Parses `rover.toml` text; relative paths are taken relative to `path`.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let mut c: RoverConfig = link_io::config_file::parse_toml(text).map_err(|e| e.in_file(path.display()))?;
+        c.resolve_paths(path);
+        Ok(c)
+    }
+
+    /// Reads `path` once and checks everything, the pairing files included.
+    pub fn load(path: &Path) -> Result<CheckedRoverConfig, ConfigError> {
+        let mut c: RoverConfig = link_io::config_file::read_toml(path)?;
+        c.resolve_paths(path);
+        c.check().map_err(|e| e.in_file(path.display()))
+    }
+
+    fn resolve_paths(&mut self, path: &Path) {
+        link_io::config_file::resolve_tls_paths(&mut self.link.tls, path);
+        let base = path.parent().unwrap_or(Path::new("."));
+        if let Some(f) = self.camera.file.as_mut().filter(|f| f.is_relative()) {
+            *f = base.join(&*f);
+        }
+    }
+
+    /// Every value (pure: no files read).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.link.validate().map_err(|e| e.within("link"))?;
+        if let Some(d) = &self.drive {
+            d.validate().map_err(|e| ConfigError::new("", e.to_string()).within("drive"))?;
+        }
+        self.camera.validate().map_err(|e| e.within("camera"))?;
+        #[cfg(feature = "sim")]
+        if let Some(s) = &self.sim {
+            s.validate().map_err(|e| ConfigError::new("", e.to_string()).within("sim"))?;
+        }
+        #[cfg(not(feature = "sim"))]
+        if self.sim.is_some() {
+            return Err(ConfigError::new("sim", "this build has no simulator (build with --features sim)"));
+        }
+        Ok(())
+    }
+
+    /// [`validate`](Self::validate), then loads the pairing identity and checks
+    /// it can work for this rover now.
+    pub fn check(self) -> Result<CheckedRoverConfig, ConfigError> {
+        self.validate()?;
+        let (identity, warnings) = self.link.load_identity()?;
+        Ok(CheckedRoverConfig { config: self, identity, warnings })
+    }
+}
+
+impl AgentConfig {
+    /// Reads the pairing files and checks them for this rover (chain, role,
+    /// name, expiry, key); returns the identity and its warnings.
+    pub fn load_identity(&self) -> Result<(Identity, Vec<String>), ConfigError> {
+        link_io::pem::load_checked_identity(&self.tls, Role::Rover { rover_id: &self.rover_id })
+            .map_err(|e| ConfigError::new("tls", e.to_string()).within("link"))
+    }
+}
+
+/// A rover config every check has passed, with its pairing identity loaded.
+#[derive(Debug, Clone)]
+pub struct CheckedRoverConfig {
+    config: RoverConfig,
+    identity: Identity,
+    warnings: Vec<String>,
+}
+
+impl CheckedRoverConfig {
+    pub fn config(&self) -> &RoverConfig {
+        &self.config
+    }
+    pub fn identity(&self) -> &Identity {
+        &self.identity
+    }
+    /// Valid but unsafe values and certificates close to expiry, each naming its key.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w: Vec<String> = self.config.link.warnings().into_iter().map(|s| format!("link.{s}")).collect();
+        w.extend(self.warnings.iter().map(|s| format!("link.tls: {s}")));
+        w
+    }
+    pub fn into_parts(self) -> (RoverConfig, Identity) {
+        (self.config, self.identity)
+    }
+}
