@@ -1,0 +1,133 @@
+//! The decoder's per-pixel loop ([`Body`]): rANS symbols, escapes and low
+//! bits back to residuals, and MED reconstruction of each valid run, row by row.
+
+use super::bits::BitReader;
+use super::mask::next_run;
+use super::prediction::{first_prediction, med, unzigzag, RowCtx, CONTEXTS};
+use super::rans::{E_BIAS_SHIFT, E_FREQ, E_SYM_SHIFT, ESC, LANES, PROB_BITS, PROB_SCALE, RANS_L, SLOT_MASK};
+use crate::depth_codec::CodecError;
+
+/// The per-pixel part of the decoder.
+pub(super) struct Body<'a> {
+    pub(super) out: &'a mut [u16],
+    pub(super) w: usize,
+    pub(super) runs: &'a [(u32, u32)],
+    /// Per context, 2^PROB_BITS decoding-table entries indexed by slot.
+    pub(super) tab: &'a [u32],
+    pub(super) shift: &'a [u32; 32],
+    pub(super) rans: &'a [u8],
+    /// Read position in `rans`.
+    pub(super) rp: usize,
+    pub(super) x: [u64; LANES],
+    pub(super) zero: &'a [u16],
+    pub(super) max: u32,
+}
+
+impl Body<'_> {
+    #[inline(always)]
+    pub(super) fn run_impl<const BITS: bool, const SIMD: bool>(
+        &mut self,
+        bits: &mut BitReader,
+        row: &mut RowCtx,
+    ) -> Result<(), CodecError> {
+        // A local copy stays in registers.
+        let mut br = *bits;
+        let w = self.w;
+        let h = self.out.len() / w;
+        let (rans, max, runs) = (self.rans, self.max, self.runs);
+        // Fixed sizes: constant bounds checks, and the shifts on the stack.
+        let tab: &[u32; CONTEXTS << PROB_BITS] = self.tab.try_into().unwrap();
+        let shift: [u32; 32] = *self.shift;
+        let mut rp = self.rp;
+        let [mut x0, mut x1, mut x2, mut x3] = self.x;
+        let (mut last, mut j) = (0i32, 0usize);
+        // The residual of the next symbol, from state x0 with the context whose
+        // table starts at `off`; then the states rotate.
+        macro_rules! residual {
+            ($off:expr) => {{
+                let off = $off as usize;
+                let e = tab[off | (x0 & SLOT_MASK) as usize];
+                let mut nx = (e & E_FREQ) as u64 * (x0 >> PROB_BITS)
+                    + ((e >> E_BIAS_SHIFT) & (PROB_SCALE - 1)) as u64;
+                if nx < RANS_L {
+                    let Some(b) = rans.get(rp..rp + 4) else {
+                        return Err(CodecError::Truncated("rANS stream ends early"));
+                    };
+                    nx = (nx << 32) | u32::from_le_bytes(b.try_into().unwrap()) as u64;
+                    rp += 4;
+                }
+                (x0, x1, x2, x3) = (x1, x2, x3, nx);
+                if BITS {
+                    br.refill();
+                    let mut q = e >> E_SYM_SHIFT;
+                    if q == ESC {
+                        q += br.exp_golomb()?;
+                    }
+                    let sh = shift[(off >> PROB_BITS) & 31];
+                    unzigzag((q << sh) | br.get(sh))
+                } else {
+                    e as i32 >> E_SYM_SHIFT
+                }
+            }};
+        }
+        for y in 0..h {
+            let (done, rest) = self.out.split_at_mut(y * w);
+            let cur = &mut rest[..w];
+            let up: &[u16] = if y == 0 { self.zero } else { &done[(y - 1) * w..] };
+            row.fill(up);
+            let mut valid = 0usize;
+            let mut from = y * w;
+            while let Some((xs, xe)) = next_run(runs, &mut j, &mut from, y * w + w, y * w) {
+                let (pred, ctx) = first_prediction(up, xs, last);
+                // `a`, the left neighbour, is the loop's one serial dependency:
+                // with SSE4.1 it stays in a vector register, where min and max
+                // take one cycle each.
+                let mut a = pred.wrapping_add(residual!(ctx << PROB_BITS));
+                cur[xs] = a as u16;
+                let it = cur[xs + 1..xe].iter_mut().zip(&row.t[xs + 1..xe]);
+                #[cfg(target_arch = "x86_64")]
+                if SIMD {
+                    use std::arch::x86_64::*;
+                    // SAFETY: SIMD is only set by `run_v3`, which runs on CPUs with SSE4.1.
+                    unsafe {
+                        let mut av = _mm_cvtsi32_si128(a);
+                        for (o, t) in it {
+                            let e = _mm_cvtsi32_si128(residual!(t.off));
+                            let b = _mm_cvtsi32_si128(t.b);
+                            let lo = _mm_min_epi32(av, b);
+                            let hi = _mm_max_epi32(av, b);
+                            let ab = _mm_add_epi32(av, _mm_cvtsi32_si128(t.bc));
+                            av = _mm_add_epi32(_mm_min_epi32(_mm_max_epi32(ab, lo), hi), e);
+                            *o = _mm_cvtsi128_si32(av) as u16;
+                        }
+                        a = _mm_cvtsi128_si32(av);
+                    }
+                    last = a;
+                    valid += xe - xs;
+                    continue;
+                }
+                for (o, t) in it {
+                    let e = residual!(t.off);
+                    a = med(a, t.b, t.bc).wrapping_add(e);
+                    *o = a as u16;
+                }
+                last = a;
+                valid += xe - xs;
+            }
+            // Every valid pixel in 1..=max: the row's zeros are its holes.
+            let (zeros, over) = cur
+                .iter()
+                .fold((0usize, false), |(z, o), &v| (z + (v == 0) as usize, o | (v as u32 > max)));
+            if over || zeros != w - valid {
+                return Err(CodecError::Corrupt("decoded depth out of range"));
+            }
+            if BITS && br.overrun() {
+                return Err(CodecError::Truncated("bit stream ends early"));
+            }
+        }
+        self.rp = rp;
+        self.x = [x0, x1, x2, x3];
+        *bits = br;
+        Ok(())
+    }
+}

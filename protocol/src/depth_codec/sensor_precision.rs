@@ -1,0 +1,103 @@
+//! The sensor-precision codec ([`CodecId::DepthSensorPrecision`]): its error
+//! bound and its quantizer.
+//!
+//! Lossy, with a stated bound far below the D435's own noise: every decoded
+//! depth satisfies `|decoded − original| ≤ max(1 mm, 0.1 % · z² / m)` (see
+//! [`sensor_precision_bound_m`]). Depth is quantized in a companded domain
+//! (the step grows with z², like the sensor's error; levels adapted to the
+//! values present) and goes through the lossless coder, whose histogram
+//! packing codes level indices. Holes stay holes, valid stays valid. The
+//! payload (version, depth unit, lossless body) is written and read by the
+//! dispatch in the parent module.
+//!
+//! [`CodecId::DepthSensorPrecision`]: crate::messages::CodecId::DepthSensorPrecision
+
+/// The sensor-precision error bound at depth `z_m` (metres): `max(1 mm, 0.001 · z²)`.
+///
+/// The D435's RMS depth error is about 2 % of z at 2 m (≈ 0.5 %·z²/m over
+/// its range, per Intel's datasheet), so this bound sits well below it.
+pub fn sensor_precision_bound_m(z_m: f64) -> f64 {
+    (0.001 * z_m * z_m).max(0.001)
+}
+
+/// The sensor-precision quantizer for one image: raw depth → reconstructed depth.
+///
+/// Greedy interval cover of the values present in `data` (smallest first):
+/// the lowest uncovered value `x0` gets the level `r`, the largest present
+/// value ≤ `x0 + b(x0)`, which then serves every value up to `r + b(x0)`, where
+/// `b` is the bound in depth units (rounded down). The bound grows with depth, so
+/// every value served is within its own bound; levels are values the camera
+/// produced, so depth lattices (stereo disparity steps) survive.
+pub(super) fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
+    let unit = unit_m as f64;
+    let mut present = vec![false; 65536];
+    for &v in data {
+        present[v as usize] = true;
+    }
+    let mut q = vec![0u16; 65536];
+    let bound = |x: u32| -> u32 {
+        // The tiny slack keeps a bound of exactly n units (1 mm at 1 mm units) from
+        // flooring to n − 1 through floating-point error.
+        ((sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor()).min(65535.0) as u32
+    };
+    let mut x = 1u32;
+    while x <= u16::MAX as u32 {
+        if !present[x as usize] {
+            x += 1;
+            continue;
+        }
+        let b = bound(x);
+        let top = (x + b).min(u16::MAX as u32);
+        let r = (x..=top).rev().find(|&v| present[v as usize]).unwrap_or(x);
+        let end = (r + b).min(u16::MAX as u32);
+        for v in x..=end {
+            q[v as usize] = r as u16;
+        }
+        x = end + 1;
+    }
+    q
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth_codec::tests::frames;
+    use crate::depth_codec::{decode, encode, synthetic_frame};
+    use crate::messages::CodecId;
+
+    #[test]
+    fn sensor_precision_meets_its_bound_on_every_pixel() {
+        for unit in [0.001f32, 0.0001, 0.00025, 0.01] {
+            for mut img in frames() {
+                img.depth_unit_m = unit;
+                let mut out = Vec::new();
+                encode(CodecId::DepthSensorPrecision, &img, &mut out).unwrap();
+                let back =
+                    decode(CodecId::DepthSensorPrecision, &out, img.width, img.height).unwrap();
+                for (&o, &d) in img.data.iter().zip(&back) {
+                    assert_eq!(o == 0, d == 0, "holes stay holes, valid stays valid");
+                    let z = o as f64 * unit as f64;
+                    let err = (d as f64 - o as f64).abs() * unit as f64;
+                    assert!(
+                        err <= sensor_precision_bound_m(z) + 1e-9,
+                        "unit {unit}: {o} -> {d}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn sensor_precision_is_smaller_than_lossless() {
+        let img = synthetic_frame(848, 480, 4);
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        encode(CodecId::DepthLossless, &img, &mut a).unwrap();
+        encode(CodecId::DepthSensorPrecision, &img, &mut b).unwrap();
+        assert!(
+            b.len() * 10 < a.len() * 8,
+            "sensor {} vs lossless {}",
+            b.len(),
+            a.len()
+        );
+    }
+}
