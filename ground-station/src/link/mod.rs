@@ -140,7 +140,7 @@ impl ServerConfig {
             ));
         }
         self.transport.validate().map_err(|e| e.within("transport"))?;
-        self.session.validate().map_err(|e| ConfigError::new("", e.to_string()).within("session"))?;
+        self.session.validate().map_err(|e| e.within("session"))?;
         Ok(())
     }
 

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{in_range, SessionError};
+use crate::config::{in_range, ConfigError};
 use crate::messages::CodecId;
 
 /// One rung of the degradation ladder: how frames are sent at that level.
@@ -66,26 +66,26 @@ impl Default for DegradePolicy {
 }
 
 impl DegradePolicy {
-    pub fn validate(&self) -> Result<(), SessionError> {
+    /// Checks every value; keys are relative to the `degrade` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.levels.is_empty() {
-            return Err(SessionError::Config("degrade.levels must not be empty".into()));
+            return Err(ConfigError::new("levels", "must not be empty"));
         }
         for (i, l) in self.levels.iter().enumerate() {
             if !(1..=16).contains(&l.decimation) {
-                return Err(SessionError::Config(format!("degrade.levels[{i}].decimation must be 1..=16")));
+                return Err(ConfigError::new(format!("levels[{i}].decimation"), format!("must be in 1..=16 (got {})", l.decimation)));
             }
             if !(l.max_fps.is_finite() && l.max_fps > 0.0 && l.max_fps <= 1000.0) {
-                return Err(SessionError::Config(format!("degrade.levels[{i}].max_fps must be in (0, 1000]")));
+                return Err(ConfigError::new(format!("levels[{i}].max_fps"), format!("must be in (0, 1000] (got {})", l.max_fps)));
             }
         }
-        in_range("degrade.late_arrival_ms", self.late_arrival_ms, 0, 10_000)?;
-        if !(1..=64).contains(&self.max_recover_backoff) {
-            return Err(SessionError::Config(format!("degrade.max_recover_backoff = {} must be in 1..=64", self.max_recover_backoff)));
-        }
+        in_range("late_arrival_ms", self.late_arrival_ms, 0, 10_000)?;
+        in_range("max_recover_backoff", self.max_recover_backoff, 1, 64)?;
         let ok = |f: f32| f.is_finite() && f > 0.0 && f < 10.0;
         if !ok(self.overload_fraction) || !ok(self.recover_fraction) || self.recover_fraction >= self.overload_fraction {
-            return Err(SessionError::Config(
-                "degrade: need 0 < recover_fraction < overload_fraction < 10".into(),
+            return Err(ConfigError::new(
+                "recover_fraction",
+                format!("need 0 < recover_fraction < overload_fraction < 10 (got {} and {})", self.recover_fraction, self.overload_fraction),
             ));
         }
         Ok(())

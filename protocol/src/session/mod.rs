@@ -23,7 +23,7 @@
 //! [`DegradePolicy`]: the ladder and when to move on it), `rover`
 //! ([`RoverSession`] and its types; its config in `rover/config.rs`) and
 //! `station` ([`StationSession`], [`StationSessionConfig`]), all re-exported
-//! here. This module keeps [`SessionError`] and the config checks both ends share.
+//! here. This module keeps [`SessionError`] and the warning both ends share.
 
 #[cfg(feature = "quic")]
 pub mod loss_tolerant;
@@ -46,13 +46,14 @@ pub use degradation::{DegradeLevel, DegradePolicy};
 pub use rover::{CommandReject, DriveOutput, FrameAction, RoverLinkState, RoverSession, RoverSessionConfig};
 pub use station::{FrameVerdict, StationSession, StationSessionConfig};
 
+use crate::config::ConfigError;
 use crate::messages::PROTOCOL_VERSION;
 
 /// Errors a session reports: protocol violations and bad configuration.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SessionError {
     #[error("invalid config: {0}")]
-    Config(String),
+    Config(#[from] ConfigError),
     #[error("peer speaks protocol version {got}, this build speaks {PROTOCOL_VERSION}")]
     Version { got: u16 },
     #[error("station rejected us: {0}")]
@@ -63,15 +64,6 @@ pub enum SessionError {
     BadPong(&'static str),
     #[error("bad hello: {0}")]
     BadHello(String),
-}
-
-/// Checks one integer setting of a session config; the error names it and its range.
-fn in_range(name: &str, v: u64, lo: u64, hi: u64) -> Result<(), SessionError> {
-    if v < lo || v > hi {
-        Err(SessionError::Config(format!("{name} = {v} must be in {lo}..={hi}")))
-    } else {
-        Ok(())
-    }
 }
 
 /// Watchdog timeouts above this draw a warning: at 1 m/s that is half a metre driven blind.

@@ -4,7 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{command_timeout_warning, in_range, ClockSync, RoverSessionConfig, SessionError};
+use super::{command_timeout_warning, ClockSync, RoverSessionConfig, SessionError};
+use crate::config::{in_range, ConfigError};
 use crate::messages::{
     CloudFrame, CodecId, FrameTiming, Hello, HelloReply, Ping, Pong, SteerCommand, SteerReason, Twist, PROTOCOL_VERSION,
 };
@@ -56,7 +57,8 @@ impl Default for StationSessionConfig {
 }
 
 impl StationSessionConfig {
-    pub fn validate(&self) -> Result<(), SessionError> {
+    /// Checks every value; keys are relative to the `session` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         // 20 Hz is the floor the rover's 250 ms watchdog is designed around.
         in_range("command_interval_ms", self.command_interval_ms, 5, 50)?;
         in_range("fresh_repeat_ms", self.fresh_repeat_ms, 1, self.command_interval_ms)?;
@@ -64,10 +66,10 @@ impl StationSessionConfig {
         // past the default one, every command would be refused.
         let rover_max = RoverSessionConfig::default().max_command_ttl_ms;
         if self.command_ttl_ms > rover_max {
-            return Err(SessionError::Config(format!(
-                "command_ttl_ms = {} exceeds {rover_max}, the rovers' default max_command_ttl_ms: they would refuse every command",
-                self.command_ttl_ms
-            )));
+            return Err(ConfigError::new(
+                "command_ttl_ms",
+                format!("{} exceeds {rover_max}, the rovers' default max_command_ttl_ms: they would refuse every command", self.command_ttl_ms),
+            ));
         }
         in_range("command_ttl_ms", self.command_ttl_ms, self.command_interval_ms, rover_max)?;
         in_range("command_timeout_ms", self.command_timeout_ms, 2 * self.command_interval_ms, 5000)?;
@@ -76,14 +78,15 @@ impl StationSessionConfig {
         in_range("max_frame_age_ms", self.max_frame_age_ms, 20, 60_000)?;
         in_range("ping_interval_ms", self.ping_interval_ms, 10, 10_000)?;
         if self.max_malformed_per_s == 0 {
-            return Err(SessionError::Config("max_malformed_per_s must be > 0".into()));
+            return Err(ConfigError::new("max_malformed_per_s", "must be > 0"));
         }
         if self.codecs.is_empty() {
-            return Err(SessionError::Config("codecs must not be empty".into()));
+            return Err(ConfigError::new("codecs", "must not be empty"));
         }
         if self.codecs.iter().all(|c| *c == CodecId::QuantizedPoints) {
-            return Err(SessionError::Config(
-                "codecs: rovers send depth frames (lossless, sensor-precision, raw16); quantized-points alone leaves no codec in common".into(),
+            return Err(ConfigError::new(
+                "codecs",
+                "rovers send depth frames (lossless, sensor-precision, raw16); quantized-points alone leaves no codec in common",
             ));
         }
         Ok(())

@@ -24,7 +24,7 @@ fn configs_validate() {
     StationSessionConfig::default().validate().unwrap();
     let mut c = RoverSessionConfig::default();
     c.command_timeout_ms = 0;
-    assert!(matches!(c.validate(), Err(SessionError::Config(m)) if m.contains("command_timeout_ms")));
+    assert_eq!(c.validate().unwrap_err().key, "command_timeout_ms");
     let mut c = RoverSessionConfig::default();
     c.degrade.levels.clear();
     assert!(c.validate().is_err());

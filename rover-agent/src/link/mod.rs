@@ -165,7 +165,7 @@ impl AgentConfig {
         }
         self.fec.validate().map_err(|e| e.within("fec"))?;
         self.transport.validate().map_err(|e| e.within("transport"))?;
-        self.session.validate().map_err(|e| ConfigError::new("", e.to_string()).within("session"))?;
+        self.session.validate().map_err(|e| e.within("session"))?;
         Ok(())
     }
 

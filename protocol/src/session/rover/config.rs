@@ -3,7 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::session::{command_timeout_warning, in_range, DegradePolicy, SessionError};
+use crate::config::{in_range, ConfigError};
+use crate::session::{command_timeout_warning, DegradePolicy};
 
 /// Timing and safety parameters of the rover's side of the link.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -68,7 +69,8 @@ impl Default for RoverSessionConfig {
 }
 
 impl RoverSessionConfig {
-    pub fn validate(&self) -> Result<(), SessionError> {
+    /// Checks every value; keys are relative to the `session` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         in_range("command_timeout_ms", self.command_timeout_ms, 20, 5000)?;
         in_range("max_command_ttl_ms", self.max_command_ttl_ms, self.command_timeout_ms, 10_000)?;
         in_range("camera_stall_ms", self.camera_stall_ms, 50, 60_000)?;
@@ -82,10 +84,10 @@ impl RoverSessionConfig {
         in_range("reconnect_max_ms", self.reconnect_max_ms, self.reconnect_min_ms, 600_000)?;
         for (name, v) in [("max_linear_mps", self.max_linear_mps), ("max_angular_radps", self.max_angular_radps)] {
             if !(v.is_finite() && v > 0.0 && v <= 50.0) {
-                return Err(SessionError::Config(format!("{name} = {v} must be in (0, 50]")));
+                return Err(ConfigError::new(name, format!("must be in (0, 50] (got {v})")));
             }
         }
-        self.degrade.validate()
+        self.degrade.validate().map_err(|e| e.within("degrade"))
     }
 
     /// Valid values that are far from safe, in words (for `--check-config` and start-up logs).
