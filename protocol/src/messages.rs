@@ -246,6 +246,15 @@ pub enum RoverMessage {
     FrameChunk(FrameChunk),
 }
 
+impl RoverMessage {
+    /// Whether it should travel as a datagram when the path takes one (else on
+    /// the control stream): time-critical and superseded soon (ping, pong,
+    /// frame shards) rather than a record that must arrive (hello, telemetry).
+    pub fn prefers_datagram(&self) -> bool {
+        matches!(self, RoverMessage::Ping(_) | RoverMessage::Pong(_) | RoverMessage::FrameChunk(_))
+    }
+}
+
 /// One Reed–Solomon shard of a frame sent as QUIC datagrams, rover → station.
 ///
 /// The frame's bytes (a whole [`crate::wire::encode_frame_stream`] message)
@@ -285,4 +294,13 @@ pub enum StationMessage {
     Pong(Pong),
     /// Sent once per processed frame, before the first command answering it.
     FrameTiming(FrameTiming),
+}
+
+impl StationMessage {
+    /// Whether it should travel as a datagram when the path takes one: all
+    /// but the handshake reply, since commands are repeated and a late one is
+    /// worse than a lost one.
+    pub fn prefers_datagram(&self) -> bool {
+        !matches!(self, StationMessage::HelloReply(_))
+    }
 }

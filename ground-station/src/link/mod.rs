@@ -31,7 +31,7 @@ use link_io::endpoint::bind_endpoint;
 use link_io::pem::load_checked_identity;
 use link_io::{LogLimiter, MonotonicClock};
 use protocol::frame_fec::FrameAssembler;
-use protocol::session::{answer_ping, FrameVerdict, StationSession, StationSessionConfig};
+use protocol::session::{answer_ping, FrameJob, JobOutcome, Skipped, StationSession, StationSessionConfig};
 use protocol::wire;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, mpsc, watch};
@@ -570,48 +570,40 @@ async fn run_connection(
     };
     drop(in_tx);
 
-    let send_station = |msg: &StationMessage, prefer_datagram: bool| {
+    let send_station = |msg: &StationMessage| {
         let bytes = wire::encode_station(msg).expect("station messages are small");
-        send_datagram_or_control(conn, &ctl_tx, bytes, prefer_datagram);
+        send_datagram_or_control(conn, &ctl_tx, bytes, msg.prefers_datagram());
     };
 
     let mut processor: Option<Box<dyn FrameProcessor>> = Some((shared.factory)(&hello));
-    let mut slot: Option<(CloudFrame, u64)> = None;
     let mut job: Option<Job> = None;
-    let skip = |seq: u64, why: String| {
-        shared.stats.frames_skipped.fetch_add(1, Ordering::Relaxed);
-        tracing::debug!(rover = %rover_id, seq, %why, "frame skipped");
-        let _ = shared.events.send(ServerEvent::FrameSkipped { rover_id: rover_id.clone(), frame_sequence: seq, why });
-    };
     let reason = loop {
         let now = clock.now_us();
-        // Start processing the newest frame if the processor is free.
-        if job.is_none() {
-            if let Some((frame, rx_us)) = slot.take() {
-                if session.still_worth_processing(frame.sequence, frame.capture_us, now) {
-                    let mut p = processor.take().expect("processor is home when no job runs");
-                    let latency_s = session.frame_age_us(frame.capture_us, now).map_or(0.0, |a| a as f32 / 1e6);
-                    let ctx = FrameContext { hello: hello.clone(), latency_s };
-                    // Checked again on the blocking thread: it may start late on a busy host.
-                    let stale_at = session.stale_after_us(frame.capture_us);
-                    job = Some(tokio::task::spawn_blocking(move || {
-                        let start = clock.now_us();
-                        let r = (!stale_at.is_some_and(|d| start > d)).then(|| p.process(&frame, &ctx));
-                        (p, frame, rx_us, start, r)
-                    }));
-                } else {
-                    skip(frame.sequence, "stale by the time the processor was free".into());
-                }
-            }
+        // The session says which frame the free processor takes; the thread
+        // only compares the start time with the deadline it was given.
+        if let Some(FrameJob { frame, received_us, latency_s, stale_at_us }) = session.poll_job(now) {
+            let mut p = processor.take().expect("processor is home when no job runs");
+            let ctx = FrameContext { hello: hello.clone(), latency_s };
+            job = Some(tokio::task::spawn_blocking(move || {
+                let start = clock.now_us();
+                let r = (!stale_at_us.is_some_and(|d| start > d)).then(|| p.process(&frame, &ctx));
+                (p, frame, received_us, start, r)
+            }));
+        }
+        while let Some(Skipped { sequence, why }) = session.poll_skipped() {
+            shared.stats.frames_skipped.fetch_add(1, Ordering::Relaxed);
+            let why = why.to_string();
+            tracing::debug!(rover = %rover_id, seq = sequence, %why, "frame skipped");
+            let _ = shared.events.send(ServerEvent::FrameSkipped { rover_id: rover_id.clone(), frame_sequence: sequence, why });
         }
         if let Some(cmd) = session.poll_command(now) {
-            send_station(&StationMessage::Steer(cmd), true);
+            send_station(&StationMessage::Steer(cmd));
             shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
         }
         if let Some(p) = session.poll_ping(now) {
-            send_station(&StationMessage::Ping(p), true);
+            send_station(&StationMessage::Ping(p));
         }
-        let wake = session.next_command_us().min(session.clock().next_ping_us()).max(now + 1000);
+        let wake = session.next_wakeup_us(now);
         let job_done = async {
             match job.as_mut() {
                 Some(j) => j.await,
@@ -630,21 +622,22 @@ async fn run_connection(
                 };
                 processor = Some(p);
                 let now = clock.now_us();
-                let Some(result) = result else {
-                    skip(frame.sequence, "stale by the time the processor started".into());
-                    continue;
+                let outcome = match &result {
+                    None => JobOutcome::NotStarted,
+                    Some(Ok(d)) => JobOutcome::Decided { twist: d.twist, reason: d.reason, obstacles: d.obstacles as u32 },
+                    Some(Err(e)) => JobOutcome::Failed(e.to_string()),
                 };
+                if let Some((timing, cmd)) = session.on_job_done(frame.sequence, rx_us, outcome, now) {
+                    // Timing first, then the command; the rover accounts latency
+                    // whichever arrives first (the session repeats the command soon).
+                    send_station(&StationMessage::FrameTiming(timing));
+                    send_station(&StationMessage::Steer(cmd));
+                    shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
+                }
                 match result {
-                    Ok(d) => {
+                    None => {}
+                    Some(Ok(d)) => {
                         shared.stats.frames_processed.fetch_add(1, Ordering::Relaxed);
-                        let issued = session.on_decision(frame.sequence, rx_us, d.twist, d.reason, d.obstacles as u32, now);
-                        if let Some((timing, cmd)) = &issued {
-                            // Timing first, then the command; the rover accounts latency
-                            // whichever arrives first (the session repeats the command soon).
-                            send_station(&StationMessage::FrameTiming(*timing), true);
-                            send_station(&StationMessage::Steer(cmd.clone()), true);
-                            shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
-                        }
                         let capture_local = session.clock().to_local(frame.capture_us);
                         let ms = |us: u64| us as f64 / 1000.0;
                         let rec = FrameRecord {
@@ -666,13 +659,8 @@ async fn run_connection(
                             capture_to_command_ms = ?rec.capture_to_command_ms, reason = ?d.reason, "frame processed");
                         let _ = shared.events.send(ServerEvent::FrameProcessed(rec));
                     }
-                    Err(e) => {
-                        // Unreadable frame: command a stop answering it rather than repeat an old decision.
-                        tracing::warn!(rover = %rover_id, seq = frame.sequence, error = %e, "processing failed");
-                        let _ = session.on_decision(frame.sequence, rx_us, protocol::messages::Twist::STOP,
-                            protocol::messages::SteerReason::NoGround, 0, now);
-                        skip(frame.sequence, format!("processing failed: {e}"));
-                    }
+                    // The session answered it with a stop rather than repeat an old decision.
+                    Some(Err(e)) => tracing::warn!(rover = %rover_id, seq = frame.sequence, error = %e, "processing failed"),
                 }
             }
             m = in_rx.recv() => {
@@ -681,24 +669,11 @@ async fn run_connection(
                 match m {
                     Inbound::Frame(frame, rx_us) => {
                         shared.stats.frames_received.fetch_add(1, Ordering::Relaxed);
-                        match session.on_frame(&frame, now) {
-                            FrameVerdict::Process => {
-                                if let Some((old, _)) = slot.replace((frame, rx_us)) {
-                                    skip(old.sequence, "superseded by a newer frame".into());
-                                }
-                            }
-                            v => {
-                                if matches!(v, FrameVerdict::Stale { .. }) {
-                                    // Tell the rover it arrived too late: its degradation ladder listens.
-                                    if let Some(t) = session.arrival_report(frame.sequence, rx_us) {
-                                        send_station(&StationMessage::FrameTiming(t), true);
-                                    }
-                                }
-                                skip(frame.sequence, format!("{v:?}"));
-                            }
+                        if let Some(late) = session.offer_frame(frame, rx_us, now) {
+                            send_station(&StationMessage::FrameTiming(late));
                         }
                     }
-                    Inbound::Control(RoverMessage::Ping(p)) => send_station(&StationMessage::Pong(answer_ping(p, now)), true),
+                    Inbound::Control(RoverMessage::Ping(p)) => send_station(&StationMessage::Pong(answer_ping(p, now))),
                     Inbound::Control(RoverMessage::Pong(p)) => {
                         if let Err(e) = session.on_pong(p, now) {
                             tracing::debug!(rover = %rover_id, error = %e, "pong ignored");

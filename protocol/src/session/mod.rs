@@ -43,8 +43,11 @@ mod tests;
 pub use backoff::Backoff;
 pub use clock_sync::{answer_ping, ClockSync};
 pub use degradation::{DegradeLevel, DegradePolicy};
-pub use rover::{CommandReject, DriveOutput, FrameAction, RoverLinkState, RoverSession, RoverSessionConfig};
-pub use station::{FrameVerdict, StationSession, StationSessionConfig};
+pub use rover::{
+    CommandReject, DriveOutput, FrameAction, FrameCarriage, FrameCarrier, FrameSend, FrameTransport, PathInfo, RoverLinkState, RoverSession,
+    RoverSessionConfig,
+};
+pub use station::{FrameJob, FrameVerdict, JobOutcome, SkipReason, Skipped, StationSession, StationSessionConfig};
 
 use crate::config::ConfigError;
 use crate::messages::PROTOCOL_VERSION;

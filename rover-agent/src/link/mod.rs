@@ -29,12 +29,14 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use bytes::Bytes;
-use protocol::frame_fec::{self, FecParams, LossEstimate};
+use protocol::frame_fec::{self, FecParams};
 use protocol::messages::{
     CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
 };
 use protocol::session::quic::{TlsFiles, TransportParams};
-use protocol::session::{answer_ping, CommandReject, DriveOutput, FrameAction, RoverSession, RoverSessionConfig};
+use protocol::session::{
+    answer_ping, CommandReject, DriveOutput, FrameAction, FrameCarriage, FrameCarrier, FrameSend, PathInfo, RoverSession, RoverSessionConfig,
+};
 use protocol::config::ConfigError;
 use protocol::wire;
 use serde::{Deserialize, Serialize};
@@ -103,16 +105,7 @@ pub struct AgentConfig {
     pub session: RoverSessionConfig,
 }
 
-/// How frames are carried to the station.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FrameTransport {
-    /// QUIC datagrams with Reed–Solomon recovery shards: no retransmission waits.
-    #[default]
-    Datagrams,
-    /// One reliable uni stream per frame: retransmits lost packets (a round trip each).
-    Stream,
-}
+pub use protocol::session::FrameTransport;
 
 fn default_station() -> SocketAddr {
     "127.0.0.1:4433".parse().expect("literal")
@@ -348,16 +341,14 @@ struct Live {
     generation: u64,
     conn: quinn::Connection,
     ctl_tx: mpsc::Sender<Vec<u8>>,
-    codec: CodecId,
     tasks: Vec<tokio::task::JoinHandle<()>>,
     in_flight: Option<(u64, oneshot::Sender<()>)>,
-    loss: LossEstimate,
 }
 
 impl Live {
-    fn send(&self, msg: &RoverMessage, prefer_datagram: bool) {
+    fn send(&self, msg: &RoverMessage) {
         let Ok(bytes) = wire::encode_rover(msg) else { return };
-        control::send_datagram_or_control(&self.conn, &self.ctl_tx, bytes, prefer_datagram);
+        control::send_datagram_or_control(&self.conn, &self.ctl_tx, bytes, msg.prefers_datagram());
     }
     fn close(self, why: &str) {
         self.conn.close(0u32.into(), why.as_bytes());
@@ -376,7 +367,7 @@ fn drop_live(live: &mut Option<Live>, pending: &mut Option<Arc<Captured>>, why: 
     }
 }
 
-fn start_live(d: Dialed, generation: u64, codec: CodecId, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) -> Live {
+fn start_live(d: Dialed, generation: u64, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) -> Live {
     let Dialed { conn, send, control, .. } = d;
     let (ctl_tx, writer) = control::spawn_control_writer(send);
     let reader_task = control::spawn_record_reader(control, wire::decode_station, ev_tx.clone(), move |r| {
@@ -410,15 +401,7 @@ fn start_live(d: Dialed, generation: u64, codec: CodecId, ev_tx: mpsc::Unbounded
             }
         })
     };
-    Live { generation, conn, ctl_tx, codec, tasks: vec![writer, reader_task, datagrams], in_flight: None, loss: LossEstimate::default() }
-}
-
-/// How one frame goes out: on a stream, or as datagrams of `shard_bytes`
-/// shards with recovery shards sized for `loss`.
-#[derive(Clone, Copy)]
-enum FramePlan {
-    Stream,
-    Datagrams { shard_bytes: usize, loss: f64 },
+    Live { generation, conn, ctl_tx, tasks: vec![writer, reader_task, datagrams], in_flight: None }
 }
 
 /// A frame encoded for its carrier.
@@ -427,16 +410,17 @@ enum Encoded {
     Datagrams(Vec<Bytes>),
 }
 
-/// Encodes a frame, stamps it and prepares it for `plan` (blocking: runs the codec).
-fn encode_for(captured: &Captured, codec: CodecId, decimation: u32, plan: FramePlan, fec: &FecParams, clock: MonotonicClock) -> Result<Encoded, String> {
-    let mut cf = crate::cloud::encode_frame(&captured.frame, codec, decimation).map_err(|e| e.to_string())?;
+/// Encodes a frame, stamps it and prepares it for the carrier the session
+/// chose (blocking: runs the codec).
+fn encode_for(captured: &Captured, send: &FrameSend, clock: MonotonicClock) -> Result<Encoded, String> {
+    let mut cf = crate::cloud::encode_frame(&captured.frame, send.codec, send.decimation).map_err(|e| e.to_string())?;
     cf.capture_us = captured.at_us;
     cf.sent_us = clock.now_us();
     let bytes = wire::encode_frame_stream(&cf).map_err(|e| e.to_string())?;
-    match plan {
-        FramePlan::Datagrams { shard_bytes, loss } => {
-            let recoveries = frame_fec::recovery_count(bytes.len().div_ceil(shard_bytes), loss, fec);
-            match frame_fec::shard_frame(cf.sequence, &bytes, shard_bytes, recoveries) {
+    match &send.carrier {
+        FrameCarrier::Datagrams { shard_bytes, .. } => {
+            let recoveries = send.carrier.recovery_shards(bytes.len());
+            match frame_fec::shard_frame(cf.sequence, &bytes, *shard_bytes, recoveries) {
                 Ok(chunks) => chunks
                     .into_iter()
                     .map(|c| wire::encode_rover(&RoverMessage::FrameChunk(c)).map(Bytes::from).map_err(|e| e.to_string()))
@@ -449,7 +433,7 @@ fn encode_for(captured: &Captured, codec: CodecId, decimation: u32, plan: FrameP
                 }
             }
         }
-        FramePlan::Stream => Ok(Encoded::Stream(bytes)),
+        FrameCarrier::Stream => Ok(Encoded::Stream(bytes)),
     }
 }
 
@@ -458,38 +442,17 @@ fn encode_for(captured: &Captured, codec: CodecId, decimation: u32, plan: FrameP
 /// RTT, paces frames). A stream frame the station has not acknowledged by
 /// `deadline` is reset (`FrameExpired`); datagrams are never retransmitted,
 /// so a datagram frame is done once queued.
-#[allow(clippy::too_many_arguments)]
-fn start_frame_send(
-    live: &mut Live,
-    captured: Arc<Captured>,
-    codec: CodecId,
-    decimation: u32,
-    deadline_us: u64,
-    transport: FrameTransport,
-    fec: &FecParams,
-    clock: MonotonicClock,
-    ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>,
-) -> FramePlan {
+fn start_frame_send(live: &mut Live, captured: Arc<Captured>, send: FrameSend, clock: MonotonicClock, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) {
     let (cancel_tx, cancel_rx) = oneshot::channel();
-    let seq = captured.frame.sequence;
+    let seq = send.sequence;
+    let deadline_us = send.deadline_us;
     let conn = live.conn.clone();
     let generation = live.generation;
-    let shard_bytes = live.conn.max_datagram_size().and_then(frame_fec::shard_bytes_for);
-    let plan = match (transport, shard_bytes) {
-        (FrameTransport::Datagrams, Some(shard_bytes)) => {
-            let st = live.conn.stats();
-            // Before any measurement, the floor recovery_count applies anyway.
-            let loss = live.loss.update(st.path.sent_packets, st.path.lost_packets).unwrap_or(fec.loss_floor);
-            FramePlan::Datagrams { shard_bytes, loss }
-        }
-        _ => FramePlan::Stream,
-    };
     live.in_flight = Some((seq, cancel_tx));
-    let fec = fec.clone();
     let t = tokio::spawn(async move {
         let write = async {
             let c = captured.clone();
-            let encoded = tokio::task::spawn_blocking(move || encode_for(&c, codec, decimation, plan, &fec, clock))
+            let encoded = tokio::task::spawn_blocking(move || encode_for(&c, &send, clock))
                 .await
                 .map_err(|e| e.to_string())??;
             match encoded {
@@ -538,7 +501,6 @@ fn start_frame_send(
     });
     live.tasks.retain(|t| !t.is_finished());
     live.tasks.push(t);
-    plan
 }
 
 fn client_endpoint(station: SocketAddr, buffer_bytes: usize) -> Result<quinn::Endpoint, AgentError> {
@@ -580,8 +542,11 @@ pub async fn run_agent_with(
     let endpoint = client_endpoint(config.station, config.transport.udp_buffer_kib as usize * 1024)?;
     let clock = MonotonicClock::new();
     let info = source.info();
+    // Datagrams switched off on this end means streams for frames too.
+    let carriage = FrameCarriage { transport: config.frame_transport, fec: config.fec.clone(), datagrams_enabled: config.transport.datagrams };
     let mut session = RoverSession::new(config.session.clone(), info.fps.unwrap_or(30.0), clock.now_us())
-        .map_err(|e| AgentError::Config(ConfigError::new("", e.to_string()).within("session")))?;
+        .map_err(|e| AgentError::Config(ConfigError::new("", e.to_string()).within("session")))?
+        .with_carriage(carriage);
     let hello = Hello {
         protocol_version: PROTOCOL_VERSION,
         rover_id: config.rover_id.clone(),
@@ -647,22 +612,16 @@ pub async fn run_agent_with(
             }
             if pending.as_ref().is_some_and(|c| session.can_send_frame(c.at_us)) {
                 let c = pending.take().expect("checked");
-                let lvl = session.level();
-                session.on_frame_send_started(c.frame.sequence, c.at_us, now);
-                let codec = lvl.codec.unwrap_or(l.codec);
-                let deadline = c.at_us.max(now) + config.session.frame_deadline_ms * 1000;
-                // Datagrams switched off on this end means streams for frames too.
-                let carrier = if config.transport.datagrams { config.frame_transport } else { FrameTransport::Stream };
-                let plan = start_frame_send(l, c, codec, lvl.decimation, deadline, carrier, &config.fec, clock, ev_tx.clone());
-                if let FramePlan::Datagrams { loss, .. } = plan {
-                    summary.loss_estimate = Some(loss);
-                }
+                let st = l.conn.stats();
+                let path = PathInfo { max_datagram_size: l.conn.max_datagram_size(), sent_packets: st.path.sent_packets, lost_packets: st.path.lost_packets };
+                let send = session.start_frame(c.frame.sequence, c.at_us, now, path);
+                start_frame_send(l, c, send, clock, ev_tx.clone());
             }
             if let Some(p) = session.poll_ping(now) {
-                l.send(&RoverMessage::Ping(p), true);
+                l.send(&RoverMessage::Ping(p));
             }
             if let Some(t) = session.poll_telemetry(now) {
-                l.send(&RoverMessage::Telemetry(t), false);
+                l.send(&RoverMessage::Telemetry(t));
             }
         }
         summary.max_level = summary.max_level.max(session.level_index());
@@ -722,7 +681,7 @@ pub async fn run_agent_with(
                                 generation += 1;
                                 summary.connections += 1;
                                 tracing::info!(station = %config.station, ?codec, "connected");
-                                live = Some(start_live(d, generation, codec, ev_tx.clone()));
+                                live = Some(start_live(d, generation, ev_tx.clone()));
                             }
                             Err(e) => {
                                 summary.connect_failures += 1;
@@ -772,7 +731,7 @@ pub async fn run_agent_with(
                         }
                     }
                     LinkEvent::Station(StationMessage::FrameTiming(t)) => session.on_frame_timing(t, now),
-                    LinkEvent::Station(StationMessage::Ping(p)) => l.send(&RoverMessage::Pong(answer_ping(p, now)), true),
+                    LinkEvent::Station(StationMessage::Ping(p)) => l.send(&RoverMessage::Pong(answer_ping(p, now))),
                     LinkEvent::Station(StationMessage::Pong(p)) => {
                         if let Err(e) = session.on_pong(p, now) {
                             tracing::debug!(error = %e, "pong ignored");
@@ -826,6 +785,7 @@ pub async fn run_agent_with(
     summary.commands_applied = stats.commands_applied;
     summary.commands_rejected = stats.commands_rejected;
     summary.final_level = session.level_index();
+    summary.loss_estimate = session.loss_estimate();
     summary.last_latency = session.last_latency();
     result.map(|()| summary)
 }

@@ -4,14 +4,17 @@
 //! reports). Its configuration is in `config`.
 
 mod config;
+mod frame_send;
 #[cfg(test)]
 mod tests;
 
 pub use config::RoverSessionConfig;
+pub use frame_send::{FrameCarriage, FrameCarrier, FrameSend, FrameTransport, PathInfo};
 
 use std::collections::VecDeque;
 
 use super::{Backoff, ClockSync, DegradeLevel, SessionError};
+use crate::frame_fec::LossEstimate;
 use crate::messages::{
     CodecId, DriveState, FrameLatency, FrameTiming, Hello, HelloReply, LinkStats, Ping, Pong, SteerCommand, SteerReason,
     Telemetry, Twist, PROTOCOL_VERSION,
@@ -121,6 +124,11 @@ pub struct RoverSession {
     last_station_rx_us: u64,
     applied: Twist,
     drive_state: DriveState,
+    carriage: FrameCarriage,
+    /// Packet loss on this connection, for sizing recovery shards.
+    loss: LossEstimate,
+    /// The loss the last datagram frame's recovery was sized for.
+    last_loss: Option<f64>,
 }
 
 impl RoverSession {
@@ -161,7 +169,21 @@ impl RoverSession {
             last_station_rx_us: now_us,
             applied: Twist::STOP,
             drive_state: DriveState::WatchdogStop,
+            carriage: FrameCarriage::default(),
+            loss: LossEstimate::default(),
+            last_loss: None,
         })
+    }
+
+    /// How frames are to be carried (default: datagrams with the default recovery).
+    pub fn with_carriage(mut self, carriage: FrameCarriage) -> Self {
+        self.carriage = carriage;
+        self
+    }
+
+    /// The packet loss the last datagram frame's recovery shards were sized for.
+    pub fn loss_estimate(&self) -> Option<f64> {
+        self.last_loss
     }
 
     pub fn state(&self) -> RoverLinkState {
@@ -261,6 +283,8 @@ impl RoverSession {
                 self.command_timeout_us = if command_timeout_us == 0 { ours } else { ours.min(command_timeout_us) };
                 self.station_codec = codec;
                 self.state = RoverLinkState::Connected;
+                // Packet counters start over on a new connection.
+                self.loss = LossEstimate::default();
                 self.backoff.reset();
                 self.last_station_rx_us = now_us;
                 Ok(codec)
@@ -498,6 +522,26 @@ impl RoverSession {
         // Half a source interval of slack: capture stamps jitter, and a frame
         // a few ms "early" for the cap is still the one the cap means to let through.
         self.next_send_at_us = capture_us + interval.saturating_sub(self.source_interval_us / 2);
+    }
+
+    /// Starts frame `sequence`, captured at `capture_us`, when
+    /// [`can_send_frame`](Self::can_send_frame) said yes: decides its codec,
+    /// decimation, deadline and carrier (datagrams with recovery sized from
+    /// `path`'s loss, or a stream), and counts it in flight.
+    pub fn start_frame(&mut self, sequence: u64, capture_us: u64, now_us: u64, path: PathInfo) -> FrameSend {
+        let level = self.level();
+        self.on_frame_send_started(sequence, capture_us, now_us);
+        let carrier = self.carriage.choose(path, &mut self.loss);
+        if let FrameCarrier::Datagrams { loss, .. } = carrier {
+            self.last_loss = Some(loss);
+        }
+        FrameSend {
+            sequence,
+            codec: level.codec.unwrap_or(self.station_codec),
+            decimation: level.decimation,
+            deadline_us: capture_us.max(now_us) + self.cfg.frame_deadline_ms * 1000,
+            carrier,
+        }
     }
 
     /// The frame in flight is past its deadline: the I/O layer must give it up ([`FrameAction::Reset`]).

@@ -1,6 +1,11 @@
 //! The station's side of one rover connection ([`StationSession`]):
-//! handshake, frame admission, command issue/repeat, stale-frame stops; and
-//! its configuration ([`StationSessionConfig`]).
+//! handshake, frame admission, command issue/repeat, stale-frame stops; its
+//! configuration ([`StationSessionConfig`]); and in `jobs`, which frame the
+//! processor takes and when.
+
+mod jobs;
+
+pub use jobs::{FrameJob, JobOutcome, SkipReason, Skipped};
 
 use serde::{Deserialize, Serialize};
 
@@ -135,6 +140,7 @@ pub struct StationSession {
     next_command_us: u64,
     established_us: u64,
     malformed_window: (u64, u32),
+    jobs: jobs::Jobs,
 }
 
 impl StationSession {
@@ -151,6 +157,7 @@ impl StationSession {
             next_command_us: now_us,
             established_us: now_us,
             malformed_window: (now_us, 0),
+            jobs: jobs::Jobs::default(),
         })
     }
 
@@ -306,6 +313,12 @@ impl StationSession {
         self.next_command_us
     }
 
+    /// When [`poll_command`](Self::poll_command) or [`poll_ping`](Self::poll_ping)
+    /// next has something (at least 1 ms from `now_us`: the loop's timer granularity).
+    pub fn next_wakeup_us(&self, now_us: u64) -> u64 {
+        self.next_command_us.min(self.clock.next_ping_us()).max(now_us + 1000)
+    }
+
     pub fn poll_ping(&mut self, now_us: u64) -> Option<Ping> {
         self.clock.poll_ping(now_us)
     }
@@ -410,6 +423,46 @@ mod tests {
         assert!(!s.still_worth_processing(3, rover_now, t), "superseded frame still processed");
         assert!(s.still_worth_processing(5, rover_now, t));
         assert!(!s.still_worth_processing(5, rover_now, t + 1_001 * MS), "frame went stale while queued");
+    }
+
+    #[test]
+    fn the_processor_takes_only_the_newest_fresh_frame_and_every_other_is_reported() {
+        let t = 10_000 * MS;
+        let mut s = station_ready(t, 0);
+        let skipped = |s: &mut StationSession| std::iter::from_fn(|| s.poll_skipped()).collect::<Vec<_>>();
+        assert!(s.poll_job(t).is_none(), "nothing offered yet");
+        // Two frames while the processor is free: the newer supersedes the older in the slot.
+        assert!(s.offer_frame(frame(1, t - 20 * MS), t, t).is_none());
+        assert!(s.offer_frame(frame(2, t - 10 * MS), t, t).is_none());
+        assert_eq!(skipped(&mut s), [Skipped { sequence: 1, why: SkipReason::Superseded }]);
+        let job = s.poll_job(t).expect("frame 2 is fresh");
+        assert_eq!(job.frame.sequence, 2);
+        assert!((job.latency_s - 0.010).abs() < 1e-6, "{}", job.latency_s);
+        assert_eq!(job.stale_at_us, Some(t - 10 * MS + s.cfg.max_frame_age_ms * 1000));
+        // Busy: frame 3 waits; an old frame is refused and reported late to the rover.
+        assert!(s.offer_frame(frame(3, t), t + 5 * MS, t + 5 * MS).is_none());
+        assert!(s.poll_job(t + 5 * MS).is_none() && s.job_running());
+        let late = s.offer_frame(frame(9, t - 2_000 * MS), t + 5 * MS, t + 5 * MS).expect("a stale frame is reported");
+        assert_eq!(late.frame_sequence, 9);
+        assert!(matches!(skipped(&mut s)[..], [Skipped { sequence: 9, why: SkipReason::Refused(FrameVerdict::Stale { .. }) }]));
+        // The decision on 2 goes out with its timing; 3 is next.
+        let twist = Twist { linear_mps: 0.4, angular_radps: 0.0 };
+        let (timing, cmd) = s.on_job_done(2, t, JobOutcome::Decided { twist, reason: SteerReason::Clear, obstacles: 1 }, t + 30 * MS).unwrap();
+        assert_eq!((timing.frame_sequence, cmd.frame_sequence, cmd.twist), (2, 2, twist));
+        assert_eq!(s.poll_job(t + 30 * MS).unwrap().frame.sequence, 3);
+        // A frame that fails is answered with a stop, not the old decision.
+        let (_, stop) = s.on_job_done(3, t + 5 * MS, JobOutcome::Failed("bad payload".into()), t + 40 * MS).unwrap();
+        assert_eq!((stop.frame_sequence, stop.twist), (3, Twist::STOP));
+        assert_eq!(skipped(&mut s), [Skipped { sequence: 3, why: SkipReason::Failed("bad payload".into()) }]);
+        // A frame that went stale in the slot, or before the processor started, is skipped.
+        s.offer_frame(frame(10, t + 40 * MS), t + 41 * MS, t + 41 * MS);
+        assert!(s.poll_job(t + 2_000 * MS).is_none());
+        assert_eq!(skipped(&mut s), [Skipped { sequence: 10, why: SkipReason::StaleWhenFree }]);
+        s.offer_frame(frame(11, t + 2_000 * MS), t + 2_000 * MS, t + 2_000 * MS);
+        assert!(s.poll_job(t + 2_000 * MS).is_some());
+        assert!(s.on_job_done(11, t + 2_000 * MS, JobOutcome::NotStarted, t + 3_000 * MS).is_none());
+        assert_eq!(skipped(&mut s), [Skipped { sequence: 11, why: SkipReason::StaleWhenStarted }]);
+        assert!(!s.job_running());
     }
 
     #[test]
