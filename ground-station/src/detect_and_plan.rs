@@ -109,7 +109,7 @@ impl DetectAndPlan {
         Ok(DetectAndPlan {
             planner: Planner::new(cfg.planner)?,
             cfg,
-            pipeline: Pipeline::new(),
+            pipeline: Pipeline::new(cfg.pipeline)?,
             decoder: DepthDecoder::new(),
             depth: DepthImage { width: 0, height: 0, depth_unit_m: 0.0, data: Vec::new() },
             points: Vec::new(),
@@ -144,7 +144,7 @@ impl DetectAndPlan {
             // A blind frame: no points is what the planner must see (it stops), not an error.
             Detection::default()
         } else {
-            self.pipeline.run(&self.points, &self.cfg.pipeline).map_err(|e| ProcessError::Pipeline(e.to_string()))?
+            self.pipeline.run(&self.points).map_err(|e| ProcessError::Pipeline(e.to_string()))?
         };
         self.obstacle_points.clear();
         for c in det.oversized.iter().chain(&det.clusters) {

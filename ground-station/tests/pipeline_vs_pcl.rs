@@ -187,7 +187,7 @@ fn whole_pipeline_matches_pcl_clusters() {
         );
         assert!(matching * 10 >= SPREAD_SEEDS as usize * 9, "{name}: only {matching}/{SPREAD_SEEDS} seeds find PCL's plane");
 
-        let d = Pipeline::new().run(&raw, &PipelineParams { ransac: RansacParams { seed: best.0, ..p.ransac }, ..p }).unwrap();
+        let d = Pipeline::new(PipelineParams { ransac: RansacParams { seed: best.0, ..p.ransac }, ..p }).unwrap().run(&raw).unwrap();
         assert_eq!(
             (d.points_in, d.after_pass, d.after_voxel),
             (raw.len(), reference["after_pass"].as_u64().unwrap() as usize, reference["after_voxel"].as_u64().unwrap() as usize)

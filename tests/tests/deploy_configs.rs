@@ -25,7 +25,9 @@ fn station_toml_shows_the_defaults() {
 #[test]
 fn rover_toml_shows_the_defaults() {
     let path = deploy("rover.toml");
-    let c = rover_agent::config::RoverConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap().link;
+    let file = rover_agent::config::RoverConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap();
+    assert_eq!(file.camera, rover_agent::config::CameraConfig::default());
+    let c = file.link;
     assert_eq!(c.transport, TransportParams::default());
     assert_eq!(c.session, RoverSessionConfig::default());
     let d = rover_agent::link::AgentConfig::new(&c.rover_id, c.station, c.tls.clone());

@@ -133,7 +133,7 @@ impl Args {
         if let Some(v) = self.seed {
             p.ransac.seed = v;
         }
-        p.validate().context("invalid pipeline parameters")?;
+        // Checked once, by Pipeline::new.
         Ok(p)
     }
 }
@@ -154,11 +154,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let cloud = pcd::parse(&bytes).with_context(|| format!("{}", args.file.display()))?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build().context("building the thread pool")?;
     let (det, times) = pool.install(|| -> anyhow::Result<(Detection, Vec<StageTimes>)> {
-        let mut pipeline = Pipeline::new();
+        let mut pipeline = Pipeline::new(params).context("invalid pipeline parameters")?;
         let mut times = Vec::with_capacity(args.repeat);
         let mut last = None;
         for _ in 0..args.repeat {
-            let d = pipeline.run(&cloud.points, &params).with_context(|| format!("{}", args.file.display()))?;
+            let d = pipeline.run(&cloud.points).with_context(|| format!("{}", args.file.display()))?;
             times.push(d.timings);
             last = Some(d);
         }

@@ -88,6 +88,15 @@ pub fn euclidean_clusters(
     scratch: &mut ClusterScratch,
 ) -> Result<Clusters, PipelineError> {
     params.validate()?;
+    euclidean_clusters_validated(points, params, scratch)
+}
+
+/// [`euclidean_clusters`] with `params` already validated (the pipeline checks them once).
+pub(crate) fn euclidean_clusters_validated(
+    points: &[[f32; 3]],
+    params: &ClusterParams,
+    scratch: &mut ClusterScratch,
+) -> Result<Clusters, PipelineError> {
     if points.len() >= u32::MAX as usize {
         return Err(PipelineError::TooManyPoints(points.len()));
     }

@@ -17,11 +17,11 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use euclidean_clusters::{euclidean_clusters, ClusterParams, ClusterScratch};
+use euclidean_clusters::{euclidean_clusters_validated, ClusterParams, ClusterScratch};
 use obstacles::Obstacle;
 use pass_through::PassThroughParams;
-use ransac_plane::{ransac_plane, RansacParams};
-use voxel_grid::{pass_through_voxel_grid, VoxelGridParams, VoxelScratch};
+use ransac_plane::{ransac_plane_validated, RansacParams};
+use voxel_grid::{pass_through_voxel_grid_validated, VoxelGridParams, VoxelScratch};
 
 /// Why the pipeline (or one stage) refused its input or parameters.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -100,9 +100,11 @@ pub struct Detection {
     pub timings: StageTimes,
 }
 
-/// The pipeline with its reusable buffers; one per stream of frames.
-#[derive(Debug, Default)]
+/// The pipeline with its parameters (validated once, at construction) and
+/// its reusable buffers; one per stream of frames.
+#[derive(Debug)]
 pub struct Pipeline {
+    params: PipelineParams,
     voxel: Vec<[f32; 3]>,
     voxel_scratch: VoxelScratch,
     cluster_scratch: ClusterScratch,
@@ -110,30 +112,42 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
-    pub fn new() -> Self {
-        Self::default()
+    /// Checks `params` (errors name the parameter) and allocates nothing yet.
+    pub fn new(params: PipelineParams) -> Result<Self, PipelineError> {
+        params.validate()?;
+        Ok(Pipeline {
+            params,
+            voxel: Vec::new(),
+            voxel_scratch: VoxelScratch::default(),
+            cluster_scratch: ClusterScratch::default(),
+            is_inlier: Vec::new(),
+        })
+    }
+
+    pub fn params(&self) -> &PipelineParams {
+        &self.params
     }
 
     /// Runs every stage on `points` (any frame; NaN points allowed).
     ///
-    /// Errors on invalid parameters, an empty cloud or one with no finite
-    /// point. A cloud with nothing inside the pass-through range is not an
-    /// error: it yields an empty detection.
-    pub fn run(&mut self, points: &[[f32; 3]], params: &PipelineParams) -> Result<Detection, PipelineError> {
-        params.validate()?;
+    /// Errors on an empty cloud or one with no finite point. A cloud with
+    /// nothing inside the pass-through range is not an error: it yields an
+    /// empty detection.
+    pub fn run(&mut self, points: &[[f32; 3]]) -> Result<Detection, PipelineError> {
+        let params = self.params;
         if points.is_empty() {
             return Err(PipelineError::EmptyCloud);
         }
         let t0 = Instant::now();
         // Pass-through and voxel grid run fused (one read of the input); their
         // time is reported under `voxel`.
-        let after_pass = pass_through_voxel_grid(points, &params.pass, &params.voxel, &mut self.voxel_scratch, &mut self.voxel)?;
+        let after_pass = pass_through_voxel_grid_validated(points, &params.pass, &params.voxel, &mut self.voxel_scratch, &mut self.voxel)?;
         if after_pass == 0 && !points.iter().any(|p| p.iter().all(|v| v.is_finite())) {
             return Err(PipelineError::NoFinitePoints(points.len()));
         }
         let (t1, t2) = (t0, Instant::now());
         let mut det = Detection { points_in: points.len(), after_pass, after_voxel: self.voxel.len(), ..Default::default() };
-        match ransac_plane(&self.voxel, &params.ransac) {
+        match ransac_plane_validated(&self.voxel, &params.ransac) {
             Ok(fit) => {
                 det.plane = Some(fit.coefficients);
                 det.plane_inliers = fit.inliers.len();
@@ -151,7 +165,7 @@ impl Pipeline {
         }
         det.obstacle_points = det.obstacle_cloud.len();
         let t3 = Instant::now();
-        let found = euclidean_clusters(&det.obstacle_cloud, &params.cluster, &mut self.cluster_scratch)?;
+        let found = euclidean_clusters_validated(&det.obstacle_cloud, &params.cluster, &mut self.cluster_scratch)?;
         det.obstacles = found
             .oversized
             .iter()
@@ -169,7 +183,7 @@ impl Pipeline {
 
 /// Runs the pipeline once with fresh buffers (see [`Pipeline::run`]).
 pub fn run(points: &[[f32; 3]], params: &PipelineParams) -> Result<Detection, PipelineError> {
-    Pipeline::new().run(points, params)
+    Pipeline::new(*params)?.run(points)
 }
 
 #[cfg(test)]

@@ -93,6 +93,11 @@ pub struct PlaneFit {
 /// Errors when there are fewer than 3 points or no valid plane was found.
 pub fn ransac_plane(points: &[[f32; 3]], params: &RansacParams) -> Result<PlaneFit, PipelineError> {
     params.validate()?;
+    ransac_plane_validated(points, params)
+}
+
+/// [`ransac_plane`] with `params` already validated (the pipeline checks them once).
+pub(crate) fn ransac_plane_validated(points: &[[f32; 3]], params: &RansacParams) -> Result<PlaneFit, PipelineError> {
     let n = points.len();
     if n < 3 {
         return Err(PipelineError::NoPlane(format!("{n} points, a plane needs 3")));

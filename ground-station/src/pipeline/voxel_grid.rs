@@ -173,6 +173,18 @@ pub fn pass_through_voxel_grid(
 ) -> Result<usize, PipelineError> {
     params.validate()?;
     pass.validate()?;
+    pass_through_voxel_grid_validated(points, pass, params, scratch, out)
+}
+
+/// [`pass_through_voxel_grid`] with both parameter sets already validated
+/// (the pipeline checks them once).
+pub(crate) fn pass_through_voxel_grid_validated(
+    points: &[[f32; 3]],
+    pass: &PassThroughParams,
+    params: &VoxelGridParams,
+    scratch: &mut VoxelScratch,
+    out: &mut Vec<[f32; 3]>,
+) -> Result<usize, PipelineError> {
     out.clear();
     let (lo, hi) = (pass.min, pass.max);
     // One loop per axis, so the axis is a constant inside it.

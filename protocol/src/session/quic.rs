@@ -164,7 +164,7 @@ impl TransportParams {
 }
 
 /// PEM files of one end's identity, as `ground-station pair` writes them
-/// (plain paths: `rover_agent::link::edge::read_pem_files` reads them).
+/// (plain paths: `link_io::pem::read_pem_files` reads them).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TlsFiles {
