@@ -20,32 +20,37 @@
 //!
 //! Frames are stamped with the agent's clock when the source hands them over
 //! (a replay's recorded times say nothing about staleness now).
+//!
+//! Files: this one is the loop; `dial` makes one connection attempt,
+//! `frame_send` carries out one [`FrameSend`](protocol::session::FrameSend),
+//! `config` is the `[link]` table.
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use bytes::Bytes;
-use protocol::frame_fec::{self, FecParams};
-use protocol::messages::{
-    CodecId, FrameLatency, Hello, HelloReply, RoverMessage, StationMessage, PROTOCOL_VERSION,
-};
-use protocol::session::quic::{TlsFiles, TransportParams};
-use protocol::session::{
-    answer_ping, CommandReject, DriveOutput, FrameAction, FrameCarriage, FrameCarrier, FrameSend, PathInfo, RoverSession, RoverSessionConfig,
-};
+use link_io::control::{self, Record, StreamEnd};
+use link_io::MonotonicClock;
 use protocol::config::ConfigError;
+use protocol::messages::{FrameLatency, Hello, RoverMessage, StationMessage, PROTOCOL_VERSION};
+use protocol::session::{answer_ping, CommandReject, DriveOutput, FrameAction, FrameCarriage, PathInfo, RoverSession};
 use protocol::wire;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use tokio::sync::{mpsc, oneshot, watch};
+
+mod config;
+mod dial;
+mod frame_send;
+
+pub use config::{AgentConfig, FrameTransport};
+
+use dial::{dial, DialError, DialFuture, Dialed};
+use frame_send::start_frame_send;
 
 use crate::drive::thread::DriveThread;
 use crate::drive::DriveBackend;
-use link_io::control::{self, Record, RecordStream, StreamEnd};
-use link_io::MonotonicClock;
 use crate::source::{Frame, FrameSource, SourceError};
 
 /// Errors that end [`run_agent`] (link failures never do: it reconnects).
@@ -69,102 +74,6 @@ pub enum AgentError {
 impl From<SourceError> for AgentError {
     fn from(e: SourceError) -> Self {
         AgentError::Source(e)
-    }
-}
-
-/// Link configuration of the agent (the `[link]` table of `rover.toml`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AgentConfig {
-    /// This rover's id; must match the name in its certificate.
-    pub rover_id: String,
-    /// The station's UDP address.
-    #[serde(default = "default_station")]
-    pub station: SocketAddr,
-    /// The name in the station's certificate (checked against the CA).
-    #[serde(default = "default_server_name")]
-    pub server_name: String,
-    /// This rover's certificate and key, and the station CA (from `ground-station pair`).
-    pub tls: TlsFiles,
-    /// Codecs offered to the station, preferred first.
-    #[serde(default = "default_codecs")]
-    pub codecs: Vec<CodecId>,
-    /// Re-apply the current twist to the drive at least this often (ms), so a
-    /// motor controller with its own timeout keeps moving.
-    #[serde(default = "default_drive_interval")]
-    pub drive_interval_ms: u64,
-    /// How frames travel: `datagrams` (erasure-coded, default) or `stream`.
-    #[serde(default)]
-    pub frame_transport: FrameTransport,
-    /// Redundancy of datagram frames, sized from the measured loss rate.
-    #[serde(default)]
-    pub fec: FecParams,
-    #[serde(default)]
-    pub transport: TransportParams,
-    #[serde(default)]
-    pub session: RoverSessionConfig,
-}
-
-pub use protocol::session::FrameTransport;
-
-fn default_station() -> SocketAddr {
-    "127.0.0.1:4433".parse().expect("literal")
-}
-fn default_server_name() -> String {
-    "station".into()
-}
-fn default_codecs() -> Vec<CodecId> {
-    vec![CodecId::DepthLossless, CodecId::DepthSensorPrecision, CodecId::Raw16]
-}
-fn default_drive_interval() -> u64 {
-    50
-}
-
-impl AgentConfig {
-    /// Defaults for everything but identity and files.
-    pub fn new(rover_id: &str, station: SocketAddr, tls: TlsFiles) -> Self {
-        AgentConfig {
-            rover_id: rover_id.into(),
-            station,
-            server_name: default_server_name(),
-            tls,
-            codecs: default_codecs(),
-            drive_interval_ms: default_drive_interval(),
-            frame_transport: FrameTransport::default(),
-            fec: FecParams::default(),
-            transport: TransportParams::default(),
-            session: RoverSessionConfig::default(),
-        }
-    }
-
-    /// Checks every value (pure: the pairing files are read by
-    /// [`load_identity`](Self::load_identity)); keys are relative to `[link]`.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        if let Err(e) = protocol::messages::check_name(&self.rover_id) {
-            return Err(ConfigError::new("rover_id", format!("{:?}: {e}", self.rover_id)));
-        }
-        if rustls::pki_types::ServerName::try_from(self.server_name.as_str()).is_err() {
-            return Err(ConfigError::new("server_name", format!("{:?} is not a DNS name", self.server_name)));
-        }
-        if self.codecs.is_empty() {
-            return Err(ConfigError::new("codecs", "must not be empty"));
-        }
-        if self.codecs.contains(&CodecId::QuantizedPoints) {
-            return Err(ConfigError::new("codecs", "quantized-points is for unorganized clouds, not depth frames"));
-        }
-        protocol::config::in_range("drive_interval_ms", self.drive_interval_ms, 5, 100)?;
-        if self.station.port() == 0 || self.station.ip().is_unspecified() {
-            return Err(ConfigError::new("station", format!("\"{}\": not an address a station can listen on (port 0 or an unspecified IP)", self.station)));
-        }
-        self.fec.validate().map_err(|e| e.within("fec"))?;
-        self.transport.validate().map_err(|e| e.within("transport"))?;
-        self.session.validate().map_err(|e| e.within("session"))?;
-        Ok(())
-    }
-
-    /// Valid but unsafe values, in words, each naming its key (within `[link]`).
-    pub fn warnings(&self) -> Vec<String> {
-        self.session.warnings().into_iter().map(|s| format!("session.{s}")).collect()
     }
 }
 
@@ -267,75 +176,6 @@ enum LinkEvent {
     FrameExpired { seq: u64 },
 }
 
-struct Dialed {
-    conn: quinn::Connection,
-    send: quinn::SendStream,
-    control: RecordStream,
-    reply: HelloReply,
-}
-
-async fn dial(
-    endpoint: quinn::Endpoint,
-    cfg: quinn::ClientConfig,
-    addr: SocketAddr,
-    server_name: String,
-    hello: Hello,
-    answer_within: Duration,
-) -> Result<Dialed, DialError> {
-    let mut connecting = endpoint.connect_with(cfg, addr, &server_name).map_err(|e| e.to_string())?;
-    // quinn retransmits an unanswered Initial with exponential backoff, so an
-    // attempt made while the station was down (or the radio out) would find it
-    // back late: an attempt with no answer at all is given up early and redialed.
-    match tokio::time::timeout(answer_within, connecting.handshake_data()).await {
-        Err(_) => return Err(DialError::Unanswered(answer_within)),
-        Ok(Err(e)) => return Err(e.to_string().into()),
-        Ok(Ok(_)) => {}
-    }
-    let conn = connecting.await.map_err(|e| e.to_string())?;
-    let (mut send, recv) = conn.open_bi().await.map_err(|e| e.to_string())?;
-    let hello = wire::encode_rover(&RoverMessage::Hello(hello)).map_err(|e| e.to_string())?;
-    send.write_all(&wire::length_prefixed(&hello)).await.map_err(|e| e.to_string())?;
-    let mut control = RecordStream::new(recv);
-    let rec = control.next_record().await.map_err(|e| match e {
-        StreamEnd::Finished => "station closed the control stream before replying".to_string(),
-        e => e.to_string(),
-    })?;
-    match wire::decode_station(&rec).map_err(|e| e.to_string())? {
-        StationMessage::HelloReply(reply) => Ok(Dialed { conn, send, control, reply }),
-        _ => Err("station's first message is not a HelloReply".into()),
-    }
-}
-
-/// Why a dial failed: no answer at all (redial soon), or anything else (back off).
-#[derive(Debug)]
-enum DialError {
-    Unanswered(Duration),
-    Failed(String),
-}
-
-impl From<String> for DialError {
-    fn from(s: String) -> Self {
-        DialError::Failed(s)
-    }
-}
-
-impl From<&str> for DialError {
-    fn from(s: &str) -> Self {
-        DialError::Failed(s.into())
-    }
-}
-
-impl std::fmt::Display for DialError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            DialError::Unanswered(d) => write!(f, "no answer from the station within {} ms", d.as_millis()),
-            DialError::Failed(s) => f.write_str(s),
-        }
-    }
-}
-
-type DialFuture = Pin<Box<dyn Future<Output = Result<Dialed, DialError>> + Send>>;
-
 /// A live connection and its tasks.
 struct Live {
     generation: u64,
@@ -402,105 +242,6 @@ fn start_live(d: Dialed, generation: u64, ev_tx: mpsc::UnboundedSender<(u64, Lin
         })
     };
     Live { generation, conn, ctl_tx, tasks: vec![writer, reader_task, datagrams], in_flight: None }
-}
-
-/// A frame encoded for its carrier.
-enum Encoded {
-    Stream(Vec<u8>),
-    Datagrams(Vec<Bytes>),
-}
-
-/// Encodes a frame, stamps it and prepares it for the carrier the session
-/// chose (blocking: runs the codec).
-fn encode_for(captured: &Captured, send: &FrameSend, clock: MonotonicClock) -> Result<Encoded, String> {
-    let mut cf = crate::cloud::encode_frame(&captured.frame, send.codec, send.decimation).map_err(|e| e.to_string())?;
-    cf.capture_us = captured.at_us;
-    cf.sent_us = clock.now_us();
-    let bytes = wire::encode_frame_stream(&cf).map_err(|e| e.to_string())?;
-    match &send.carrier {
-        FrameCarrier::Datagrams { shard_bytes, .. } => {
-            let recoveries = send.carrier.recovery_shards(bytes.len());
-            match frame_fec::shard_frame(cf.sequence, &bytes, *shard_bytes, recoveries) {
-                Ok(chunks) => chunks
-                    .into_iter()
-                    .map(|c| wire::encode_rover(&RoverMessage::FrameChunk(c)).map(Bytes::from).map_err(|e| e.to_string()))
-                    .collect::<Result<_, _>>()
-                    .map(Encoded::Datagrams),
-                // Too large for datagrams (or too many shards for a small path MTU): a stream takes it.
-                Err(e) => {
-                    tracing::debug!(seq = cf.sequence, error = %e, "frame goes on a stream");
-                    Ok(Encoded::Stream(bytes))
-                }
-            }
-        }
-        FrameCarrier::Stream => Ok(Encoded::Stream(bytes)),
-    }
-}
-
-/// Encodes and sends one frame. Reports `FrameDone` once the frame is written
-/// into the transport (the next frame may start then: the send window, not an
-/// RTT, paces frames). A stream frame the station has not acknowledged by
-/// `deadline` is reset (`FrameExpired`); datagrams are never retransmitted,
-/// so a datagram frame is done once queued.
-fn start_frame_send(live: &mut Live, captured: Arc<Captured>, send: FrameSend, clock: MonotonicClock, ev_tx: mpsc::UnboundedSender<(u64, LinkEvent)>) {
-    let (cancel_tx, cancel_rx) = oneshot::channel();
-    let seq = send.sequence;
-    let deadline_us = send.deadline_us;
-    let conn = live.conn.clone();
-    let generation = live.generation;
-    live.in_flight = Some((seq, cancel_tx));
-    let t = tokio::spawn(async move {
-        let write = async {
-            let c = captured.clone();
-            let encoded = tokio::task::spawn_blocking(move || encode_for(&c, &send, clock))
-                .await
-                .map_err(|e| e.to_string())??;
-            match encoded {
-                Encoded::Datagrams(datagrams) => {
-                    for d in datagrams {
-                        // Queue what fits at once (one wake of the connection for many
-                        // packets); then wait for room rather than evict this frame's own shards.
-                        if conn.datagram_send_buffer_space() >= d.len() {
-                            conn.send_datagram(d).map_err(|e| e.to_string())?;
-                        } else {
-                            conn.send_datagram_wait(d).await.map_err(|e| e.to_string())?;
-                        }
-                    }
-                    Ok::<_, String>(None)
-                }
-                Encoded::Stream(bytes) => {
-                    let mut s = conn.open_uni().await.map_err(|e| e.to_string())?;
-                    s.write_all(&bytes).await.map_err(|e| e.to_string())?;
-                    s.finish().map_err(|e| e.to_string())?;
-                    Ok(Some(s))
-                }
-            }
-        };
-        let mut stream = tokio::select! {
-            r = write => {
-                let _ = ev_tx.send((generation, LinkEvent::FrameDone { seq, ok: r.as_ref().map(Option::is_none).map_err(Clone::clone) }));
-                match r {
-                    Ok(Some(s)) => s,
-                    _ => return,
-                }
-            },
-            // The session decided the frame is past its deadline; dropping the
-            // write future stops queueing its datagrams or drops (resets) its stream.
-            _ = cancel_rx => return,
-        };
-        let left = deadline_us.saturating_sub(clock.now_us());
-        match tokio::time::timeout(Duration::from_micros(left), stream.stopped()).await {
-            Ok(Ok(None)) => {}
-            Ok(_) => {}
-            Err(_) => {
-                // Still not all acknowledged: the station would get it stale. Drop it.
-                let _ = stream.reset(0u32.into());
-                let _ = ev_tx.send((generation, LinkEvent::FrameExpired { seq }));
-            }
-        }
-    });
-    live.tasks.retain(|t| !t.is_finished());
-    live.tasks.push(t);
 }
 
 fn client_endpoint(station: SocketAddr, buffer_bytes: usize) -> Result<quinn::Endpoint, AgentError> {
