@@ -87,10 +87,19 @@ impl Default for CameraConfig {
 }
 
 impl CameraConfig {
-    /// Checks that the source can work in this build.
+    /// Checks the table on its own (a replay needs its file).
     pub fn validate(&self) -> Result<(), ConfigError> {
         match self.source {
             CameraSource::Replay if self.file.is_none() => Err(ConfigError::new("file", "source \"replay\" needs a file")),
+            _ => Ok(()),
+        }
+    }
+
+    /// [`validate`](Self::validate), and that this build has the source. The
+    /// runner checks the camera it will open (the config's, or `--camera`'s).
+    pub fn validate_for_this_build(&self) -> Result<(), ConfigError> {
+        self.validate()?;
+        match self.source {
             CameraSource::Realsense if !cfg!(feature = "realsense") => {
                 Err(ConfigError::new("source", "\"realsense\": this build has no RealSense support (build with --features realsense)"))
             }

@@ -4,6 +4,7 @@
 
 pub mod cloud;
 pub mod config;
+pub mod depth_file;
 pub mod drive;
 pub mod link;
 pub mod recording;

@@ -101,7 +101,7 @@ pub fn prepare(opts: &RunOptions) -> Result<PreparedRun, RunError> {
     if let Some(w) = &opts.world {
         camera.world = w.clone();
     }
-    camera.validate().map_err(|e| match opts.camera {
+    camera.validate_for_this_build().map_err(|e| match opts.camera {
         Some(_) => bad_option("--camera", e.problem),
         None => e.within("camera").in_file(opts.config.display()).into(),
     })?;
@@ -192,6 +192,14 @@ fn drive_config(opts: &RunOptions, file: Option<&DriveConfig>) -> Result<DriveCo
         "sim" => DriveConfig::Sim,
         other => return Err(bad_option("--drive", format!("{other:?}: expected log, serial or sim"))),
     })
+}
+
+/// Logs to stderr at `info` (or `RUST_LOG`), as `rover-agent run` does.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
 }
 
 /// Runs a prepared run until SIGTERM, SIGINT or SIGHUP (or the source ends).

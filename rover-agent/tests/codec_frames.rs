@@ -20,7 +20,7 @@ fn real_frames() -> Vec<(String, DepthImage)> {
     for e in std::fs::read_dir(data_dir()).unwrap() {
         let p = e.unwrap().path();
         if p.to_string_lossy().ends_with(".u16.zst") {
-            let img = rover_agent::source::pcd::PcdFrame::read(&p).unwrap().depth;
+            let img = rover_agent::depth_file::load_depth(&p, None).unwrap();
             v.push((p.file_name().unwrap().to_string_lossy().into_owned(), img));
         }
     }

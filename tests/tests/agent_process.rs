@@ -94,7 +94,7 @@ fn the_reason_a_rover_does_not_drive_is_logged_at_warn() {
     std::thread::sleep(Duration::from_millis(1500));
     rover.signal("TERM");
     rover.wait_exit(Duration::from_secs(10));
-    let text = warned.expect("no warning for the rejected commands");
+    let text = warned.unwrap_or_else(|| panic!("no warning for the rejected commands:\n{}", std::fs::read_to_string(&err_path).unwrap_or_default()));
     assert!(text.contains("max_linear_mps"), "{text}");
     let all = std::fs::read_to_string(&err_path).unwrap();
     let n = all.matches("command rejected").count();

@@ -30,7 +30,7 @@ fn rover_from_another_ca_is_refused() {
         let mut cfg = agent_config(&theirs, "rover-1", server.local_addr());
         // Trust our station (so only the client certificate is wrong).
         cfg.tls.ca_cert = ours.rover.ca_cert.clone();
-        let e = cfg.validate().unwrap_err().to_string();
+        let e = cfg.load_identity().unwrap_err().to_string();
         assert!(e.contains("rover.pem") && e.contains("not issued by this CA"), "{e}");
         // Past the check, TLS refuses it.
         let r = paired_connection(server.local_addr(), &cfg.tls).await;
@@ -106,7 +106,7 @@ fn hello_must_match_the_certificate() {
     rt().block_on(async {
         let server = Server::start(station_config(&a), decode_factory(Duration::ZERO)).await.unwrap();
         // The agent's own check names the mismatch before dialing.
-        let e = agent_config(&a, "rover-b", server.local_addr()).validate().unwrap_err().to_string();
+        let e = agent_config(&a, "rover-b", server.local_addr()).load_identity().unwrap_err().to_string();
         assert!(e.contains("not issued to rover_id \"rover-b\""), "{e}");
         for claim in ["rover-b", "ROVER-1", "Rover-1", "rover-1.", "rover-1"] {
             let (_ep, conn) = paired_connection(server.local_addr(), &a.rover).await.expect("TLS with a paired certificate");

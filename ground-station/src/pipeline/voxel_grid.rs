@@ -164,13 +164,8 @@ pub fn voxel_grid(
 /// Pass-through and voxel grid in one read of the input, without building the
 /// pass-through cloud: `out` is [`voxel_grid`] of
 /// [`super::pass_through::pass_through`]`(points)`. Returns how many points passed.
-pub fn pass_through_voxel_grid(
-    points: &[[f32; 3]],
-    pass: &PassThroughParams,
-    params: &VoxelGridParams,
-    scratch: &mut VoxelScratch,
-    out: &mut Vec<[f32; 3]>,
-) -> Result<usize, PipelineError> {
+#[rustfmt::skip]
+pub fn pass_through_voxel_grid(points: &[[f32; 3]], pass: &PassThroughParams, params: &VoxelGridParams, scratch: &mut VoxelScratch, out: &mut Vec<[f32; 3]>) -> Result<usize, PipelineError> {
     params.validate()?;
     pass.validate()?;
     pass_through_voxel_grid_validated(points, pass, params, scratch, out)

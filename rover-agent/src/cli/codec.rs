@@ -1,12 +1,13 @@
 //! `rover-agent codec`: size and single-thread speed of a depth codec on one frame.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
 use protocol::camera::DepthImage;
 use protocol::depth_codec::{self, sensor_precision_bound_m};
 use protocol::messages::CodecId;
+use rover_agent::depth_file::{load_depth, parse_size};
 use serde::Serialize;
 
 /// Arguments of `rover-agent codec`.
@@ -70,7 +71,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         (None, Some(path)) => (
             path.display().to_string(),
-            load_frame(path, args.size.as_deref())?,
+            load_depth(path, args.size.as_deref())?,
         ),
         (None, None) => bail!("give a FILE or --synthetic WxH"),
     };
@@ -102,70 +103,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// Parses `WxH`.
-pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .with_context(|| format!("size {s:?} is not WxH"))?;
-    let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
-    depth_codec::checked_pixels(w, h)?;
-    Ok((w, h))
-}
-
-/// Loads a frame for measurement: organized PCD or raw u16 (optionally zstd-compressed).
-pub fn load_frame(path: &Path, size: Option<&str>) -> anyhow::Result<DepthImage> {
-    let name = path.to_string_lossy();
-    if name.ends_with(".pcd") {
-        let src = rover_agent::source::pcd::PcdFrame::read(path)?;
-        return Ok(src.depth);
-    }
-    let size = size
-        .map(String::from)
-        .or_else(|| size_from_name(&name))
-        .with_context(|| {
-            format!("{name}: raw depth needs --size WxH (or a name like x.640x480.u16)")
-        })?;
-    let (w, h) = parse_size(&size)?;
-    let data = read_depth16(path, w, h)?;
-    Ok(DepthImage {
-        width: w,
-        height: h,
-        depth_unit_m: 0.001,
-        data,
-    })
-}
-
-/// `name.640x480.u16[.zst]` → `640x480`.
-fn size_from_name(name: &str) -> Option<String> {
-    let stem = name.trim_end_matches(".zst").strip_suffix(".u16")?;
-    let last = stem.rsplit('.').next()?;
-    parse_size(last).ok().map(|_| last.to_string())
-}
-
-/// Reads raw row-major little-endian u16 depth of `w`×`h`, zstd-compressed if the name ends in `.zst`.
-pub fn read_depth16(path: &Path, w: u32, h: u32) -> anyhow::Result<Vec<u16>> {
-    let n = depth_codec::checked_pixels(w, h)?;
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let bytes = if path.extension().is_some_and(|e| e == "zst") {
-        zstd::bulk::decompress(&bytes, 2 * n + 1)
-            .with_context(|| format!("{}: not a zstd stream", path.display()))?
-    } else {
-        bytes
-    };
-    if bytes.len() != 2 * n {
-        bail!(
-            "{}: {} bytes of depth, but {w}x{h} needs {}",
-            path.display(),
-            bytes.len(),
-            2 * n
-        );
-    }
-    Ok(bytes
-        .chunks_exact(2)
-        .map(|c| u16::from_le_bytes([c[0], c[1]]))
-        .collect())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -44,7 +44,7 @@ pub fn open_source(spec: &str, fps: f32, pacing: Pacing) -> anyhow::Result<Box<d
     Ok(match kind {
         "synthetic" => {
             let (width, height) = match arg {
-                Some(s) => super::codec::parse_size(s)?,
+                Some(s) => rover_agent::depth_file::parse_size(s)?,
                 None => (848, 480),
             };
             let p = rover_agent::source::synthetic::SyntheticParams { width, height, fps, pacing, ..Default::default() };

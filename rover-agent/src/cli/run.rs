@@ -5,10 +5,7 @@ use rover_agent::runner::{self, RunOptions};
 
 /// Runs `rover-agent run`.
 pub fn run(opts: RunOptions) -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    runner::init_logging();
     let prepared = runner::prepare(&opts)?;
     if opts.check_config {
         println!("{}", prepared.check_report(&opts.config));
