@@ -1,0 +1,85 @@
+//! The ground: heights above the fitted plane (when it is plausibly the
+//! ground under the rover) and the ground-ahead check, per sector, on a grid.
+
+use super::{PlanInput, Planner};
+
+/// Ground-check grid geometry.
+struct Grid {
+    x0: f32,
+    y0: f32,
+    cell: f32,
+    nx: usize,
+    ny: usize,
+}
+
+impl Grid {
+    fn index(&self, x: f32, y: f32) -> Option<usize> {
+        let i = ((x - self.x0) / self.cell).floor();
+        let j = ((y - self.y0) / self.cell).floor();
+        (i >= 0.0 && j >= 0.0 && (i as usize) < self.nx && (j as usize) < self.ny).then(|| i as usize * self.ny + j as usize)
+    }
+}
+
+impl Planner {
+    /// Height of a point above the ground. The fitted plane is used only if it
+    /// is plausibly the ground under the rover (level and within
+    /// `ground.max_plane_offset_m` of z = 0, where the mount puts it): RANSAC
+    /// can prefer a larger surface, such as the floor below a drop-off.
+    pub(super) fn height(&self, q: &[f32; 3], plane: Option<[f32; 4]>) -> f32 {
+        let off = self.params.ground.max_plane_offset_m;
+        match plane.filter(|pl| pl[2].abs() > 0.95 && pl[3].abs() < off) {
+            // Signed distance above the plane, normal oriented up.
+            Some(pl) => pl[2].signum() * (pl[0] * q[0] + pl[1] * q[1] + pl[2] * q[2] + pl[3]),
+            None => q[2],
+        }
+    }
+
+    /// Per sector: distance the footprint's front travels before reaching
+    /// ground the camera should see but does not.
+    pub(super) fn ground_clearance(&mut self, sectors: &[f32], input: &PlanInput<'_>) -> Vec<f32> {
+        let p = self.params;
+        let g = p.ground;
+        let hw = p.half_width();
+        let reach = g.far_m + hw;
+        let grid = Grid { x0: 0.0, y0: -reach, cell: g.cell_m, nx: (reach / g.cell_m).ceil() as usize + 1, ny: (2.0 * reach / g.cell_m).ceil() as usize + 1 };
+        self.grid.clear();
+        self.grid.resize(grid.nx * grid.ny, 0);
+        for q in input.cloud {
+            if self.height(q, input.plane).abs() <= g.tolerance_m {
+                if let Some(i) = grid.index(q[0], q[1]) {
+                    self.grid[i] += 1;
+                }
+            }
+        }
+        let fov = g.fov_half_deg.to_radians();
+        let front = p.footprint_length_m / 2.0;
+        let mut out = Vec::with_capacity(sectors.len());
+        for (k, &th) in sectors.iter().enumerate() {
+            let (s, c) = th.sin_cos();
+            let mut d = f32::INFINITY;
+            let mut along = g.near_m;
+            'walk: while along <= g.far_m {
+                if along - front > self.clear[k] {
+                    break; // behind the obstacle that blocks this sector: occluded, not missing
+                }
+                for lat in [-hw, 0.0, hw] {
+                    let x = along * c - lat * s;
+                    let y = along * s + lat * c;
+                    let bearing = (y - g.camera_xy_m[1]).atan2(x - g.camera_xy_m[0]);
+                    if bearing.abs() > fov || x < g.near_m {
+                        continue; // not in view: no evidence either way
+                    }
+                    let seen = grid.index(x, y).is_some_and(|i| self.grid[i] >= g.min_points_per_cell);
+                    if !seen {
+                        // Missing at the near edge of the view: the gap may start anywhere in the blind zone.
+                        d = if along <= g.near_m + 1e-4 { 0.0 } else { along - front - g.cell_m };
+                        break 'walk;
+                    }
+                }
+                along += g.cell_m;
+            }
+            out.push(d);
+        }
+        out
+    }
+}
