@@ -35,14 +35,10 @@ fn first_stop_after(p: &Pair, from: u64) -> Option<DriveRecord> {
 /// out: `command_timeout` after that command arrived, or the command's own
 /// expiry when earlier. Returns the stop and whether it was the expiry.
 fn assert_stopped_at_deadline(p: &Pair, from: u64, ctx: &str) -> (DriveRecord, bool) {
-    let stop = first_stop_after(p, from).unwrap_or_else(|| panic!("{ctx}: the rover never stopped after {from}\n{}", p.describe(from - 100 * MS, from + 2 * SEC)));
-    let last = p
-        .trace
-        .commands_rx
-        .iter()
-        .rev()
-        .find(|c| c.at <= stop.at && c.result.is_ok())
-        .unwrap_or_else(|| panic!("{ctx}: no command accepted before the stop"));
+    let stop =
+        first_stop_after(p, from).unwrap_or_else(|| panic!("{ctx}: the rover never stopped after {from}\n{}", p.describe(from - 100 * MS, from + 2 * SEC)));
+    let last =
+        p.trace.commands_rx.iter().rev().find(|c| c.at <= stop.at && c.result.is_ok()).unwrap_or_else(|| panic!("{ctx}: no command accepted before the stop"));
     let watchdog = last.rover_us + last.timeout_us;
     let deadline = watchdog.min(last.cmd.expires_rover_us);
     assert_eq!(
@@ -63,7 +59,22 @@ fn assert_stopped_at_deadline(p: &Pair, from: u64, ctx: &str) -> (DriveRecord, b
     (stop, last.cmd.expires_rover_us < watchdog)
 }
 
-/// 1. The handshake completes in four one-way trips, and with clock offsets
+/// Both ends' clock-offset estimates against the truth: the best sample's
+/// one-way delays differ by at most `rtt − 2·latency`, and by at most the
+/// jitter, so the offset (half that difference) is within half of either.
+fn check_offsets(p: &Pair, latency: u64, jitter: u64, ctx: &str) {
+    let truth = p.true_offset_us();
+    for (who, clock, want) in [("station", p.station().map(|s| s.clock()), truth), ("rover", Some(p.rover().clock()), -truth)] {
+        let clock = clock.unwrap_or_else(|| panic!("{ctx}: no station session"));
+        let est = clock.offset_us().unwrap_or_else(|| panic!("{ctx}: {who} has no offset estimate"));
+        let rtt = clock.rtt_us().unwrap_or_else(|| panic!("{ctx}: {who} has no rtt"));
+        let err = est.abs_diff(want);
+        assert!(err <= rtt.saturating_sub(2 * latency) / 2 + 1, "{ctx}: {who} offset off by {err} µs with best rtt {rtt}");
+        assert!(err <= jitter / 2 + 1, "{ctx}: {who} offset off by {err} µs (jitter {jitter})");
+    }
+}
+
+/// Test 1: The handshake completes in four one-way trips, and with clock offsets
 /// of ±5 s and jittery links both ends' `ClockSync` estimates are right
 /// within what the min-RTT sample allows (half its round trip's excess over
 /// the base latency, and at most half the jitter), and the rover accepts the
@@ -80,24 +91,17 @@ fn handshake_and_clock_offset() {
         cfg.r2s = LinkConfig { latency_us: latency, jitter_us: jitter, ..Default::default() };
         cfg.s2r = cfg.r2s.clone();
         let mut p = Pair::new(cfg, clear_path());
-        p.run_until(T0 + 3 * SEC);
         let ctx = format!("seed {seed}");
+        // A short warm-up (the first pings go 8× as often), and later.
+        p.run_until(T0 + SEC);
+        check_offsets(&p, latency, jitter, &format!("{ctx} at 1 s"));
+        p.run_until(T0 + 3 * SEC);
+        check_offsets(&p, latency, jitter, &format!("{ctx} at 3 s"));
 
         let connected = p.trace.conn.iter().find(|c| matches!(c.event, ConnEvent::Connected(_))).unwrap_or_else(|| panic!("{ctx}: never connected"));
         // Initial, its answer, Hello, HelloReply.
         assert!(connected.at <= T0 + 4 * (latency + jitter), "{ctx}: connected only at {}", connected.at - T0);
         assert!(p.connected(), "{ctx}: {:?}", p.rover().state());
-
-        let truth = p.true_offset_us();
-        for (who, clock, want) in [("station", p.station().map(|s| s.clock()), truth), ("rover", Some(p.rover().clock()), -truth)] {
-            let clock = clock.unwrap_or_else(|| panic!("{ctx}: no station session"));
-            let est = clock.offset_us().unwrap_or_else(|| panic!("{ctx}: {who} has no offset estimate"));
-            let rtt = clock.rtt_us().unwrap_or_else(|| panic!("{ctx}: {who} has no rtt"));
-            let err = est.abs_diff(want);
-            // The best sample's one-way delays differ by at most rtt − 2·latency (and by the jitter).
-            assert!(err <= (rtt - 2 * latency) / 2 + 1, "{ctx}: {who} offset off by {err} µs with best rtt {rtt}");
-            assert!(err <= jitter / 2 + 1, "{ctx}: {who} offset off by {err} µs (jitter {jitter})");
-        }
 
         let ok = p.trace.commands_rx.iter().filter(|c| c.result.is_ok()).count();
         assert!(ok > 50, "{ctx}: only {ok} commands accepted");
@@ -110,7 +114,7 @@ fn handshake_and_clock_offset() {
     }
 }
 
-/// 2a. With a healthy link the rover drives the commanded twist; when the
+/// Test 2a: With a healthy link the rover drives the commanded twist; when the
 /// station→rover link blacks out, it stops exactly when the last accepted
 /// command runs out (watchdog after its arrival: the default TTL is longer),
 /// not a poll later, and drives again once commands come back.
@@ -138,7 +142,7 @@ fn watchdog_stops_exactly_at_the_deadline() {
     }
 }
 
-/// 2b. A command's own TTL shorter than the watchdog: the stop comes at its
+/// Test 2b: A command's own TTL shorter than the watchdog: the stop comes at its
 /// `expires_rover_us`, exactly.
 #[test]
 fn short_ttl_stops_at_the_commands_expiry() {
@@ -161,7 +165,7 @@ fn short_ttl_stops_at_the_commands_expiry() {
     }
 }
 
-/// 2c. The station's processor hangs (frames keep arriving, no decision
+/// Test 2c: The station's processor hangs (frames keep arriving, no decision
 /// comes): the station repeats the last decision only "while its frame
 /// arrived within `frame_fresh_ms`" (`StationSessionConfig`), then sends
 /// stale-frame stops, so the rover must be stopped by the hang +
@@ -193,7 +197,7 @@ fn hung_processor_stops_the_rover() {
     }
 }
 
-/// 3. Heavy reordering (jitter far above the command interval), duplication
+/// Test 3: Heavy reordering (jitter far above the command interval), duplication
 /// and loss on the command path: the rover never applies a command older
 /// than one it applied, never an expired one (checked against its
 /// `expires_rover_us` on the rover clock), and never holds one past its
@@ -243,26 +247,51 @@ fn commands_apply_in_order_and_never_expired() {
     assert!(refused_expired > 10, "expiry barely exercised: {refused_expired} expired commands refused");
 }
 
+/// The recover-hold multiplier that can be in force: `DegradePolicy` doubles
+/// it for every failed probe (a step up undone within `recover_hold_ms`), up
+/// to `max_recover_backoff`. Counted from the level trace.
+fn recover_backoff_bound(p: &Pair) -> u64 {
+    let d = &p.cfg.rover.degrade;
+    let hold = d.recover_hold_ms * MS;
+    let mut levels = vec![(T0, 0)];
+    levels.extend(p.trace.levels.iter().copied());
+    let failed = levels.windows(3).filter(|w| w[1].1 < w[0].1 && w[2].1 > w[1].1 && w[2].0 - w[1].0 < hold).count();
+    (1u64 << failed.min(16)).min(d.max_recover_backoff as u64)
+}
+
 /// The bound on coming back to level 0 from `level` once the link is good
-/// again: each step up waits `recover_hold_ms` times the backoff in force,
-/// which is at most `max_recover_backoff`; plus the settling of the smoothed
-/// arrival time (a few reports at the slowest level's rate) and a round trip.
+/// again: each step up waits `recover_hold_ms` times the backoff in force;
+/// plus the settling of the smoothed arrival time (a few reports at the
+/// slowest level's rate) and a round trip.
 fn recovery_bound_us(p: &Pair, level: usize) -> u64 {
     let d = &p.cfg.rover.degrade;
     let slowest_fps = d.levels.iter().map(|l| l.max_fps).fold(f32::INFINITY, f32::min);
     let settle = (10.0 * SEC as f32 / slowest_fps) as u64 + p.cfg.r2s.max_delay_us() + p.cfg.s2r.max_delay_us();
-    level as u64 * d.recover_hold_ms * MS * d.max_recover_backoff as u64 + settle
+    level as u64 * d.recover_hold_ms * MS * recover_backoff_bound(p) + settle
 }
 
-/// Runs `p` until its level is back to 0 (or the bound); asserts it got there in time.
+/// Runs `p` until its level is back to 0 (or the bound); asserts it got there
+/// in time, stepping only up on the way.
 fn assert_recovers(p: &mut Pair, from: u64, ctx: &str) {
     let level = p.rover().level_index();
     let bound = from + recovery_bound_us(p, level);
     let ok = p.run_until_or(bound, |p| p.rover().level_index() == 0);
-    assert!(ok, "{ctx}: still at level {} {} s after recovery (from level {level})", p.rover().level_index(), (bound - from) / SEC);
+    assert!(
+        ok,
+        "{ctx}: still at level {} {:.1} s after recovery (from level {level}, backoff ≤ {})\n{:?}",
+        p.rover().level_index(),
+        (bound - from) as f64 / SEC as f64,
+        recover_backoff_bound(p),
+        p.trace.levels
+    );
+    let mut prev = level;
+    for &(at, l) in p.trace.levels.iter().filter(|l| l.0 > from) {
+        assert!(l < prev, "{ctx}: stepped down to {l} at {} on a good link", at - T0);
+        prev = l;
+    }
 }
 
-/// 4a. Frames reaching the station later than `late_arrival_ms` after capture
+/// Test 4a: Frames reaching the station later than `late_arrival_ms` after capture
 /// (a slow link: 130 ms one way) step the ladder up; once the link is fast
 /// again it comes back to level 0 within the bound the hold times and
 /// backoff give.
@@ -293,7 +322,7 @@ fn late_arrivals_degrade_then_recover() {
     }
 }
 
-/// 4b. Slow sends (the link's bandwidth makes a full frame take a whole frame
+/// Test 4b: Slow sends (the link's bandwidth makes a full frame take a whole frame
 /// interval, above `overload_fraction`) step the ladder up; the decimated
 /// level fits; with the bandwidth back it recovers to 0 within the bound.
 #[test]
@@ -321,7 +350,7 @@ fn slow_sends_degrade_then_recover() {
     }
 }
 
-/// 4c. A slow processor is not a slow link: the ladder listens to send times
+/// Test 4c: A slow processor is not a slow link: the ladder listens to send times
 /// and arrival times (`DegradePolicy`), so 200 ms of processing per frame
 /// (the station skips frames meanwhile) leaves it at level 0.
 #[test]
@@ -347,7 +376,7 @@ fn delivered_fraction(p: &Pair) -> (f64, usize) {
     (got as f64 / sent.len().max(1) as f64, sent.len())
 }
 
-/// 5. 5–10 % independent loss on rover→station datagrams: with the default
+/// Test 5: 5–10 % independent loss on rover→station datagrams: with the default
 /// FEC nearly every frame is rebuilt, some thanks to recovery shards, and the
 /// recovery is sized for roughly the real loss; without recovery shards
 /// (`min_recovery = 0`, `max_recovery_fraction = 0`) a frame needs all its
@@ -394,7 +423,7 @@ fn fec_rebuilds_frames_under_loss() {
     }
 }
 
-/// 6. A 2 s blackout both ways: the rover stops at the watchdog deadline,
+/// Test 6: A 2 s blackout both ways: the rover stops at the watchdog deadline,
 /// gives the connection up after exactly `link_silence_ms` of silence,
 /// redials (a fresh handshake and a fresh `StationSession`) and drives again
 /// soon after the link returns, never moving in between.
@@ -426,12 +455,8 @@ fn blackout_stops_redials_and_recovers() {
         // (Polled every SPIN_POLL_US while the session asks to be woken in the past.)
         let spinning = p.trace.spins.iter().any(|s| s.start <= silent.at && silent.at <= s.end + SPIN_POLL_US);
         let slack = if spinning { SPIN_POLL_US } else { 0 };
-        assert!(
-            silent.rover_us >= due && silent.rover_us <= due + slack,
-            "{ctx}: silence noticed at rover {}, due at {due}",
-            silent.rover_us
-        );
-        assert!(p.from_rover_clock(last_rx_rover_us) <= b0 + p.cfg.s2r.max_delay_us(), "{ctx}: heard the station during the blackout");
+        assert!(silent.rover_us >= due && silent.rover_us <= due + slack, "{ctx}: silence noticed at rover {}, due at {due}", silent.rover_us);
+        assert!(p.rover_to_virtual(last_rx_rover_us) <= b0 + p.cfg.s2r.max_delay_us(), "{ctx}: heard the station during the blackout");
 
         // Redial: attempts in the blackout go unanswered; one after it connects,
         // at worst after a whole unanswered attempt, the redial delay and four trips.
@@ -442,10 +467,7 @@ fn blackout_stops_redials_and_recovers() {
         assert!(connected.at >= b1, "{ctx}: reconnected during the blackout");
         let by = b1 + (r.dial_answer_ms + r.reconnect_min_ms) * MS + 4 * trip;
         assert!(connected.at <= by, "{ctx}: reconnected {} ms after the blackout\n{}", (connected.at - b1) / MS, p.describe(b1 - SEC, connected.at));
-        assert!(
-            p.trace.conn.iter().any(|c| c.gen == connected.gen && c.event == ConnEvent::StationAccepted),
-            "{ctx}: no fresh station session"
-        );
+        assert!(p.trace.conn.iter().any(|c| c.gen == connected.gen && c.event == ConnEvent::StationAccepted), "{ctx}: no fresh station session");
         assert!(!p.trace.conn.iter().any(|c| c.event == ConnEvent::HandshakeTimeout), "{ctx}: a handshake timed out");
         assert_eq!(p.rover().state(), RoverLinkState::Connected, "{ctx}");
 
@@ -454,12 +476,10 @@ fn blackout_stops_redials_and_recovers() {
         let again = p.trace.drive.iter().find(|d| d.at > stop.at && is_driving(Some(d)));
         let again = again.unwrap_or_else(|| panic!("{ctx}: never drove again\n{}", p.describe(connected.at, connected.at + SEC)));
         assert!(again.at > connected.at, "{ctx}: drove before reconnecting");
-        assert!(
-            p.trace.drive.iter().filter(|d| d.at > stop.at && d.at < again.at).all(|d| d.out.twist == Twist::STOP),
-            "{ctx}: moved while the link was down"
-        );
+        assert!(p.trace.drive.iter().filter(|d| d.at > stop.at && d.at < again.at).all(|d| d.out.twist == Twist::STOP), "{ctx}: moved while the link was down");
         let c = &p.cfg;
-        let first_command = p.frame_interval_us() + c.encode_us + c.processing_us + 2 * (c.r2s.max_delay_us() + c.s2r.max_delay_us()) + c.station.command_interval_ms * MS;
+        let first_command =
+            p.frame_interval_us() + c.encode_us + c.processing_us + 2 * (c.r2s.max_delay_us() + c.s2r.max_delay_us()) + c.station.command_interval_ms * MS;
         assert!(again.at <= connected.at + first_command, "{ctx}: drove again only {} ms after reconnecting", (again.at - connected.at) / MS);
         p.assert_safe(&ctx);
     }
@@ -480,4 +500,45 @@ fn rover_never_asks_to_be_woken_in_the_past() {
         let spins: Vec<_> = p.trace.spins.iter().filter(|s| s.side == "rover").collect();
         assert!(spins.is_empty(), "seed {seed}: rover spun: {:?}\n{}", spins, p.describe(b0 + 200 * MS, b0 + 300 * MS));
     }
+}
+
+/// A frame still unwritten at `frame_deadline_ms` is reset at the first
+/// instant `poll_frame_deadline` allows, by a timer, without the loop spinning.
+#[test]
+#[ignore = "session bug (minor): next_wakeup_us wakes at started + frame_deadline, but poll_frame_deadline needs now − started > deadline, so at that instant the loop has nothing to do and is told to wake again at once (see the report)"]
+fn frame_deadline_is_a_timer_not_a_spin() {
+    for seed in 0..10 {
+        let mut cfg = PairConfig::new(seed);
+        // 30 kB/s: a 13 kB frame takes ~440 ms, past the 250 ms deadline.
+        cfg.r2s.bytes_per_s = Some(30_000);
+        let mut p = Pair::new(cfg, clear_path());
+        p.run_until(T0 + 2 * SEC);
+        let resets: Vec<_> = p.trace.frame_fates.iter().filter(|f| f.3 == FrameFate::Reset).collect();
+        assert!(!resets.is_empty(), "seed {seed}: no frame reset");
+        for r in resets {
+            let started = p.trace.frames_tx.iter().find(|f| f.gen == r.1 && f.seq == r.2).map(|f| f.at).unwrap_or(0);
+            assert_eq!(r.0, started + p.cfg.rover.frame_deadline_ms * MS + 1, "seed {seed}: frame {} reset late; spins {:?}", r.2, p.trace.spins);
+        }
+        assert!(p.trace.spins.is_empty(), "seed {seed}: spins {:?}", p.trace.spins);
+    }
+}
+
+/// The harness is deterministic: the same seed gives the same trace, loss,
+/// jitter, duplication, blackouts and all; another seed gives another one.
+#[test]
+fn same_seed_same_run() {
+    let run = |seed| {
+        let mut cfg = PairConfig::new(seed);
+        cfg.rover_clock_offset_us = -5 * SEC as i64;
+        cfg.r2s = LinkConfig { latency_us: 15 * MS, jitter_us: 20 * MS, loss: 0.03, duplicate: 0.1, ..Default::default() };
+        cfg.s2r =
+            LinkConfig { latency_us: 15 * MS, jitter_us: 40 * MS, loss: 0.05, duplicate: 0.2, blackouts: vec![(T0 + SEC, T0 + 2 * SEC)], ..Default::default() };
+        let mut p = Pair::new(cfg, clear_path());
+        p.run_until(T0 + 4 * SEC);
+        let t = &p.trace;
+        format!("{:?}{:?}{:?}{:?}{:?}{:?}", t.drive, t.commands_rx, t.frames_tx, t.frames_rx, t.conn, t.levels)
+    };
+    let a = run(7);
+    assert_eq!(a, run(7), "seed 7 ran differently twice");
+    assert_ne!(a, run(8), "seeds 7 and 8 ran the same");
 }

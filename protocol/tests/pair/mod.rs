@@ -59,12 +59,10 @@ use std::fmt::Write as _;
 use protocol::camera::{DepthImage, Extrinsics, Intrinsics};
 use protocol::depth_codec;
 use protocol::frame_fec::{self, AssemblerStats, FrameAssembler};
-use protocol::messages::{
-    CloudFrame, CodecId, FrameChunk, Hello, HelloReply, RoverMessage, StationMessage, SteerCommand, Twist, PROTOCOL_VERSION,
-};
+use protocol::messages::{CloudFrame, CodecId, FrameChunk, Hello, HelloReply, RoverMessage, StationMessage, SteerCommand, Twist, PROTOCOL_VERSION};
 use protocol::session::{
-    answer_ping, CommandReject, DriveOutput, FrameAction, FrameCarriage, FrameCarrier, FrameJob, JobOutcome, PathInfo, RoverLinkState,
-    RoverSession, RoverSessionConfig, Skipped, StationSession, StationSessionConfig,
+    answer_ping, CommandReject, DriveOutput, FrameAction, FrameCarriage, FrameCarrier, FrameJob, JobOutcome, PathInfo, RoverLinkState, RoverSession,
+    RoverSessionConfig, Skipped, StationSession, StationSessionConfig,
 };
 use protocol::wire;
 use rand::{Rng, SeedableRng};
@@ -173,7 +171,9 @@ enum Carrier {
     /// The control bi-stream: reliable and ordered.
     Control,
     /// A frame's own uni stream: reliable, reset at the frame's deadline.
-    FrameStream { seq: u64 },
+    FrameStream {
+        seq: u64,
+    },
     Quic(Quic),
 }
 
@@ -312,20 +312,37 @@ impl Link {
 
 #[derive(Debug)]
 enum Ev {
-    Deliver { dir: Dir, packet: Packet },
+    Deliver {
+        dir: Dir,
+        packet: Packet,
+    },
     /// A link's wire finished sending a packet: take the next one.
     WireFree(Dir),
     Camera,
     /// The encoder finished: the frame's packets join the sender queue.
-    FrameEncoded { gen: u64, seq: u64 },
+    FrameEncoded {
+        gen: u64,
+        seq: u64,
+    },
     /// The frame's last byte left the wire (the agent's `FrameDone`).
-    FrameWritten { gen: u64, seq: u64 },
+    FrameWritten {
+        gen: u64,
+        seq: u64,
+    },
     /// A written stream frame was not acknowledged by its deadline (`FrameExpired`).
-    FrameExpired { gen: u64, seq: u64 },
+    FrameExpired {
+        gen: u64,
+        seq: u64,
+    },
     /// `dial_answer_ms` after a dial started.
-    DialUnanswered { gen: u64 },
+    DialUnanswered {
+        gen: u64,
+    },
     /// The processor finished a job.
-    JobDone { gen: u64, seq: u64 },
+    JobDone {
+        gen: u64,
+        seq: u64,
+    },
 }
 
 struct Scheduled {
@@ -442,7 +459,9 @@ pub enum ConnEvent {
     Connected(CodecId),
     Refused(String),
     /// `poll_link_silence`: nothing from the station since `last_rx_rover_us`.
-    Silent { last_rx_rover_us: u64 },
+    Silent {
+        last_rx_rover_us: u64,
+    },
     /// The station made a fresh session for an accepted Hello.
     StationAccepted,
     StationRejected(String),
@@ -486,6 +505,9 @@ pub struct Trace {
     pub malformed: Vec<(u64, String)>,
     pub telemetry: u64,
     pub pongs_rejected: u64,
+    /// Virtual times at which each loop ran its polls (timer or event).
+    pub rover_polls: Vec<u64>,
+    pub station_polls: Vec<u64>,
 }
 
 // ---------------------------------------------------------------------------
@@ -685,7 +707,7 @@ impl Pair {
             cfg,
         };
         // The camera's phase against the link's timers is part of the seed.
-        let phase = ChaCha8Rng::seed_from_u64(pair.cfg.seed ^ 0xCA3E_7A).gen_range(0..frame_interval_us);
+        let phase = ChaCha8Rng::seed_from_u64(pair.cfg.seed ^ 0x00CA_3E7A).gen_range(0..frame_interval_us);
         pair.schedule(T0 + phase, Ev::Camera);
         pair
     }
@@ -699,10 +721,10 @@ impl Pair {
         clock(t, self.cfg.station_clock_offset_us)
     }
     /// Virtual time of a rover clock reading.
-    pub fn from_rover_clock(&self, r: u64) -> u64 {
+    pub fn rover_to_virtual(&self, r: u64) -> u64 {
         clock(r, -self.cfg.rover_clock_offset_us)
     }
-    pub fn from_station_clock(&self, s: u64) -> u64 {
+    pub fn station_to_virtual(&self, s: u64) -> u64 {
         clock(s, -self.cfg.station_clock_offset_us)
     }
     /// The true `rover clock − station clock` (what the station's `ClockSync` estimates).
@@ -1002,7 +1024,7 @@ impl Pair {
         for _ in 0..2 {
             self.rover_poll_once();
             let now = self.rover_clock(self.now);
-            let wake = self.from_rover_clock(self.rover.session.next_wakeup_us(now));
+            let wake = self.rover_to_virtual(self.rover.session.next_wakeup_us(now));
             if wake > self.now {
                 self.rover.wake_at = wake;
                 return;
@@ -1023,6 +1045,7 @@ impl Pair {
     }
 
     fn rover_poll_once(&mut self) {
+        self.trace.rover_polls.push(self.now);
         let now = self.rover_clock(self.now);
         if self.rover.live.is_none() && self.rover.dial.is_none() && self.rover.session.poll_connect(now) {
             let hello = self.rover.hello.clone();
@@ -1128,7 +1151,7 @@ impl Pair {
             payload: p.bytes.clone(),
         };
         let bytes = wire::encode_frame_stream(&frame).unwrap_or_else(|e| panic!("encode frame {seq}: {e}"));
-        let deadline = self.from_rover_clock(send.deadline_us);
+        let deadline = self.rover_to_virtual(send.deadline_us);
         let mut rec = FrameTx {
             at: self.now,
             gen,
@@ -1309,6 +1332,8 @@ impl Pair {
                 Ok(m) => self.on_rover_message(m, true),
                 Err(e) => self.station_malformed(true, format!("datagram: {e}")),
             },
+            // A stream the rover reset before it was through never completes
+            // (its RESET_STREAM is taken to arrive at once).
             Carrier::FrameStream { .. } if current && !self.rover.reset_streams.contains(&(gen, frame_seq(&packet))) => {
                 match wire::decode_frame_stream(&packet.bytes) {
                     Ok(f) => self.offer(f, true),
@@ -1375,10 +1400,7 @@ impl Pair {
     /// `Inbound::Frame`: a whole frame is offered to the session.
     fn offer(&mut self, frame: CloudFrame, stream: bool) {
         let now = self.station_clock(self.now);
-        let intact = self
-            .payloads
-            .values()
-            .any(|p| p.width == frame.width && p.height == frame.height && p.bytes == frame.payload);
+        let intact = self.payloads.values().any(|p| p.width == frame.width && p.height == frame.height && p.bytes == frame.payload);
         let seq = frame.sequence;
         let Some(conn) = self.station.conn.as_mut() else { return };
         let gen = conn.gen;
@@ -1413,6 +1435,7 @@ impl Pair {
             self.station.wake_at = None;
             return;
         };
+        self.trace.station_polls.push(self.now);
         let gen = conn.gen;
         if let Some(job) = conn.session.poll_job(now) {
             let seq = job.frame.sequence;
@@ -1436,7 +1459,7 @@ impl Pair {
             self.send_station(gen, &StationMessage::Ping(p));
         }
         let Some(conn) = self.station.conn.as_ref() else { return };
-        let wake = self.from_station_clock(conn.session.next_wakeup_us(now));
+        let wake = self.station_to_virtual(conn.session.next_wakeup_us(now));
         if wake > self.now {
             self.station.wake_at = Some(wake);
         } else {
@@ -1488,11 +1511,7 @@ impl Pair {
             }
             let next = t.drive.get(i + 1).map_or(self.rover_clock(self.now), |n| n.rover_us);
             if next > valid_until && valid_until <= self.rover_clock(self.now) {
-                v.push(format!(
-                    "t={}: command {seq} held until rover {next}, {} µs past its validity {valid_until}",
-                    d.at,
-                    next - valid_until
-                ));
+                v.push(format!("t={}: command {seq} held until rover {next}, {} µs past its validity {valid_until}", d.at, next - valid_until));
             }
         }
         for f in t.frames_rx.iter().filter(|f| !f.intact) {
@@ -1520,13 +1539,23 @@ impl Pair {
             lines.push((d.at, format!("drive {:?} {:?} cmd {:?} valid_until {:?}", d.out.state, d.out.twist, d.out.command_sequence, d.out.valid_until_us)));
         }
         for c in t.commands_rx.iter().filter(|c| inside(c.at)) {
-            lines.push((c.at, format!("rover got cmd {} (frame {}) expires {} → {:?}", c.cmd.sequence, c.cmd.frame_sequence, c.cmd.expires_rover_us, c.result)));
+            lines
+                .push((c.at, format!("rover got cmd {} (frame {}) expires {} → {:?}", c.cmd.sequence, c.cmd.frame_sequence, c.cmd.expires_rover_us, c.result)));
         }
         for c in t.commands_tx.iter().filter(|c| inside(c.at)) {
-            lines.push((c.at, format!("station sent cmd {} {:?} {:?} (frame {}, fresh {})", c.cmd.sequence, c.cmd.reason, c.cmd.twist, c.cmd.frame_sequence, c.fresh)));
+            lines.push((
+                c.at,
+                format!("station sent cmd {} {:?} {:?} (frame {}, fresh {})", c.cmd.sequence, c.cmd.reason, c.cmd.twist, c.cmd.frame_sequence, c.fresh),
+            ));
         }
         for f in t.frames_tx.iter().filter(|f| inside(f.at)) {
-            lines.push((f.at, format!("rover started frame {} level {} {:?}/{} {} B, {}+{} shards", f.seq, f.level, f.codec, f.decimation, f.bytes, f.originals, f.recoveries)));
+            lines.push((
+                f.at,
+                format!(
+                    "rover started frame {} level {} {:?}/{} {} B, {}+{} shards",
+                    f.seq, f.level, f.codec, f.decimation, f.bytes, f.originals, f.recoveries
+                ),
+            ));
         }
         for f in t.frames_rx.iter().filter(|f| inside(f.at)) {
             lines.push((f.at, format!("station got frame {} (late report {})", f.seq, f.late_report)));
@@ -1597,7 +1626,7 @@ fn scene(width: u32, height: u32, intr: &Intrinsics) -> DepthImage {
             }
             let noise = ((s >> 40) % 9) as f32 - 4.0;
             let z = (z_mm + noise * z_mm / 2000.0).max(100.0) as u16;
-            data.push(if (s >> 20) % 37 == 0 { 0 } else { z });
+            data.push(if (s >> 20) & 31 == 0 { 0 } else { z });
         }
     }
     DepthImage { width, height, depth_unit_m: 0.001, data }
