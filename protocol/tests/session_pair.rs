@@ -171,7 +171,6 @@ fn short_ttl_stops_at_the_commands_expiry() {
 /// stale-frame stops, so the rover must be stopped by the hang +
 /// `frame_fresh_ms` + one command interval + one trip + the watchdog.
 #[test]
-#[ignore = "session bug: StationSession::poll_command measures frame_fresh_ms from the latest frame *received*, not from the decided frame, so a hung processor's last decision is repeated for as long as frames arrive (see the report)"]
 fn hung_processor_stops_the_rover() {
     for seed in 0..20 {
         let mut cfg = PairConfig::new(seed);
@@ -489,7 +488,6 @@ fn blackout_stops_redials_and_recovers() {
 /// an instant at or before the one it was just polled at makes it spin.
 /// In a run with a watchdog stop on a live link, it must not.
 #[test]
-#[ignore = "session bug: RoverSession::next_wakeup_us keeps an expired command's deadline, so it returns `now` while the watchdog holds the rover stopped on a live connection (see the report)"]
 fn rover_never_asks_to_be_woken_in_the_past() {
     for seed in 0..10 {
         let mut cfg = PairConfig::new(seed);
@@ -505,7 +503,6 @@ fn rover_never_asks_to_be_woken_in_the_past() {
 /// A frame still unwritten at `frame_deadline_ms` is reset at the first
 /// instant `poll_frame_deadline` allows, by a timer, without the loop spinning.
 #[test]
-#[ignore = "session bug (minor): next_wakeup_us wakes at started + frame_deadline, but poll_frame_deadline needs now − started > deadline, so at that instant the loop has nothing to do and is told to wake again at once (see the report)"]
 fn frame_deadline_is_a_timer_not_a_spin() {
     for seed in 0..10 {
         let mut cfg = PairConfig::new(seed);

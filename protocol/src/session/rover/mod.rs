@@ -231,8 +231,10 @@ impl RoverSession {
         }
         // The stop deadlines are timers at the exact instant, not polls: the
         // watchdog (arrival + timeout), the command's own expiry, the camera stall.
-        if let Some((c, at)) = &self.active {
-            t = t.min(self.valid_until_us(c, *at));
+        // Only deadlines still ahead: a passed one has already stopped the
+        // drive, and asking to be woken at `now` again would spin the loop.
+        if let Some(until) = self.active.as_ref().map(|(c, at)| self.valid_until_us(c, *at)).filter(|&u| u > now_us) {
+            t = t.min(until);
         }
         if let Some(f) = self.last_frame_at_us {
             let stall_at = f + self.cfg.camera_stall_ms * 1000;
@@ -244,7 +246,8 @@ impl RoverSession {
             t = t.min(self.clock.next_ping_us()).min(self.next_telemetry_us);
             t = t.min(self.last_station_rx_us + self.cfg.link_silence_ms * 1000 + 1);
             if let Some(f) = self.in_flight {
-                t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000);
+                // poll_frame_deadline fires once the deadline has passed, not at it.
+                t = t.min(f.started_us + self.cfg.frame_deadline_ms * 1000 + 1);
             }
         }
         t.max(now_us)

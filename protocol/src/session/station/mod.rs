@@ -30,7 +30,8 @@ pub struct StationSessionConfig {
     pub command_ttl_ms: u64,
     /// The rover's watchdog timeout we ask for (ms), sent in the HelloReply.
     pub command_timeout_ms: u64,
-    /// The latest decision is repeated only while its frame arrived within this (ms).
+    /// The latest decision is repeated only while its frame arrived within this
+    /// (ms); after that, StaleFrame stops while frames keep arriving undecided.
     pub frame_fresh_ms: u64,
     /// After frames stop, send StaleFrame stops for this long (ms), then go quiet.
     pub stale_stop_ms: u64,
@@ -123,6 +124,9 @@ pub enum FrameVerdict {
 #[derive(Debug, Clone, Copy)]
 struct Decided {
     frame_sequence: u64,
+    /// When that frame arrived (local clock): a decision is repeated only
+    /// while it is fresh, however many newer frames arrive undecided.
+    received_us: u64,
     twist: Twist,
     reason: SteerReason,
 }
@@ -256,7 +260,7 @@ impl StationSession {
         if self.decision.is_some_and(|d| d.frame_sequence >= frame_sequence) {
             return None;
         }
-        self.decision = Some(Decided { frame_sequence, twist, reason });
+        self.decision = Some(Decided { frame_sequence, received_us, twist, reason });
         let timing = FrameTiming {
             frame_sequence,
             received_us: self.clock.to_peer(received_us)?,
@@ -292,20 +296,23 @@ impl StationSession {
         let last_rx = self.latest_frame_rx_us.unwrap_or(self.established_us);
         let since = now_us.saturating_sub(last_rx);
         let fresh = self.cfg.frame_fresh_ms * 1000;
-        match self.decision {
-            Some(d) if since <= fresh => self.issue(d.frame_sequence, d.twist, d.reason, now_us),
-            _ if since <= fresh + self.cfg.stale_stop_ms * 1000 => {
+        let cmd = match self.decision {
+            // Measured from the decided frame, not the newest one received: a hung
+            // processor must not have its last decision repeated while frames arrive.
+            Some(d) if now_us.saturating_sub(d.received_us) <= fresh => self.issue(d.frame_sequence, d.twist, d.reason, now_us),
+            // Before any frame was sent there is nothing to answer: a rover rejects
+            // commands for frames it never sent, so stay quiet.
+            _ if since <= fresh + self.cfg.stale_stop_ms * 1000 && self.latest_accepted.is_some() => {
                 let fs = self.decision.map_or(self.latest_accepted.unwrap_or(0), |d| d.frame_sequence);
-                // Before any frame was sent there is nothing to answer: a rover rejects
-                // commands for frames it never sent, so stay quiet.
-                self.latest_accepted?;
                 self.issue(fs, Twist::STOP, SteerReason::StaleFrame, now_us)
             }
-            _ => {
-                self.next_command_us = now_us + self.cfg.command_interval_ms * 1000;
-                None
-            }
+            _ => None,
+        };
+        if cmd.is_none() {
+            // Nothing to send (or no clock offset yet): look again an interval later, not at once.
+            self.next_command_us = now_us + self.cfg.command_interval_ms * 1000;
         }
+        cmd
     }
 
     /// When the next command is due.
