@@ -33,7 +33,8 @@ pub struct StationSessionConfig {
     /// The latest decision is repeated only while its frame arrived within this
     /// (ms); after that, StaleFrame stops while frames keep arriving undecided.
     pub frame_fresh_ms: u64,
-    /// After frames stop, send StaleFrame stops for this long (ms), then go quiet.
+    /// After frames stop (or the decision goes stale), send StaleFrame stops
+    /// for this long (ms), then go quiet.
     pub stale_stop_ms: u64,
     /// A frame older than this on arrival (capture → now) is dropped unprocessed (ms).
     pub max_frame_age_ms: u64,
@@ -300,12 +301,10 @@ impl StationSession {
             // Measured from the decided frame, not the newest one received: a hung
             // processor must not have its last decision repeated while frames arrive.
             Some(d) if now_us.saturating_sub(d.received_us) <= fresh => self.issue(d.frame_sequence, d.twist, d.reason, now_us),
-            // Before any frame was sent there is nothing to answer: a rover rejects
-            // commands for frames it never sent, so stay quiet.
-            _ if since <= fresh + self.cfg.stale_stop_ms * 1000 && self.latest_accepted.is_some() => {
-                let fs = self.decision.map_or(self.latest_accepted.unwrap_or(0), |d| d.frame_sequence);
-                self.issue(fs, Twist::STOP, SteerReason::StaleFrame, now_us)
-            }
+            // A decision gone stale is withdrawn with explicit stops. Before the
+            // first decision the rover is stopped already, and a stop would
+            // claim to answer a frame nobody has looked at: stay quiet.
+            Some(d) if since <= fresh + self.cfg.stale_stop_ms * 1000 => self.issue(d.frame_sequence, Twist::STOP, SteerReason::StaleFrame, now_us),
             _ => None,
         };
         if cmd.is_none() {
@@ -442,6 +441,8 @@ mod tests {
         assert!(s.offer_frame(frame(1, t - 20 * MS), t, t).is_none());
         assert!(s.offer_frame(frame(2, t - 10 * MS), t, t).is_none());
         assert_eq!(skipped(&mut s), [Skipped { sequence: 1, why: SkipReason::Superseded }]);
+        // Nothing decided yet: no command claims to answer these frames.
+        assert!(s.poll_command(t).is_none() && s.next_wakeup_us(t) > t);
         let job = s.poll_job(t).expect("frame 2 is fresh");
         assert_eq!(job.frame.sequence, 2);
         assert!((job.latency_s - 0.010).abs() < 1e-6, "{}", job.latency_s);
