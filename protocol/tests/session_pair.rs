@@ -21,6 +21,14 @@ fn clear_path() -> Decide {
     Box::new(|_| JobOutcome::Decided { twist: TWIST, reason: SteerReason::Clear, obstacles: 0 })
 }
 
+/// A pair whose two links are clean, `ms` ± `jitter_ms` each way.
+fn clean_links(seed: u64, ms: u64, jitter_ms: u64) -> PairConfig {
+    let mut cfg = PairConfig::new(seed);
+    cfg.s2r = LinkConfig::clean(ms, jitter_ms);
+    cfg.r2s = LinkConfig::clean(ms, jitter_ms);
+    cfg
+}
+
 fn is_driving(d: Option<&DriveRecord>) -> bool {
     d.is_some_and(|d| d.out.state == DriveState::Driving && d.out.twist == TWIST)
 }
@@ -173,9 +181,7 @@ fn short_ttl_stops_at_the_commands_expiry() {
 #[test]
 fn hung_processor_stops_the_rover() {
     for seed in 0..20 {
-        let mut cfg = PairConfig::new(seed);
-        cfg.s2r = LinkConfig::clean(10, 4);
-        cfg.r2s = LinkConfig::clean(10, 4);
+        let mut cfg = clean_links(seed, 10, 4);
         let mut p = Pair::new(cfg, clear_path());
         let ctx = format!("seed {seed}");
         let hang = T0 + 2 * SEC + seed * 13 * MS;
@@ -327,9 +333,7 @@ fn late_arrivals_degrade_then_recover() {
 #[test]
 fn slow_sends_degrade_then_recover() {
     for seed in 0..20 {
-        let mut cfg = PairConfig::new(seed);
-        cfg.r2s = LinkConfig::clean(10, 3);
-        cfg.s2r = LinkConfig::clean(10, 3);
+        let mut cfg = clean_links(seed, 10, 3);
         let mut p = Pair::new(cfg, clear_path());
         let ctx = format!("seed {seed}");
         let slow = T0 + 2 * SEC;
