@@ -143,7 +143,10 @@ impl RoverConfig {
         self.camera.validate().map_err(|e| e.within("camera"))?;
         #[cfg(feature = "sim")]
         if let Some(s) = &self.sim {
-            s.validate().map_err(|e| ConfigError::new("", e.to_string()).within("sim"))?;
+            s.validate().map_err(|e| match e {
+                rover_sim::SimError::Config(c) => c.within("sim"),
+                other => ConfigError::new("sim", other.to_string()),
+            })?;
         }
         #[cfg(not(feature = "sim"))]
         if self.sim.is_some() {
@@ -193,5 +196,43 @@ impl CheckedRoverConfig {
     }
     pub fn into_parts(self) -> (RoverConfig, Identity) {
         (self.config, self.identity)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LINK: &str = "[link]\nrover_id = \"rover-1\"\nstation = \"127.0.0.1:4433\"\n[link.tls]\nca_cert = \"ca.pem\"\ncert = \"rover.pem\"\nkey = \"rover.key\"\n";
+
+    fn error(extra: &str) -> String {
+        let path = Path::new("/etc/rover/rover.toml");
+        match RoverConfig::parse(&format!("{LINK}{extra}"), path) {
+            Err(e) => e.to_string(),
+            Ok(c) => c.validate().map_err(|e| e.in_file(path.display())).unwrap_err().to_string(),
+        }
+    }
+
+    #[test]
+    fn every_error_names_the_file_the_key_and_the_problem() {
+        assert_eq!(error("[link.session]\ncommand_timeout_ms = 0\n"), "/etc/rover/rover.toml: link.session.command_timeout_ms: must be in 20..=5000 (got 0)");
+        assert_eq!(error("[link.fec]\nloss_floor = 0.9\n"), "/etc/rover/rover.toml: link.fec.loss_floor: must be in 0..0.5 (got 0.9)");
+        assert_eq!(error("[camera]\nsource = \"replay\"\n"), "/etc/rover/rover.toml: camera.file: source \"replay\" needs a file");
+        let e = error("[camera]\nsourc = \"sim\"\n");
+        assert!(e.starts_with("/etc/rover/rover.toml: camera.sourc: unknown field"), "{e}");
+        let e = error("[link.session]\ncommand_timeout_ms = \"fast\"\n");
+        assert!(e.starts_with("/etc/rover/rover.toml: link.session.command_timeout_ms: ") && e.contains("line 9"), "{e}");
+        #[cfg(feature = "sim")]
+        assert_eq!(error("[sim.rover]\nlength_m = -1.0\n"), "/etc/rover/rover.toml: sim.rover.length_m: must be > 0 (got -1)");
+    }
+
+    #[test]
+    fn paths_are_relative_to_the_file_and_the_defaults_are_valid() {
+        let c = RoverConfig::parse(&format!("{LINK}[camera]\nsource = \"replay\"\nfile = \"cap.rvr\"\n"), Path::new("/etc/rover/rover.toml")).unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.link.tls.ca_cert, Path::new("/etc/rover/ca.pem"));
+        assert_eq!(c.camera.file.as_deref(), Some(Path::new("/etc/rover/cap.rvr")));
+        assert_eq!(CameraSource::from_name("synthetic"), Some(CameraSource::Synthetic));
+        assert_eq!(CameraSource::from_name("webcam"), None);
     }
 }

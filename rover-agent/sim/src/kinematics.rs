@@ -1,5 +1,6 @@
 //! Differential-drive rover kinematics with velocity and acceleration limits.
 
+use protocol::config::ConfigError;
 use serde::{Deserialize, Serialize};
 
 /// The simulated rover's body and drive limits.
@@ -33,7 +34,8 @@ impl Default for RoverSpec {
 
 impl RoverSpec {
     /// Checks all limits are positive and finite.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks every value; keys are relative to the `rover` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
         for (v, what) in [
             (self.length_m, "length_m"),
             (self.width_m, "width_m"),
@@ -44,7 +46,7 @@ impl RoverSpec {
             (self.max_step_m, "max_step_m"),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("rover.{what} must be > 0 (got {v})"));
+                return Err(ConfigError::new(what, format!("must be > 0 (got {v})")));
             }
         }
         Ok(())

@@ -42,6 +42,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use protocol::camera::{Extrinsics, Intrinsics};
+use protocol::config::ConfigError;
 use protocol::messages::{Pose2D, Twist};
 use serde::{Deserialize, Serialize};
 
@@ -56,7 +57,7 @@ pub enum SimError {
     #[error("world {origin}: {detail}")]
     World { origin: String, detail: String },
     #[error("sim config: {0}")]
-    Config(String),
+    Config(ConfigError),
 }
 
 /// The virtual camera's settings.
@@ -163,24 +164,29 @@ impl Default for SimConfig {
 
 impl SimConfig {
     pub fn validate(&self) -> Result<(), SimError> {
-        self.rover.validate().map_err(SimError::Config)?;
-        self.camera.noise.validate().map_err(SimError::Config)?;
-        self.camera.intrinsics().validate().map_err(|e| SimError::Config(e.to_string()))?;
-        self.camera.extrinsics.validate().map_err(|e| SimError::Config(format!("camera.extrinsics: {e}")))?;
+        self.check().map_err(SimError::Config)
+    }
+
+    /// Every value; keys are relative to the `[sim]` table.
+    fn check(&self) -> Result<(), ConfigError> {
+        self.rover.validate().map_err(|e| e.within("rover"))?;
+        self.camera.noise.validate().map_err(|e| e.within("camera.noise"))?;
+        self.camera.intrinsics().validate().map_err(|e| ConfigError::new("camera", e.to_string()))?;
+        self.camera.extrinsics.validate().map_err(|e| ConfigError::new("camera.extrinsics", e.to_string()))?;
         if !(self.camera.fps.is_finite() && self.camera.fps > 0.0 && self.camera.fps <= 120.0) {
-            return Err(SimError::Config(format!("camera.fps must be in (0, 120] (got {})", self.camera.fps)));
+            return Err(ConfigError::new("camera.fps", format!("must be in (0, 120] (got {})", self.camera.fps)));
         }
         let dt = self.physics_dt_s;
         if !(dt.is_finite() && dt > 0.0 && dt <= 0.1) {
-            return Err(SimError::Config(format!("physics_dt_s must be in (0, 0.1] (got {dt})")));
+            return Err(ConfigError::new("physics_dt_s", format!("must be in (0, 0.1] (got {dt})")));
         }
         for (v, what) in [(self.episode.max_time_s, "episode.max_time_s"), (self.episode.still_for_s, "episode.still_for_s")] {
-            if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
-                return Err(SimError::Config(format!("{what} must be > 0 s")));
+            if let Some(v) = v.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                return Err(ConfigError::new(what, format!("must be > 0 s (got {v})")));
             }
         }
-        if self.timing.lockstep && !(1..=60_000).contains(&self.timing.lockstep_wait_ms) {
-            return Err(SimError::Config("timing.lockstep_wait_ms must be in 1..=60000".into()));
+        if self.timing.lockstep {
+            protocol::config::in_range("timing.lockstep_wait_ms", self.timing.lockstep_wait_ms, 1, 60_000)?;
         }
         Ok(())
     }

@@ -10,6 +10,7 @@
 use protocol::camera::{Extrinsics, Intrinsics};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use protocol::config::ConfigError;
 use serde::{Deserialize, Serialize};
 
 use super::world::{Prim, PrimKind, World};
@@ -64,18 +65,19 @@ impl Default for NoiseParams {
 }
 
 impl NoiseParams {
-    pub fn validate(&self) -> Result<(), String> {
-        let unit = |v: f32, w: &str| if (0.0..=1.0).contains(&v) { Ok(()) } else { Err(format!("noise.{w} must be in 0..1 (got {v})")) };
+    /// Checks every value; keys are relative to the `noise` table.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let unit = |v: f32, w: &str| if (0.0..=1.0).contains(&v) { Ok(()) } else { Err(ConfigError::new(w, format!("must be in 0..1 (got {v})"))) };
         unit(self.dropout, "dropout")?;
         unit(self.edge_invalid, "edge_invalid")?;
         unit(self.near_garbage, "near_garbage")?;
         for (v, w) in [(self.baseline_m, "baseline_m"), (self.edge_jump, "edge_jump"), (self.max_range_m, "max_range_m")] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("noise.{w} must be > 0 (got {v})"));
+                return Err(ConfigError::new(w, format!("must be > 0 (got {v})")));
             }
         }
         if !(self.subpixel.is_finite() && self.subpixel >= 0.0 && self.min_range_m.is_finite() && self.min_range_m >= 0.0) {
-            return Err("noise.subpixel and noise.min_range_m must be >= 0".into());
+            return Err(ConfigError::new("subpixel", format!("subpixel and min_range_m must be >= 0 (got {} and {})", self.subpixel, self.min_range_m)));
         }
         Ok(())
     }
