@@ -1,18 +1,19 @@
 //! Sans-IO link session state machines, driven by an injected clock.
 //!
 //! The QUIC layers in `rover_agent::link` and `ground_station::link` own the
-//! sockets; every decision about *what* to do lives here, as plain state
-//! machines fed events and the current time (`now_us`, the caller's monotonic
-//! clock). That keeps the safety logic (command ordering and expiry, the drive
+//! sockets and move bytes; every decision about *what* to do lives here, as
+//! plain state machines fed events and the current time (`now_us`, the
+//! caller's monotonic clock). That keeps the safety logic (command ordering and expiry, the drive
 //! watchdog, staleness) testable on a virtual clock, without sockets.
 //!
 //! - [`ClockSync`]: Ping/Pong clock-offset estimation (both sides).
 //! - [`Backoff`]: capped exponential reconnect delays.
 //! - [`RoverSession`]: handshake, command acceptance, the watchdog, frame
 //!   pacing (latest frame wins, given up past the deadline) and degradation
-//!   (from send times and the station's arrival reports).
-//! - [`StationSession`]: handshake, frame admission, command issue/repeat,
-//!   stale-frame stops.
+//!   (from send times and the station's arrival reports), and each frame's
+//!   codec and carrier.
+//! - [`StationSession`]: handshake, frame admission, which frame the
+//!   processor takes and when, command issue/repeat, stale-frame stops.
 //! - [`loss_tolerant`] (feature `quic`): a congestion-controller wrapper that
 //!   does not take random radio loss for congestion.
 //! - [`pki`] (feature `quic`): checks a pairing identity can work (chain,
@@ -21,8 +22,10 @@
 //! One file per part: `clock_sync` ([`ClockSync`], [`answer_ping`]),
 //! `backoff` ([`Backoff`]), `degradation` ([`DegradeLevel`],
 //! [`DegradePolicy`]: the ladder and when to move on it), `rover`
-//! ([`RoverSession`] and its types; its config in `rover/config.rs`) and
-//! `station` ([`StationSession`], [`StationSessionConfig`]), all re-exported
+//! ([`RoverSession`] and its types; its config in `rover/config.rs`, each
+//! frame's [`FrameSend`] in `rover/frame_send.rs`) and `station`
+//! ([`StationSession`], [`StationSessionConfig`]; the processor's
+//! [`FrameJob`]s in `station/jobs.rs`), all re-exported
 //! here. This module keeps [`SessionError`] and the warning both ends share.
 
 #[cfg(feature = "quic")]

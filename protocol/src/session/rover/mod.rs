@@ -1,7 +1,8 @@
 //! The rover's side of the link ([`RoverSession`]): handshake, command
 //! acceptance, the watchdog, frame pacing (latest frame wins, given up past
 //! the deadline) and degradation (from send times and the station's arrival
-//! reports). Its configuration is in `config`.
+//! reports). Its configuration is in `config`; how each frame goes out
+//! (codec, deadline, datagrams with recovery or a stream) in `frame_send`.
 
 mod config;
 mod frame_send;
