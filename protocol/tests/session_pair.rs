@@ -181,7 +181,7 @@ fn short_ttl_stops_at_the_commands_expiry() {
 #[test]
 fn hung_processor_stops_the_rover() {
     for seed in 0..20 {
-        let mut cfg = clean_links(seed, 10, 4);
+        let cfg = clean_links(seed, 10, 4);
         let mut p = Pair::new(cfg, clear_path());
         let ctx = format!("seed {seed}");
         let hang = T0 + 2 * SEC + seed * 13 * MS;
@@ -333,7 +333,7 @@ fn late_arrivals_degrade_then_recover() {
 #[test]
 fn slow_sends_degrade_then_recover() {
     for seed in 0..20 {
-        let mut cfg = clean_links(seed, 10, 3);
+        let cfg = clean_links(seed, 10, 3);
         let mut p = Pair::new(cfg, clear_path());
         let ctx = format!("seed {seed}");
         let slow = T0 + 2 * SEC;
