@@ -1,4 +1,13 @@
 //! `ground-station detect`: runs the detection pipeline on a PCD file.
+//!
+//! A PCD from a camera or from PCL is in the camera's optical frame (x right,
+//! y down, z forward), so that is the default frame, with defaults that fit
+//! it: pass-through on depth (z) and no prior on the ground's normal (PCL's
+//! plain plane model). `--frame rover` moves the points into the rover frame
+//! (x forward, y left, z up) with the camera's mount (`--camera-height`,
+//! `--camera-pitch`, `--camera-roll`) and uses the rover defaults: pass-through
+//! ahead (x), ground normal near +z. The output says which frame it assumed,
+//! and warns when the result looks like the wrong one.
 
 use std::path::PathBuf;
 
@@ -8,15 +17,30 @@ use serde_json::json;
 use ground_station::pipeline::euclidean_clusters::NeighbourSearch;
 use ground_station::pipeline::pass_through::{Axis, PassThroughParams};
 use ground_station::pipeline::{Detection, Pipeline, PipelineParams, StageTimes};
+use protocol::camera::Extrinsics;
 use protocol::pcd;
 
 /// Arguments of `ground-station detect`. Unset options keep the values of
-/// `--params` (or the rover defaults of `PipelineParams`).
+/// `--params`, whose unset values keep the defaults of `--frame`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The PCD file (ascii, binary or binary_compressed).
+    /// The PCD file (ascii, binary or binary_compressed), in the camera's optical frame.
     pub file: PathBuf,
-    /// TOML file with `PipelineParams` ([pass], [voxel], [ransac], [cluster]); flags override it.
+    /// Frame the pipeline runs in: `camera` (the file's own; pass-through on z, no
+    /// ground prior) or `rover` (moved by the camera's mount; pass-through on x, ground near +z).
+    #[arg(long, value_enum, default_value_t = Frame::Camera)]
+    pub frame: Frame,
+    /// `--frame rover`: camera height above the ground (m).
+    #[arg(long, default_value_t = Extrinsics::default().height_m)]
+    pub camera_height: f32,
+    /// `--frame rover`: downward tilt of the camera (degrees).
+    #[arg(long, default_value_t = Extrinsics::default().pitch_rad.to_degrees())]
+    pub camera_pitch: f32,
+    /// `--frame rover`: roll of the camera about its optical axis (degrees, clockwise seen from behind).
+    #[arg(long, default_value_t = 0.0)]
+    pub camera_roll: f32,
+    /// TOML file with `PipelineParams` ([pass], [voxel], [ransac], [cluster];
+    /// `up_axis = "none"` for no ground prior); flags override it.
     #[arg(long)]
     pub params: Option<PathBuf>,
     /// Pass-through limits, AXIS:MIN:MAX in metres (e.g. z:0:2).
@@ -56,12 +80,42 @@ pub struct Args {
     /// Worker threads (1 = single-threaded; 0 = one per core).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Print one JSON object (the fields of shared/anchors/pcl_pipeline.cpp) instead of a table.
+    /// Print one JSON object instead of a table: the fields of the PCL harness
+    /// (scripts/pcl-harness), plus the frame and the obstacles (box, centroid, nearest distance).
     #[arg(long)]
     pub json: bool,
     /// Write each cluster as a binary PCD into this directory.
     #[arg(long)]
     pub write_clusters: Option<PathBuf>,
+}
+
+/// The frame `detect` runs the pipeline in.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Frame {
+    Camera,
+    Rover,
+}
+
+impl Frame {
+    fn name(self) -> &'static str {
+        match self {
+            Frame::Camera => "camera",
+            Frame::Rover => "rover",
+        }
+    }
+
+    /// The parameters that fit the frame, before `--params` and the flags.
+    fn defaults(self) -> PipelineParams {
+        match self {
+            Frame::Rover => PipelineParams::default(),
+            Frame::Camera => {
+                let mut p = PipelineParams::default();
+                p.pass = PassThroughParams { axis: Axis::Z, min: p.pass.min, max: p.pass.max };
+                p.ransac.up_axis = None;
+                p
+            }
+        }
+    }
 }
 
 /// Value of `--up`.
@@ -96,12 +150,17 @@ fn parse_search(s: &str) -> Result<NeighbourSearch, String> {
 
 impl Args {
     fn pipeline_params(&self) -> anyhow::Result<PipelineParams> {
+        let defaults = self.frame.defaults();
         let mut p = match &self.params {
             Some(path) => {
                 let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+                let file: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+                // What the file leaves out keeps the frame's default, not the rover's.
+                let mut merged = toml::Table::try_from(defaults).context("pipeline defaults as TOML")?;
+                merge(&mut merged, file);
+                toml::Value::Table(merged).try_into().with_context(|| format!("parsing {}", path.display()))?
             }
-            None => PipelineParams::default(),
+            None => defaults,
         };
         if let Some(v) = self.pass {
             p.pass = v;
@@ -138,6 +197,38 @@ impl Args {
     }
 }
 
+/// Overlays `top` on `base`, table by table.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// What in a result suggests the frame (or the parameters) do not fit the cloud.
+fn warnings(det: &Detection, finite: usize, frame: Frame) -> Vec<String> {
+    let mut w = Vec::new();
+    if det.after_pass * 2 < finite {
+        w.push(format!(
+            "the pass-through kept {} of {finite} points: is the {} frame right for this file (--frame), and its pass-through axis?",
+            det.after_pass,
+            frame.name()
+        ));
+    }
+    // A ground plane holding under a fifth of the voxels is more likely a wall or a box face.
+    if det.after_voxel > 0 && det.plane_inliers * 5 < det.after_voxel {
+        w.push(format!(
+            "the ground plane holds only {} of {} voxels: it may not be the ground (check --frame, --up)",
+            det.plane_inliers, det.after_voxel
+        ));
+    }
+    w
+}
+
 /// PCL harness's median: the upper middle element.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -151,7 +242,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let params = args.pipeline_params()?;
     let bytes = std::fs::read(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
-    let cloud = pcd::parse(&bytes).with_context(|| format!("{}", args.file.display()))?;
+    let mut cloud = pcd::parse(&bytes).with_context(|| format!("{}", args.file.display()))?;
+    if args.frame == Frame::Rover {
+        let mount = Extrinsics {
+            height_m: args.camera_height,
+            pitch_rad: args.camera_pitch.to_radians(),
+            roll_rad: args.camera_roll.to_radians(),
+            ..Extrinsics::default()
+        };
+        mount.validate().context("--camera-height / --camera-pitch / --camera-roll")?;
+        mount.to_rover_frame(&mut cloud.points);
+    }
+    let finite = cloud.points.iter().filter(|p| p.iter().all(|v| v.is_finite())).count();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads).build().context("building the thread pool")?;
     let (det, times) = pool.install(|| -> anyhow::Result<(Detection, Vec<StageTimes>)> {
         let mut pipeline = Pipeline::new(params).context("invalid pipeline parameters")?;
@@ -174,10 +276,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &args.write_clusters {
         write_clusters(dir, &det)?;
     }
+    for w in warnings(&det, finite, args.frame) {
+        eprintln!("warning: {}: {w}", args.file.display());
+    }
+    let pass = params.pass;
+    let prior = match params.ransac.up_axis {
+        Some(a) => format!("ground normal within {}° of ({}, {}, {})", params.ransac.max_tilt_deg, a[0], a[1], a[2]),
+        None => "no ground prior".into(),
+    };
+    let frame = format!("{} (pass-through {:?} {}..{} m, {prior})", args.frame.name(), pass.axis, pass.min, pass.max);
     let sizes: Vec<usize> = det.clusters.iter().map(|c| c.len()).collect();
     let oversized: Vec<usize> = det.oversized.iter().map(|c| c.len()).collect();
     if args.json {
+        let obstacles: Vec<_> = det
+            .obstacles
+            .iter()
+            .map(|o| json!({"points": o.points, "centroid": o.centroid, "min": o.min, "max": o.max, "nearest_m": o.nearest_m}))
+            .collect();
         let v = json!({
+            "frame": args.frame.name(),
             "points_in": det.points_in,
             "after_pass": det.after_pass,
             "after_voxel": det.after_voxel,
@@ -187,11 +304,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "cluster_sizes": sizes,
             "oversized_sizes": oversized,
             "plane": det.plane,
+            "obstacles": obstacles,
             "median_ms": {"pass": med.pass, "voxel": med.voxel, "ransac": med.ransac, "cluster": med.cluster, "total": med.total},
         });
         println!("{v}");
     } else {
         println!("{}", args.file.display());
+        println!("  frame            {frame}");
         println!("  points in        {:>8}", det.points_in);
         println!("  after pass       {:>8}", det.after_pass);
         println!("  after voxel      {:>8}", det.after_voxel);
@@ -205,8 +324,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("  median ms over {} run(s): pass {:.3}  voxel {:.3}  ransac {:.3}  cluster {:.3}  total {:.3}", args.repeat, med.pass, med.voxel, med.ransac, med.cluster, med.total);
         for (i, o) in det.obstacles.iter().enumerate() {
             println!(
-                "  obstacle {i:>3}: {:>6} pts  centroid ({:.3}, {:.3}, {:.3})  nearest {:.3} m",
-                o.points, o.centroid[0], o.centroid[1], o.centroid[2], o.nearest_m
+                "  obstacle {i:>3}: {:>6} pts  centroid ({:.3}, {:.3}, {:.3})  box ({:.3}, {:.3}, {:.3})..({:.3}, {:.3}, {:.3})  nearest {:.3} m",
+                o.points, o.centroid[0], o.centroid[1], o.centroid[2], o.min[0], o.min[1], o.min[2], o.max[0], o.max[1], o.max[2], o.nearest_m
             );
         }
     }

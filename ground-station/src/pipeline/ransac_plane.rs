@@ -27,11 +27,41 @@ pub struct RansacParams {
     pub refine: bool,
     /// If set, only planes whose normal is within `max_tilt_deg` of this axis
     /// (either direction) are accepted. Need not be unit length, must not be zero.
+    /// In TOML or JSON: `[x, y, z]`, or `"none"` for no prior (PCL's plain plane model).
+    #[serde(with = "up_axis_text")]
     pub up_axis: Option<[f32; 3]>,
     /// Largest accepted angle between the normal and `up_axis` (degrees), in (0, 90].
     pub max_tilt_deg: f32,
     /// Seed of the sample generator (ChaCha8): same seed and input → same plane.
     pub seed: u64,
+}
+
+/// `up_axis` as `[x, y, z]` or `"none"`: TOML has no null, and "no prior"
+/// must be writable in a params file.
+mod up_axis_text {
+    use serde::de::Error;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<[f32; 3]>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(axis) => axis.serialize(s),
+            None => s.serialize_str("none"),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f32; 3]>, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Up {
+            Axis([f32; 3]),
+            Word(String),
+        }
+        match Up::deserialize(d)? {
+            Up::Axis(a) => Ok(Some(a)),
+            Up::Word(w) if w.eq_ignore_ascii_case("none") => Ok(None),
+            Up::Word(w) => Err(D::Error::custom(format!("{w:?}: expected [x, y, z] or \"none\""))),
+        }
+    }
 }
 
 impl Default for RansacParams {
@@ -287,6 +317,19 @@ impl Soa {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn no_ground_prior_is_writable_in_a_params_file() {
+        let parse = |t: &str| toml::from_str::<RansacParams>(t);
+        assert_eq!(parse("up_axis = \"none\"").unwrap().up_axis, None);
+        assert_eq!(parse("up_axis = [0.0, -1.0, 0.0]").unwrap().up_axis, Some([0.0, -1.0, 0.0]));
+        assert_eq!(parse("").unwrap().up_axis, RansacParams::default().up_axis);
+        let e = parse("up_axis = \"sideways\"").unwrap_err().to_string();
+        assert!(e.contains("sideways") && e.contains("none"), "{e}");
+        // And back: the value a file would need to say it.
+        let text = toml::to_string(&RansacParams { up_axis: None, ..Default::default() }).unwrap();
+        assert!(text.contains("up_axis = \"none\""), "{text}");
+    }
 
     /// A tilted 1×1 m plane z = 0.1x + 0.5 on a 2 cm grid plus a box of clutter above it.
     fn scene() -> Vec<[f32; 3]> {
