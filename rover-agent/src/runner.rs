@@ -6,6 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
+use link_io::logging::LogFormat;
 use protocol::config::ConfigError;
 
 use crate::config::{CameraSource, CheckedRoverConfig, RoverConfig};
@@ -39,6 +40,9 @@ pub struct RunOptions {
     /// World for `--camera sim`: a bundled name or a world TOML file (default: `[camera] world`).
     #[arg(long)]
     pub world: Option<String>,
+    /// Log lines on stderr: `human` (colour only on a terminal) or `json` (one object per line).
+    #[arg(long, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
 }
 
 /// Why a run could not start or ended badly.
@@ -194,12 +198,9 @@ fn drive_config(opts: &RunOptions, file: Option<&DriveConfig>) -> Result<DriveCo
     })
 }
 
-/// Logs to stderr at `info` (or `RUST_LOG`), as `rover-agent run` does.
-pub fn init_logging() {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+/// Logs as `rover-agent run` does (`link_io::logging`: stderr, `--log-format`).
+pub fn init_logging(opts: &RunOptions) {
+    link_io::logging::init(opts.log_format);
 }
 
 /// Runs a prepared run until SIGTERM, SIGINT or SIGHUP (or the source ends).

@@ -370,7 +370,8 @@ pub fn recorded_stream(dir: &Path, width: u32, height: u32, frames: u64) -> Box<
 /// A binary of another workspace package (`ground-station`, `rover-agent`),
 /// as `cargo test --workspace` builds it: beside this test's `deps/` folder.
 /// Cargo's `CARGO_BIN_EXE_*` only names a package's own binaries, and these
-/// tests run the real programs the user runs.
+/// tests run the real programs the user runs. `cargo test -p integration-tests`
+/// alone does not rebuild them: run the workspace's tests after changing them.
 pub fn workspace_bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>");

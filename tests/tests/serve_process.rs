@@ -144,3 +144,40 @@ fn served_rover_drives_then_stops_when_the_station_dies() {
     let summary = rt.block_on(agent).unwrap().unwrap();
     assert!(summary.connections >= 1, "{summary:?}");
 }
+
+/// Logs go to stderr (stdout keeps `listening ADDR`): without colour codes
+/// when stderr is not a terminal, or as one JSON object per line.
+#[test]
+fn logs_are_plain_on_a_pipe_or_json_lines() {
+    let dir = tempfile::tempdir().unwrap();
+    pair(dir.path());
+    let config = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
+    for format in ["human", "json"] {
+        let mut station = Command::new(workspace_bin("ground-station"))
+            .args(["serve", "--log-format", format, "--config"])
+            .arg(&config)
+            .env_remove("RUST_LOG")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = std::io::BufReader::new(station.stdout.take().unwrap()).lines();
+        let first = out.next().expect("station exited before listening").unwrap();
+        assert!(first.starts_with("listening "), "{format}: stdout holds a log line: {first}");
+        integration_tests::send_signal(station.id(), "TERM");
+        let status = station.wait().unwrap();
+        assert!(status.success(), "{format}: {status}");
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut station.stderr.take().unwrap(), &mut err).unwrap();
+        assert!(err.contains("station listening"), "{format}: {err}");
+        assert!(!err.contains('\x1b'), "{format}: colour codes on a pipe: {err:?}");
+        if format == "json" {
+            for line in err.lines().filter(|l| !l.trim().is_empty()) {
+                let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("not a JSON line ({e}): {line}"));
+                assert!(v["level"].is_string() && v["fields"]["message"].is_string(), "{line}");
+            }
+        }
+    }
+    let out = Command::new(workspace_bin("ground-station")).args(["serve", "--log-format", "xml", "--config"]).arg(&config).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("human or json"), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -21,13 +21,14 @@ pub struct Args {
     /// Validate the config (including that the TLS files load) and exit.
     #[arg(long)]
     pub check_config: bool,
+    /// Log lines on stderr: `human` (colour only on a terminal) or `json` (one object per line).
+    #[arg(long, default_value_t = link_io::logging::LogFormat::Human)]
+    pub log_format: link_io::logging::LogFormat,
 }
 
 /// Runs `ground-station serve`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
+    link_io::logging::init(args.log_format);
     let checked = StationConfig::load(&args.config)?;
     let warnings = checked.warnings();
     if args.check_config {

@@ -9,7 +9,8 @@
 //! - [`config_file`]: reading a TOML config file into one checked type, with
 //!   the `[link]` table's TLS paths resolved against the file;
 //! - [`clock`]: the monotonic microsecond clock the sessions are driven by;
-//! - [`log_limit`]: rate limits for warnings a peer can trigger at will.
+//! - [`log_limit`]: rate limits for warnings a peer can trigger at will;
+//! - [`logging`]: where and how both programs log (`--log-format`).
 //!
 //! `rover-agent` and `ground-station` both depend on this crate and never on
 //! each other.
@@ -19,6 +20,7 @@ pub mod config_file;
 pub mod control;
 pub mod endpoint;
 pub mod log_limit;
+pub mod logging;
 pub mod pem;
 
 pub use clock::MonotonicClock;

@@ -5,7 +5,7 @@ use rover_agent::runner::{self, RunOptions};
 
 /// Runs `rover-agent run`.
 pub fn run(opts: RunOptions) -> anyhow::Result<()> {
-    runner::init_logging();
+    runner::init_logging(&opts);
     let prepared = runner::prepare(&opts)?;
     if opts.check_config {
         println!("{}", prepared.check_report(&opts.config));
