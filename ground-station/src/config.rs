@@ -32,9 +32,7 @@ impl StationConfig {
 
     /// Reads `path` once and checks everything, the pairing files included.
     pub fn load(path: &Path) -> Result<CheckedStationConfig, ConfigError> {
-        let mut c: StationConfig = link_io::config_file::read_toml(path)?;
-        link_io::config_file::resolve_tls_paths(&mut c.link.tls, path);
-        c.check().map_err(|e| e.in_file(path.display()))
+        Self::parse(&link_io::config_file::read_text(path)?, path)?.check().map_err(|e| e.in_file(path.display()))
     }
 
     /// Every value (pure: no files read).
@@ -52,7 +50,7 @@ impl StationConfig {
 }
 
 /// A station config every check has passed, with its pairing identity loaded.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct CheckedStationConfig {
     config: StationConfig,
     identity: Identity,

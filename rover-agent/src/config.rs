@@ -8,7 +8,6 @@
 use std::path::{Path, PathBuf};
 
 use protocol::config::ConfigError;
-use protocol::session::pki::Role;
 use protocol::session::quic::Identity;
 use serde::Deserialize;
 
@@ -121,9 +120,7 @@ impl RoverConfig {
 
     /// Reads `path` once and checks everything, the pairing files included.
     pub fn load(path: &Path) -> Result<CheckedRoverConfig, ConfigError> {
-        let mut c: RoverConfig = link_io::config_file::read_toml(path)?;
-        c.resolve_paths(path);
-        c.check().map_err(|e| e.in_file(path.display()))
+        Self::parse(&link_io::config_file::read_text(path)?, path)?.check().map_err(|e| e.in_file(path.display()))
     }
 
     fn resolve_paths(&mut self, path: &Path) {
@@ -159,22 +156,13 @@ impl RoverConfig {
     /// it can work for this rover now.
     pub fn check(self) -> Result<CheckedRoverConfig, ConfigError> {
         self.validate()?;
-        let (identity, warnings) = self.link.load_identity()?;
+        let (identity, warnings) = self.link.load_identity().map_err(|e| e.within("link"))?;
         Ok(CheckedRoverConfig { config: self, identity, warnings })
     }
 }
 
-impl AgentConfig {
-    /// Reads the pairing files and checks them for this rover (chain, role,
-    /// name, expiry, key); returns the identity and its warnings.
-    pub fn load_identity(&self) -> Result<(Identity, Vec<String>), ConfigError> {
-        link_io::pem::load_checked_identity(&self.tls, Role::Rover { rover_id: &self.rover_id })
-            .map_err(|e| ConfigError::new("tls", e.to_string()).within("link"))
-    }
-}
-
 /// A rover config every check has passed, with its pairing identity loaded.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct CheckedRoverConfig {
     config: RoverConfig,
     identity: Identity,
@@ -184,9 +172,6 @@ pub struct CheckedRoverConfig {
 impl CheckedRoverConfig {
     pub fn config(&self) -> &RoverConfig {
         &self.config
-    }
-    pub fn identity(&self) -> &Identity {
-        &self.identity
     }
     /// Valid but unsafe values and certificates close to expiry, each naming its key.
     pub fn warnings(&self) -> Vec<String> {

@@ -198,11 +198,6 @@ fn drive_config(opts: &RunOptions, file: Option<&DriveConfig>) -> Result<DriveCo
     })
 }
 
-/// Logs as `rover-agent run` does (`link_io::logging`: stderr, `--log-format`).
-pub fn init_logging(opts: &RunOptions) {
-    link_io::logging::init(opts.log_format);
-}
-
 /// Runs a prepared run until SIGTERM, SIGINT or SIGHUP (or the source ends).
 /// A panic anywhere (a link task, the source thread) latches the drive to stop.
 pub fn run(prepared: PreparedRun) -> Result<RunSummary, RunError> {

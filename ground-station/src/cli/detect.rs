@@ -110,7 +110,7 @@ impl Frame {
             Frame::Rover => PipelineParams::default(),
             Frame::Camera => {
                 let mut p = PipelineParams::default();
-                p.pass = PassThroughParams { axis: Axis::Z, min: p.pass.min, max: p.pass.max };
+                p.pass.axis = Axis::Z;
                 p.ransac.up_axis = None;
                 p
             }

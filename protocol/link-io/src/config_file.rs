@@ -8,14 +8,13 @@ use protocol::config::ConfigError;
 use protocol::session::quic::TlsFiles;
 use serde::de::DeserializeOwned;
 
-/// Reads `path` and parses the whole file as `T`. A TOML or type error names
-/// the key it is at (`link.session.watchdog_ms`), through `serde_path_to_error`.
-pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::new("", e.to_string()).in_file(path.display()))?;
-    parse_toml(&text).map_err(|e| e.in_file(path.display()))
+/// Reads a config file's text; the error names the file.
+pub fn read_text(path: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|e| ConfigError::new("", e.to_string()).in_file(path.display()))
 }
 
-/// Parses TOML text as `T`, naming the key of the first error.
+/// Parses TOML text as `T`. A TOML or type error names the key it is at
+/// (`link.session.watchdog_ms`), through `serde_path_to_error`.
 pub fn parse_toml<T: DeserializeOwned>(text: &str) -> Result<T, ConfigError> {
     let de = toml::Deserializer::new(text);
     serde_path_to_error::deserialize(de).map_err(|e| {
@@ -82,7 +81,7 @@ mod tests {
 
     #[test]
     fn a_missing_file_is_named() {
-        let e = read_toml::<File>(Path::new("/nonexistent/rover.toml")).unwrap_err();
+        let e = read_text(Path::new("/nonexistent/rover.toml")).unwrap_err();
         assert!(e.to_string().starts_with("/nonexistent/rover.toml: "), "{e}");
     }
 

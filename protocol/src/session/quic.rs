@@ -217,12 +217,6 @@ pub struct Identity {
     pub ca_certs: Vec<CertificateDer<'static>>,
 }
 
-impl Clone for Identity {
-    fn clone(&self) -> Self {
-        Identity { chain: self.chain.clone(), key: self.key.clone_key(), roots: self.roots.clone(), ca_certs: self.ca_certs.clone() }
-    }
-}
-
 impl std::fmt::Debug for Identity {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         // Never the private key.

@@ -5,7 +5,7 @@ use rover_agent::runner::{self, RunOptions};
 
 /// Runs `rover-agent run`.
 pub fn run(opts: RunOptions) -> anyhow::Result<()> {
-    runner::init_logging(&opts);
+    link_io::logging::init(opts.log_format);
     let prepared = runner::prepare(&opts)?;
     if opts.check_config {
         println!("{}", prepared.check_report(&opts.config));

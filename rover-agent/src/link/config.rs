@@ -5,7 +5,8 @@ use std::net::SocketAddr;
 use protocol::config::ConfigError;
 use protocol::frame_fec::FecParams;
 use protocol::messages::CodecId;
-use protocol::session::quic::{TlsFiles, TransportParams};
+use protocol::session::pki::Role;
+use protocol::session::quic::{Identity, TlsFiles, TransportParams};
 use protocol::session::RoverSessionConfig;
 use serde::{Deserialize, Serialize};
 
@@ -97,6 +98,12 @@ impl AgentConfig {
         self.transport.validate().map_err(|e| e.within("transport"))?;
         self.session.validate().map_err(|e| e.within("session"))?;
         Ok(())
+    }
+
+    /// Reads the pairing files and checks them for this rover (chain, role,
+    /// name, expiry, key); returns the identity and its warnings.
+    pub fn load_identity(&self) -> Result<(Identity, Vec<String>), ConfigError> {
+        link_io::pem::load_checked_identity(&self.tls, Role::Rover { rover_id: &self.rover_id }).map_err(|e| ConfigError::new("tls", e.to_string()))
     }
 
     /// Valid but unsafe values, in words, each naming its key (within `[link]`).

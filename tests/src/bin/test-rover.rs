@@ -26,7 +26,7 @@ fn main() -> std::process::ExitCode {
             panic!("test-rover: injected panic ({} appeared)", trigger.display());
         });
     }
-    rover_agent::runner::init_logging(&cli.run);
+    link_io::logging::init(cli.run.log_format);
     let result = rover_agent::runner::prepare(&cli.run).and_then(|p| {
         if cli.run.check_config {
             println!("{}", p.check_report(&cli.run.config));
