@@ -1,6 +1,6 @@
 //! [`DetectAndPlan`]: the station's per-frame processor. Decodes the frame's
 //! depth, deprojects it, moves the points into the rover frame, runs the
-//! detection pipeline (RANSAC with the +z up-axis prior) and the planner.
+//! detection pipeline (zone-wise ground by default) and the planner.
 
 use std::time::Instant;
 
@@ -11,7 +11,7 @@ use protocol::messages::{CloudFrame, CodecId};
 use serde::{Deserialize, Serialize};
 
 use crate::pipeline::obstacles::Obstacle;
-use crate::pipeline::{Detection, Pipeline, PipelineError, PipelineParams};
+use crate::pipeline::{Detection, GroundSurface, Pipeline, PipelineError, PipelineParams};
 use crate::planner::{Plan, PlanInput, Planner, PlannerParamError, PlannerParams};
 use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
 
@@ -85,6 +85,7 @@ pub struct FrameReport {
     /// Obstacles in the rover frame.
     pub obstacles: Vec<Obstacle>,
     pub plane: Option<[f32; 4]>,
+    pub ground: GroundSurface,
     pub pipeline_ms: f64,
     pub total_ms: f32,
 }
@@ -153,8 +154,9 @@ impl DetectAndPlan {
         let latency_s = self.cfg.fixed_latency_s.unwrap_or(ctx.latency_s);
         let plan = self.planner.plan(&PlanInput {
             obstacle_points: &self.obstacle_points,
+            hazard_points: &det.hazard_cloud,
             cloud: &self.points,
-            plane: det.plane,
+            ground: &det.ground,
             pose: frame.odometry,
             latency_s,
         });
@@ -163,6 +165,7 @@ impl DetectAndPlan {
             points: self.points.len(),
             plan: Some(plan.clone()),
             plane: det.plane,
+            ground: det.ground,
             pipeline_ms: det.timings.total,
             obstacles: det.obstacles,
             total_ms: t0.elapsed().as_secs_f32() * 1e3,
@@ -261,8 +264,9 @@ mod tests {
         let d = p.process(&frame(&scene(&intr, None), intr, CodecId::Raw16), &ctx).unwrap();
         assert_eq!(d.reason, SteerReason::Clear, "{d:?} {:?}", p.report());
         assert!(d.twist.linear_mps > 0.3);
-        let plane = p.report().plane.unwrap();
-        assert!(plane[2].abs() > 0.99 && plane[3].abs() < 0.02, "ground is z = 0 in the rover frame: {plane:?}");
+        let GroundSurface::Zones(zones) = &p.report().ground else { panic!("zone-wise ground by default") };
+        assert!(zones.ground_zones() >= 6, "{zones:?}");
+        assert!(zones.height(&[1.0, 0.0, 0.0]).abs() < 0.02, "ground is z = 0 in the rover frame");
         // A wall 0.35 m from the front: slow down to be able to stop short of it.
         let mut p = DetectAndPlan::new(DetectAndPlanConfig::default()).unwrap();
         let d = p.process(&frame(&scene(&intr, Some(0.55)), intr, CodecId::DepthLossless), &ctx).unwrap();

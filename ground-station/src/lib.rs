@@ -2,6 +2,7 @@
 
 pub mod config;
 pub mod detect_and_plan;
+pub mod eval;
 pub mod link;
 pub mod pipeline;
 pub mod planner;

@@ -16,6 +16,8 @@ struct Cli {
 enum Command {
     /// Run the detection pipeline on a PCD file and print what it found.
     Detect(cli::detect::Args),
+    /// Score ground and obstacle detection against the simulator's ground truth, per world and method.
+    Eval(cli::eval::Args),
     /// Serve rovers: receive clouds, detect obstacles, send steering commands.
     Serve(cli::serve::Args),
     /// Create the station's CA and issue rover certificates.
@@ -26,6 +28,7 @@ fn main() -> std::process::ExitCode {
     let args = Cli::parse();
     let result = match args.command {
         Command::Detect(a) => cli::detect::run(a),
+        Command::Eval(a) => cli::eval::run(a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Pair(a) => cli::pair::run(a),
     };

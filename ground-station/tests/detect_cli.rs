@@ -95,7 +95,7 @@ fn camera_frame_is_the_default_and_says_so() {
     }
     let table = detect(&[cloud.to_str().unwrap()]);
     let text = String::from_utf8_lossy(&table.stdout);
-    assert!(text.contains("frame            camera (pass-through Z 0.1..4 m, no ground prior)"), "{text}");
+    assert!(text.contains("frame            camera (pass-through Z 0.1..4 m, ground plane, no prior)"), "{text}");
 }
 
 /// Rover-frame settings on a camera-frame cloud are what a user gets wrong:
@@ -142,14 +142,19 @@ fn rover_frame_uses_the_camera_mount() {
     std::fs::write(&file, buf).unwrap();
     let out = detect(&[file.to_str().unwrap(), "--frame", "rover", "--camera-height", "0.4", "--camera-pitch", "20", "--json"]);
     let v = json_of(&out);
-    assert_eq!(v["frame"], "rover");
-    let plane: Vec<f64> = v["plane"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    assert!(plane[2].abs() > 0.999 && plane[3].abs() < 0.01, "the floor is not z = 0: {plane:?}");
+    assert_eq!((&v["frame"], &v["ground"]), (&serde_json::json!("rover"), &serde_json::json!("zones")));
+    assert!(v["ground_zones"].as_u64().unwrap() >= 10, "{v}");
     let obstacles = v["obstacles"].as_array().unwrap();
     assert_eq!(obstacles.len(), 1, "{obstacles:?}");
     let c = &obstacles[0]["centroid"];
     assert!((c[0].as_f64().unwrap() - 2.0).abs() < 0.1 && c[1].as_f64().unwrap().abs() < 0.1, "box at {c}");
     assert!(String::from_utf8_lossy(&out.stderr).is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
+    // The paper's single plane, in the same frame, is the floor at z = 0.
+    let out = detect(&[file.to_str().unwrap(), "--frame", "rover", "--camera-height", "0.4", "--camera-pitch", "20", "--ground", "plane", "--json"]);
+    let v = json_of(&out);
+    let plane: Vec<f64> = v["plane"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert!(plane[2].abs() > 0.999 && plane[3].abs() < 0.01, "the floor is not z = 0: {plane:?}");
+    assert_eq!(v["obstacles"].as_array().unwrap().len(), 1);
 }
 
 /// A params file overrides the frame's defaults key by key, and can say "no ground prior".
@@ -157,12 +162,17 @@ fn rover_frame_uses_the_camera_mount() {
 fn a_params_file_overrides_the_frame_defaults_key_by_key() {
     let dir = tempfile::tempdir().unwrap();
     let params = dir.path().join("p.toml");
-    std::fs::write(&params, "[pass]\nmin = 0.2\n[ransac]\nup_axis = \"none\"\n").unwrap();
+    std::fs::write(&params, "ground = \"plane\"\n[pass]\nmin = 0.2\n[ransac]\nup_axis = \"none\"\n").unwrap();
     let cloud = data("table_scene_mug_stereo_textured.pcd");
     let out = detect(&[cloud.to_str().unwrap(), "--frame", "rover", "--params", params.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("rover (pass-through X 0.2..4 m, no ground prior)"), "{text}");
+    assert!(text.contains("rover (pass-through X 0.2..4 m, ground plane, no prior)"), "{text}");
+    // Zones need the rover frame's up axis: saying "none" with them is an error that names the key.
+    std::fs::write(&params, "[ransac]\nup_axis = \"none\"\n").unwrap();
+    let out = detect(&[cloud.to_str().unwrap(), "--frame", "rover", "--params", params.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("ground") && err.contains("zones"), "{err}");
     std::fs::write(&params, "[ransac]\nup_axis = \"sideways\"\n").unwrap();
     let out = detect(&[cloud.to_str().unwrap(), "--params", params.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);

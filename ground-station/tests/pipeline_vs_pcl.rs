@@ -7,7 +7,7 @@ use ground_station::pipeline::euclidean_clusters::{euclidean_clusters, ClusterPa
 use ground_station::pipeline::pass_through::{pass_through, Axis, PassThroughParams};
 use ground_station::pipeline::ransac_plane::{ransac_plane, RansacParams};
 use ground_station::pipeline::voxel_grid::{voxel_grid, VoxelGridParams, VoxelScratch};
-use ground_station::pipeline::{Pipeline, PipelineParams};
+use ground_station::pipeline::{GroundMethod, Pipeline, PipelineParams};
 use protocol::pcd;
 
 const CLOUDS: [&str; 3] = ["table_scene_mug_stereo_textured", "milk_cartoon_all_small_clorox", "frame_20121214T142255.814212"];
@@ -31,8 +31,10 @@ fn params(name: &str) -> PipelineParams {
     PipelineParams {
         pass: PassThroughParams { axis: a[0].parse::<Axis>().unwrap(), min: f(1), max: f(2) },
         voxel: VoxelGridParams { leaf: f(3), min_points_per_voxel: 0 },
+        ground: GroundMethod::Plane,
         ransac: RansacParams { distance: f(4), max_iterations: u(5) as u32, up_axis: None, ..Default::default() },
         cluster: ClusterParams { tolerance: f(6), min_size: u(7), max_size: u(8), search: NeighbourSearch::Grid },
+        ..Default::default()
     }
 }
 

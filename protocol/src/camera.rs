@@ -159,15 +159,19 @@ impl Extrinsics {
     pub fn camera_to_rover(&self) -> ([[f32; 3]; 3], [f32; 3]) {
         // Optical -> "body-aligned camera" (x fwd, y left, z up): x_b = z_o, y_b = -x_o, z_b = -y_o.
         let base = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]];
+        (mat_mul(&self.rotation(), &base), [self.x_m, self.y_m, self.height_m])
+    }
+
+    /// `Rz(yaw)·Ry(pitch)·Rx(roll)`: roll about x (forward), pitch about y
+    /// (left; positive pitch = nose down), yaw about z (up), as REP-103 has it.
+    pub fn rotation(&self) -> [[f32; 3]; 3] {
         let (sr, cr) = self.roll_rad.sin_cos();
         let (sp, cp) = self.pitch_rad.sin_cos();
         let (sy, cy) = self.yaw_rad.sin_cos();
-        // Roll about x (forward), pitch about y (left; positive pitch = nose down), yaw about z (up).
         let rx = [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]];
         let ry = [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]];
         let rz = [[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]];
-        let r = mat_mul(&rz, &mat_mul(&ry, &mat_mul(&rx, &base)));
-        (r, [self.x_m, self.y_m, self.height_m])
+        mat_mul(&rz, &mat_mul(&ry, &rx))
     }
 
     /// Transforms camera-frame points into the rover frame, in place.

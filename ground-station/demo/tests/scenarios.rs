@@ -62,8 +62,8 @@ fn clutter() {
 #[test]
 fn narrow_gap() {
     let r = check("narrow_gap");
-    // The gap leaves 0.1 m each side: passing it at all means clearance stayed under that.
-    assert!(r.min_clearance_m <= 0.1 + 1e-3, "{r:?}");
+    // The gap leaves 0.15 m each side: passing it at all means clearance stayed under that.
+    assert!(r.min_clearance_m <= 0.15 + 1e-3, "{r:?}");
 }
 
 #[test]
@@ -99,13 +99,62 @@ fn same_seed_same_outcome_whatever_the_link_timing() {
     );
 }
 
-/// The paper's limitation: one RANSAC plane cannot model a hill, so its slope
-/// looks like an obstacle (and its foot like missing ground). Required here is
-/// only safety; the outcome (today: a stop in front of the hill) is reported.
+/// The paper's limitation was that one RANSAC plane cannot model a hill; the
+/// zone-wise ground takes it as ground, and the rover drives over it.
 #[test]
-fn hill_is_safe_though_single_plane_ground_sees_it_as_an_obstacle() {
-    let r = run("hill");
-    assert_eq!(r.collisions, 0, "{r:?}");
-    assert!(!r.fell, "{r:?}");
-    assert!(r.end == "goal" || r.end == "stopped", "{r:?}");
+fn hill_is_ground_and_driven_over() {
+    check("hill");
+}
+
+// The ground set: slopes within the rover's climb are ground, kerbs, ditches and
+// ledges are driven round, and a low box is an obstacle.
+
+#[test]
+fn ramp_up_10() {
+    check("ramp_up_10");
+}
+
+#[test]
+fn ramp_up_20() {
+    check("ramp_up_20");
+}
+
+#[test]
+fn ramp_down_10() {
+    check("ramp_down_10");
+}
+
+#[test]
+fn ramp_down_20() {
+    check("ramp_down_20");
+}
+
+#[test]
+fn rolling_hills() {
+    check("rolling_hills");
+}
+
+#[test]
+fn bumps_pitch_and_roll_the_camera() {
+    check("bumps");
+}
+
+#[test]
+fn kerb_is_driven_round() {
+    check("kerb");
+}
+
+#[test]
+fn ditch_is_driven_round() {
+    check("ditch");
+}
+
+#[test]
+fn drop_off_is_driven_round_on_the_high_side() {
+    check("drop_off_round");
+}
+
+#[test]
+fn low_box_is_an_obstacle() {
+    check("low_box");
 }

@@ -16,7 +16,7 @@ use serde_json::json;
 
 use ground_station::pipeline::euclidean_clusters::NeighbourSearch;
 use ground_station::pipeline::pass_through::{Axis, PassThroughParams};
-use ground_station::pipeline::{Detection, Pipeline, PipelineParams, StageTimes};
+use ground_station::pipeline::{Detection, GroundMethod, GroundSurface, Pipeline, PipelineParams, StageTimes};
 use protocol::camera::Extrinsics;
 use protocol::pcd;
 
@@ -39,8 +39,8 @@ pub struct Args {
     /// `--frame rover`: roll of the camera about its optical axis (degrees, clockwise seen from behind).
     #[arg(long, default_value_t = 0.0)]
     pub camera_roll: f32,
-    /// TOML file with `PipelineParams` ([pass], [voxel], [ransac], [cluster];
-    /// `up_axis = "none"` for no ground prior); flags override it.
+    /// TOML file with `PipelineParams` (`ground = "zones"|"plane"`, [pass], [voxel],
+    /// [ransac], [zones], [cluster]; `up_axis = "none"` for no ground prior); flags override it.
     #[arg(long)]
     pub params: Option<PathBuf>,
     /// Pass-through limits, AXIS:MIN:MAX in metres (e.g. z:0:2).
@@ -49,6 +49,10 @@ pub struct Args {
     /// Voxel leaf size (m).
     #[arg(long)]
     pub leaf: Option<f32>,
+    /// Ground: `zones` (the rover frame's default: ramps and hills are ground) or
+    /// `plane` (the camera frame's default: one RANSAC plane, as PCL).
+    #[arg(long, value_enum)]
+    pub ground: Option<GroundArg>,
     /// RANSAC inlier distance (m).
     #[arg(long)]
     pub plane_dist: Option<f32>,
@@ -111,11 +115,19 @@ impl Frame {
             Frame::Camera => {
                 let mut p = PipelineParams::default();
                 p.pass.axis = Axis::Z;
+                p.ground = GroundMethod::Plane;
                 p.ransac.up_axis = None;
                 p
             }
         }
     }
+}
+
+/// Value of `--ground`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GroundArg {
+    Zones,
+    Plane,
 }
 
 /// Value of `--up`.
@@ -167,6 +179,12 @@ impl Args {
         }
         if let Some(v) = self.leaf {
             p.voxel.leaf = v;
+        }
+        if let Some(v) = self.ground {
+            p.ground = match v {
+                GroundArg::Zones => GroundMethod::Zones,
+                GroundArg::Plane => GroundMethod::Plane,
+            };
         }
         if let Some(v) = self.plane_dist {
             p.ransac.distance = v;
@@ -280,9 +298,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("warning: {}: {w}", args.file.display());
     }
     let pass = params.pass;
-    let prior = match params.ransac.up_axis {
-        Some(a) => format!("ground normal within {}° of ({}, {}, {})", params.ransac.max_tilt_deg, a[0], a[1], a[2]),
-        None => "no ground prior".into(),
+    let prior = match (params.ground, params.ransac.up_axis) {
+        (GroundMethod::Zones, _) => format!("ground in {} m zones, slopes up to {}°", params.zones.zone_m, params.zones.max_slope_deg),
+        (GroundMethod::Plane, Some(a)) => format!("ground plane, normal within {}° of ({}, {}, {})", params.ransac.max_tilt_deg, a[0], a[1], a[2]),
+        (GroundMethod::Plane, None) => "ground plane, no prior".into(),
+    };
+    let ground_zones = match &det.ground {
+        GroundSurface::Zones(z) => Some(z.ground_zones()),
+        _ => None,
     };
     let frame = format!("{} (pass-through {:?} {}..{} m, {prior})", args.frame.name(), pass.axis, pass.min, pass.max);
     let sizes: Vec<usize> = det.clusters.iter().map(|c| c.len()).collect();
@@ -304,6 +327,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "cluster_sizes": sizes,
             "oversized_sizes": oversized,
             "plane": det.plane,
+            "ground": match params.ground { GroundMethod::Zones => "zones", GroundMethod::Plane => "plane" },
+            "ground_zones": ground_zones,
+            "hazard_points": det.hazard_cloud.len(),
             "obstacles": obstacles,
             "median_ms": {"pass": med.pass, "voxel": med.voxel, "ransac": med.ransac, "cluster": med.cluster, "total": med.total},
         });
@@ -314,11 +340,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("  points in        {:>8}", det.points_in);
         println!("  after pass       {:>8}", det.after_pass);
         println!("  after voxel      {:>8}", det.after_voxel);
-        println!("  plane inliers    {:>8}", det.plane_inliers);
+        println!("  ground voxels    {:>8}", det.plane_inliers);
         println!("  obstacle points  {:>8}", det.obstacle_points);
-        match det.plane {
-            Some(p) => println!("  plane            {:.4}x {:+.4}y {:+.4}z {:+.4} = 0", p[0], p[1], p[2], p[3]),
-            None => println!("  plane            none found"),
+        match (det.plane, ground_zones) {
+            (_, Some(n)) => println!("  ground           {n} zones, {} hazard points below it", det.hazard_cloud.len()),
+            (Some(p), None) => println!("  plane            {:.4}x {:+.4}y {:+.4}z {:+.4} = 0", p[0], p[1], p[2], p[3]),
+            (None, None) => println!("  plane            none found"),
         }
         println!("  clusters         {:>8}  sizes {sizes:?}{}", det.clusters.len(), if oversized.is_empty() { String::new() } else { format!(", oversized {oversized:?}") });
         println!("  median ms over {} run(s): pass {:.3}  voxel {:.3}  ransac {:.3}  cluster {:.3}  total {:.3}", args.repeat, med.pass, med.voxel, med.ransac, med.cluster, med.total);

@@ -1,17 +1,21 @@
 //! The obstacle-detection pipeline: plain functions over flat point buffers,
 //! one module per stage, named as in the literature.
 //!
-//! pass-through → voxel grid → RANSAC ground plane → Euclidean clusters →
-//! obstacle summaries. Each stage matches PCL 1.13's semantics (proven by
-//! `ground-station/tests/pipeline_vs_pcl.rs` on PCL's own outputs). No I/O, no
-//! globals; [`Pipeline`] keeps the buffers between frames so a steady stream
-//! of frames allocates little.
+//! pass-through → voxel grid → ground → Euclidean clusters → obstacle
+//! summaries. The ground is zone-wise in the rover frame (`zone_ground`: ramps,
+//! hills and the camera's pitch are ground; kerbs, ditch floors and drops are
+//! not) or, as the paper and PCL do it, one RANSAC plane (`ransac_plane`,
+//! [`GroundMethod::Plane`]). Each PCL stage matches PCL 1.13's semantics
+//! (proven by `ground-station/tests/pipeline_vs_pcl.rs` on PCL's own outputs).
+//! No I/O, no globals; [`Pipeline`] keeps the buffers between frames so a
+//! steady stream of frames allocates little.
 
 pub mod euclidean_clusters;
 pub mod obstacles;
 pub mod pass_through;
 pub mod ransac_plane;
 pub mod voxel_grid;
+pub mod zone_ground;
 
 use std::time::Instant;
 
@@ -22,6 +26,7 @@ use obstacles::Obstacle;
 use pass_through::PassThroughParams;
 use ransac_plane::{ransac_plane_validated, RansacParams};
 use voxel_grid::{pass_through_voxel_grid_validated, VoxelGridParams, VoxelScratch};
+use zone_ground::{zone_ground_validated, ZoneGroundParams, ZoneMap, ZoneScratch};
 
 /// Why the pipeline (or one stage) refused its input or parameters.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -46,13 +51,28 @@ impl PipelineError {
     }
 }
 
+/// How the pipeline finds the ground.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundMethod {
+    /// Zone-wise planes grown from under the rover ([`zone_ground`]); needs the
+    /// rover frame (z up, the ground under the rover at z = 0).
+    #[default]
+    Zones,
+    /// One RANSAC plane ([`ransac_plane`]): the paper's and PCL's baseline, in any frame.
+    Plane,
+}
+
 /// All stage parameters; `serde` loads them from TOML/JSON with every field optional.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineParams {
     pub pass: PassThroughParams,
     pub voxel: VoxelGridParams,
+    /// `"zones"` (default) or `"plane"`.
+    pub ground: GroundMethod,
     pub ransac: RansacParams,
+    pub zones: ZoneGroundParams,
     pub cluster: ClusterParams,
 }
 
@@ -62,7 +82,40 @@ impl PipelineParams {
         self.pass.validate()?;
         self.voxel.validate()?;
         self.ransac.validate()?;
+        if self.ground == GroundMethod::Zones {
+            self.zones.validate()?;
+            // The zones live in the rover frame; its marker is the +z ground prior.
+            let up = self.ransac.up_axis.map(|a| a[2] / (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt());
+            if !up.is_some_and(|c| c > 0.999) {
+                return Err(PipelineError::param(
+                    "ground",
+                    format!("\"zones\" works in the rover frame (ransac.up_axis = [0, 0, 1]), got up_axis {:?}; use ground = \"plane\" in other frames", self.ransac.up_axis),
+                ));
+            }
+        }
         self.cluster.validate()
+    }
+}
+
+/// The ground a detection found.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum GroundSurface {
+    /// None found: every voxel is an obstacle point.
+    #[default]
+    None,
+    /// One plane `a x + b y + c z + d = 0` (unit normal).
+    Plane([f32; 4]),
+    Zones(ZoneMap),
+}
+
+impl GroundSurface {
+    /// Height of `q` above the ground (plane: signed distance, normal up; none: z).
+    pub fn height(&self, q: &[f32; 3]) -> f32 {
+        match self {
+            GroundSurface::None => q[2],
+            GroundSurface::Plane(pl) => pl[2].signum() * (pl[0] * q[0] + pl[1] * q[1] + pl[2] * q[2] + pl[3]),
+            GroundSurface::Zones(z) => z.height(q),
+        }
     }
 }
 
@@ -84,12 +137,20 @@ pub struct Detection {
     pub points_in: usize,
     pub after_pass: usize,
     pub after_voxel: usize,
+    /// Ground voxels (the plane's inliers, or the zones' ground).
     pub plane_inliers: usize,
     pub obstacle_points: usize,
-    /// Ground plane `a x + b y + c z + d = 0` (unit normal); `None` when no plane was found,
-    /// in which case every voxel is an obstacle point.
+    /// Ground plane `a x + b y + c z + d = 0` (unit normal) of the plane method;
+    /// `None` when no plane was found (every voxel is then an obstacle point) or with zones.
     pub plane: Option<[f32; 4]>,
-    /// The voxel cloud minus the plane inliers, in voxel order.
+    pub ground: GroundSurface,
+    /// The ground voxels, in voxel order.
+    pub ground_cloud: Vec<[f32; 3]>,
+    /// Voxels more than `zones.max_step_m` below the ground (a ditch's floor,
+    /// the floor past a drop-off; see `ZoneMap::is_below_ground`): hazards, not
+    /// obstacles. Empty with the plane.
+    pub hazard_cloud: Vec<[f32; 3]>,
+    /// The other voxels (above the ground, or anywhere without ground), in voxel order.
     pub obstacle_cloud: Vec<[f32; 3]>,
     /// Clusters as indices into `obstacle_cloud`, largest first.
     pub clusters: Vec<Vec<u32>>,
@@ -108,6 +169,8 @@ pub struct Pipeline {
     voxel: Vec<[f32; 3]>,
     voxel_scratch: VoxelScratch,
     cluster_scratch: ClusterScratch,
+    zone_scratch: ZoneScratch,
+    zones: ZoneMap,
     is_inlier: Vec<bool>,
 }
 
@@ -120,6 +183,8 @@ impl Pipeline {
             voxel: Vec::new(),
             voxel_scratch: VoxelScratch::default(),
             cluster_scratch: ClusterScratch::default(),
+            zone_scratch: ZoneScratch::default(),
+            zones: ZoneMap::default(),
             is_inlier: Vec::new(),
         })
     }
@@ -147,21 +212,41 @@ impl Pipeline {
         }
         let (t1, t2) = (t0, Instant::now());
         let mut det = Detection { points_in: points.len(), after_pass, after_voxel: self.voxel.len(), ..Default::default() };
-        match ransac_plane_validated(&self.voxel, &params.ransac) {
-            Ok(fit) => {
-                det.plane = Some(fit.coefficients);
-                det.plane_inliers = fit.inliers.len();
-                self.is_inlier.clear();
-                self.is_inlier.resize(self.voxel.len(), false);
-                for &i in &fit.inliers {
-                    self.is_inlier[i as usize] = true;
+        match params.ground {
+            GroundMethod::Plane => match ransac_plane_validated(&self.voxel, &params.ransac) {
+                Ok(fit) => {
+                    det.plane = Some(fit.coefficients);
+                    det.ground = GroundSurface::Plane(fit.coefficients);
+                    det.plane_inliers = fit.inliers.len();
+                    self.is_inlier.clear();
+                    self.is_inlier.resize(self.voxel.len(), false);
+                    for &i in &fit.inliers {
+                        self.is_inlier[i as usize] = true;
+                    }
+                    det.obstacle_cloud.reserve(self.voxel.len() - fit.inliers.len());
+                    for (p, &g) in self.voxel.iter().zip(&self.is_inlier) {
+                        if g { &mut det.ground_cloud } else { &mut det.obstacle_cloud }.push(*p);
+                    }
                 }
-                det.obstacle_cloud.reserve(self.voxel.len() - fit.inliers.len());
-                det.obstacle_cloud.extend(self.voxel.iter().zip(&self.is_inlier).filter(|(_, &g)| !g).map(|(p, _)| *p));
+                // Too few points or no valid plane: keep everything as obstacle points (the safe side).
+                Err(PipelineError::NoPlane(_)) => det.obstacle_cloud.extend_from_slice(&self.voxel),
+                Err(e) => return Err(e),
+            },
+            GroundMethod::Zones => {
+                zone_ground_validated(&self.voxel, &params.zones, &mut self.zone_scratch, &mut self.zones, &mut self.is_inlier);
+                for (p, &g) in self.voxel.iter().zip(&self.is_inlier) {
+                    let out = if g {
+                        &mut det.ground_cloud
+                    } else if self.zones.is_below_ground(p) {
+                        &mut det.hazard_cloud
+                    } else {
+                        &mut det.obstacle_cloud
+                    };
+                    out.push(*p);
+                }
+                det.plane_inliers = det.ground_cloud.len();
+                det.ground = GroundSurface::Zones(self.zones.clone());
             }
-            // Too few points or no valid plane: keep everything as obstacle points (the safe side).
-            Err(PipelineError::NoPlane(_)) => det.obstacle_cloud.extend_from_slice(&self.voxel),
-            Err(e) => return Err(e),
         }
         det.obstacle_points = det.obstacle_cloud.len();
         let t3 = Instant::now();
@@ -207,7 +292,9 @@ mod tests {
 
     #[test]
     fn every_bad_parameter_is_named() {
-        let cases: [(fn(&mut PipelineParams), &str); 5] = [
+        let cases: [(fn(&mut PipelineParams), &str); 7] = [
+            (|p| p.ransac.up_axis = None, "ground"),
+            (|p| p.zones.max_step_m = 0.0, "zones.max_step_m"),
             (|p| p.voxel.leaf = 0.0, "voxel.leaf"),
             (|p| p.pass.min = 5.0, "pass.min/max"),
             (|p| p.cluster.tolerance = -0.1, "cluster.tolerance"),
@@ -231,7 +318,8 @@ mod tests {
         assert!(toml::from_str::<PipelineParams>("[voxel]\nlef = 1\n").is_err());
     }
 
-    /// A floor with two boxes on it, in the rover frame (x forward, z up).
+    /// A floor with two boxes on it, in the rover frame (x forward, z up), 0.3 m
+    /// below the origin: the plane finds it anywhere.
     #[test]
     fn finds_boxes_on_a_floor() {
         let mut pts = Vec::new();
@@ -250,12 +338,41 @@ mod tests {
             }
         }
         pts.push([f32::NAN, 0.0, 0.0]);
-        let d = run(&pts, &PipelineParams::default()).unwrap();
+        let d = run(&pts, &PipelineParams { ground: GroundMethod::Plane, ..Default::default() }).unwrap();
         let plane = d.plane.unwrap();
         assert!(plane[2].abs() > 0.999 && (plane[3] / plane[2] - 0.3).abs() < 0.01, "{plane:?}");
         assert_eq!(d.clusters.len(), 2, "{:?}", d.obstacles);
         let near = d.obstacles.iter().map(|o| o.nearest_m).fold(f32::INFINITY, f32::min);
         assert!((1.5..1.7).contains(&near), "{near}");
         assert!(d.obstacles.iter().all(|o| o.min[2] > -0.3 && o.max[2] < 0.0));
+    }
+
+    /// The same boxes on a floor at z = 0 with a ditch: the zones keep the
+    /// boxes as obstacles and the ditch's floor as a hazard.
+    #[test]
+    fn zones_separate_obstacles_from_hazards() {
+        let mut pts = Vec::new();
+        for i in 0..150 {
+            for j in 0..100 {
+                let (x, y) = (0.5 + i as f32 * 0.02, -1.0 + j as f32 * 0.02);
+                let ditch = (1.0..1.3).contains(&x) && y > 0.2;
+                pts.push([x, y, if ditch { -0.3 } else { 0.0 }]);
+            }
+        }
+        for (cx, cy) in [(1.5f32, -0.5f32), (2.5, 0.4)] {
+            for i in 0..10 {
+                for j in 0..10 {
+                    for k in 0..10 {
+                        pts.push([cx + i as f32 * 0.02, cy + j as f32 * 0.02, 0.05 + k as f32 * 0.02]);
+                    }
+                }
+            }
+        }
+        let d = run(&pts, &PipelineParams::default()).unwrap();
+        assert!(matches!(d.ground, GroundSurface::Zones(_)));
+        assert_eq!(d.clusters.len(), 2, "{:?}", d.obstacles);
+        assert!(d.obstacles.iter().all(|o| o.min[2] > 0.0));
+        assert!(!d.hazard_cloud.is_empty() && d.hazard_cloud.iter().all(|q| q[2] < -0.2 && (1.0..1.3).contains(&q[0])));
+        assert!(d.plane_inliers > 1000 && d.plane.is_none());
     }
 }

@@ -22,6 +22,12 @@
 //! 5. No ground seen ahead (a drop-off, or a blind camera) that no obstacle
 //!    explains: stop.
 //!
+//! Hazards count like obstacles: points below the ground (a ditch's floor)
+//! and the first ground the camera should see but does not, on each line of
+//! each sector. Both are remembered with the obstacles, in the odometry
+//! frame, so the rover routes round a ditch or along a ledge while it is out
+//! of view.
+//!
 //! Files by concern: `params` ([`PlannerParams`], [`GroundCheckParams`],
 //! [`PlannerParamError`]: defaults and validation), `obstacles` (the obstacle
 //! points a frame plans with: height band, memory of points out of view,
@@ -32,24 +38,30 @@
 //! through all of these, are in `tests`.
 
 mod ground;
+mod local_map;
 mod obstacles;
 mod params;
 #[cfg(test)]
 mod tests;
 
+pub use ground::height_above_ground;
 pub use params::{GroundCheckParams, PlannerParamError, PlannerParams};
 
 use protocol::messages::{Pose2D, SteerReason, Twist};
+
+use crate::pipeline::GroundSurface;
 
 /// What the planner sees in one frame, all in the rover frame.
 #[derive(Debug, Clone, Copy)]
 pub struct PlanInput<'a> {
     /// Points of detected obstacles (clusters).
     pub obstacle_points: &'a [[f32; 3]],
+    /// Points below the ground (a ditch's floor, the floor past a drop-off): hazards.
+    pub hazard_points: &'a [[f32; 3]],
     /// The whole cloud (for the ground-ahead check).
     pub cloud: &'a [[f32; 3]],
-    /// Ground plane `a x + b y + c z + d = 0` if one was found; otherwise z = 0 (the mount) is used.
-    pub plane: Option<[f32; 4]>,
+    /// The ground the pipeline found; with none (or an implausible plane) z = 0, the mount's, is used.
+    pub ground: &'a GroundSurface,
     /// The rover's odometry pose at capture.
     pub pose: Option<Pose2D>,
     /// Capture → command applied (s).
@@ -94,12 +106,19 @@ pub struct Planner {
     hits: Vec<f32>,
     /// Obstacle points planned with this frame (rover frame x, y).
     merged: Vec<[f32; 2]>,
-    /// Remembered obstacle points: odometry x, y, the distance travelled and the frame count when seen.
-    memory: Vec<[f32; 4]>,
+    /// The short-memory local map: obstacle and hazard points seen, odometry frame.
+    memory: Vec<obstacles::Remembered>,
+    /// Hazards the ground check found this frame (rover frame x, y).
+    hazards: Vec<[f32; 2]>,
+    /// `merged[..current_obstacles]` are this frame's obstacle points, then up to
+    /// `current` its hazard points; the rest are remembered.
+    current_obstacles: usize,
+    current: usize,
+    local_map: local_map::LocalMap,
     frame_age: u64,
     /// Fingerprint of the last frame's input (see `obstacles::digest`).
     last_digest: u64,
-    cells: std::collections::HashSet<(i32, i32)>,
+    cells: std::collections::HashSet<(i32, i32, bool)>,
     last_pose: Option<Pose2D>,
     travelled: f32,
 }
@@ -127,6 +146,10 @@ impl Planner {
             hits: Vec::new(),
             merged: Vec::new(),
             memory: Vec::new(),
+            hazards: Vec::new(),
+            current_obstacles: 0,
+            current: 0,
+            local_map: Default::default(),
             cells: Default::default(),
             last_pose: None,
             travelled: 0.0,
@@ -189,9 +212,45 @@ impl Planner {
             return stop(SteerReason::NoGround, 0.0);
         }
         let sectors = self.sectors();
-        self.merge_obstacles(input);
+        let fresh = self.merge_obstacles(input);
         self.obstacle_clearance(&sectors);
         let ground_clear = self.ground_clearance(&sectors, input);
+        if let Some(pose) = input.pose.filter(|_| fresh && p.memory_m > 0.0) {
+            let found: Vec<([f32; 2], bool)> = self.hazards.iter().map(|q| (*q, true)).collect();
+            self.remember(pose, found);
+        }
+        // The route round what the local map holds sets the bearing to aim for.
+        let route = match (p.goal, input.pose) {
+            (Some(goal), Some(pose)) if p.route => {
+                if fresh {
+                    // What was seen: obstacles, ground seen below where it should be, and ground
+                    // that should have been seen but was not (only a cost to the route: it is
+                    // also what a ramp's crest looks like from below).
+                    let mut seen: Vec<([f32; 2], local_map::Kind)> = Vec::with_capacity(self.current + self.hazards.len());
+                    seen.extend(self.merged[..self.current].iter().enumerate().map(|(i, q)| {
+                        (*q, if i >= self.current_obstacles { local_map::Kind::Hazard } else { local_map::Kind::Obstacle })
+                    }));
+                    seen.extend(self.hazards.iter().map(|q| (*q, local_map::Kind::Unseen)));
+                    let g = p.ground;
+                    let view = local_map::View {
+                        camera: g.camera_xy_m,
+                        half_fov_rad: g.fov_half_deg.to_radians(),
+                        near_m: g.near_m - g.camera_xy_m[0],
+                        obstacle_m: p.lookahead_m,
+                        // Sunken ground hides behind its own edge as the rover comes closer:
+                        // not seeing it then is no sign it has gone (seeing ground there is).
+                        hazard_m: 0.0,
+                    };
+                    let mut map = std::mem::take(&mut self.local_map);
+                    map.update(pose, self.travelled, &seen, &view, p.map_forget_m, |x, y| self.saw_ground(x, y));
+                    self.local_map = map;
+                }
+                self.local_map.route_bearing(pose, goal, p.half_width())
+            }
+            _ => None,
+        };
+        // Without a route (none left, or no goal) the goal's own bearing is aimed for.
+        let aim = route.unwrap_or(goal_bearing);
         let zero = sectors.len() / 2;
         // No ground right ahead that an obstacle does not explain (an obstacle occludes the ground behind it).
         let ahead_ground = ground_clear[zero];
@@ -204,12 +263,12 @@ impl Planner {
         }
         let need = if self.boxed.is_some() || self.gave_up { p.resume_distance_m } else { p.stop_distance_m };
         let detour = p.max_detour_deg.to_radians();
-        let target = goal_bearing.clamp(-p.max_steer_deg.to_radians(), p.max_steer_deg.to_radians());
+        let target = aim.clamp(-p.max_steer_deg.to_radians(), p.max_steer_deg.to_radians());
         let mut best: Option<(usize, f32)> = None;
         let mut prev_choice: Option<(usize, f32)> = None;
         for (i, &th) in sectors.iter().enumerate() {
             let c = self.clear[i];
-            if c < need || wrap(th - goal_bearing).abs() > detour {
+            if c < need || wrap(th - aim).abs() > detour {
                 continue;
             }
             let mut cost = (th - target).abs() + p.clearance_cost * (1.0 - (c / p.lookahead_m).min(1.0));
@@ -235,7 +294,7 @@ impl Planner {
             // it, so only straight ahead is allowed.
             best = (self.clear[zero] >= need).then_some((zero, 0.0));
         }
-        let Some((bi, _)) = best else { return self.boxed_in(input, goal_bearing, goal_dist, zero, cramped) };
+        let Some((bi, _)) = best else { return self.boxed_in(input, aim, goal_bearing, goal_dist, zero, cramped) };
         // The dead-end memory lasts until the rover got away from where it was boxed in.
         let escaped = match (self.boxed, input.pose) {
             (Some(b), Some(q)) => b.origin.is_none_or(|o| (q.x_m - o[0]).hypot(q.y_m - o[1]) > p.escape_distance_m),
@@ -251,17 +310,17 @@ impl Planner {
         let (lo, hi) = if bi < zero { (bi, zero) } else { (zero, bi) };
         let sweep = self.clear[lo..=hi].iter().copied().fold(f32::INFINITY, f32::min);
         let mut v = self.safe_speed(sweep - p.brake_buffer_m, input.latency_s).min(p.max_linear_mps);
-        // Slow into turns and when the goal is behind; come to a stop at the goal.
-        v *= th.cos().max(0.0) * goal_bearing.cos().max(0.0);
+        // Slow into turns and when the way is behind; come to a stop at the goal.
+        v *= th.cos().max(0.0) * aim.cos().max(0.0);
         if let Some(d) = goal_dist {
             v = v.min(self.safe_speed(d, 0.0).max(0.05));
         }
-        let at_edge = th.abs() >= p.max_steer_deg.to_radians() - 1e-3 && th.signum() == goal_bearing.signum();
+        let at_edge = th.abs() >= p.max_steer_deg.to_radians() - 1e-3 && th.signum() == aim.signum();
         let w = if cramped {
             0.0
-        } else if goal_bearing.abs() > p.max_steer_deg.to_radians() && at_edge {
-            // The goal is outside the view, on the side we steer to: turn towards it.
-            goal_bearing.signum() * p.max_angular_radps
+        } else if aim.abs() > p.max_steer_deg.to_radians() && at_edge {
+            // The way is outside the view, on the side we steer to: turn towards it.
+            aim.signum() * p.max_angular_radps
         } else {
             (p.heading_gain * th).clamp(-p.max_angular_radps, p.max_angular_radps)
         };
@@ -277,7 +336,7 @@ impl Planner {
     }
 
     /// No heading qualifies: turn in place (the same way as last time), or stop for good after a full turn.
-    fn boxed_in(&mut self, input: &PlanInput<'_>, goal_bearing: f32, goal_dist: Option<f32>, zero: usize, cramped: bool) -> Plan {
+    fn boxed_in(&mut self, input: &PlanInput<'_>, aim: f32, goal_bearing: f32, goal_dist: Option<f32>, zero: usize, cramped: bool) -> Plan {
         let p = self.params;
         self.prev_heading = None;
         let yaw = input.pose.map(|q| q.yaw_rad);
@@ -285,7 +344,7 @@ impl Planner {
             // Turn towards the side with more room (sum of clearances), the goal's side on a tie.
             let left: f32 = self.clear[zero + 1..].iter().sum();
             let right: f32 = self.clear[..zero].iter().sum();
-            let dir = if (left - right).abs() > 1e-3 { (left - right).signum() } else if goal_bearing >= 0.0 { 1.0 } else { -1.0 };
+            let dir = if (left - right).abs() > 1e-3 { (left - right).signum() } else if aim >= 0.0 { 1.0 } else { -1.0 };
             Boxed { dir, turned_rad: 0.0, last_yaw: yaw, origin: input.pose.map(|q| [q.x_m, q.y_m]) }
         });
         if let (Some(y), Some(ly)) = (yaw, b.last_yaw) {

@@ -1,6 +1,8 @@
-//! The obstacle points a frame plans with (the height band, remembered points
-//! out of the camera's view, repeated frames) and the clearance they leave
-//! per sector.
+//! The obstacle points a frame plans with (the height band, hazards, the
+//! short-memory local map of points out of the camera's view, repeated
+//! frames) and the clearance they leave per sector.
+
+use protocol::messages::Pose2D;
 
 use super::{PlanInput, Planner};
 
@@ -14,6 +16,7 @@ fn digest(input: &PlanInput<'_>) -> u64 {
     };
     eat(input.cloud.len() as u64);
     eat(input.obstacle_points.len() as u64);
+    eat(input.hazard_points.len() as u64);
     for q in input.obstacle_points.iter().chain(input.cloud.iter().step_by(97)) {
         eat(((q[0].to_bits() as u64) << 32) | q[1].to_bits() as u64);
         eat(q[2].to_bits() as u64);
@@ -21,31 +24,52 @@ fn digest(input: &PlanInput<'_>) -> u64 {
     h
 }
 
+/// A point of the planner's short-memory local map, in the odometry frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Remembered {
+    pub xy: [f32; 2],
+    /// Distance the rover had travelled, and the frame count, when it was seen.
+    pub travelled: f32,
+    pub frame: u64,
+    /// A hazard (missing or sunken ground) rather than an obstacle: it does
+    /// not move, so only distance travelled ages it, and it stays in memory
+    /// while it lies in the camera's blind zone near the rover.
+    pub hazard: bool,
+}
+
 impl Planner {
     /// Builds the obstacle points this frame plans with (rover frame, x/y):
-    /// the frame's points within the height band, plus remembered points now
-    /// out of the camera's view (the side of an obstacle being passed), kept
-    /// until the rover has driven `memory_m` past them. Remembered points that
-    /// are back in view are dropped: the frame shows whether they are still there.
-    pub(super) fn merge_obstacles(&mut self, input: &PlanInput<'_>) {
+    /// the frame's points within the height band and its hazard points, plus
+    /// remembered points now out of the camera's view (the side of an obstacle
+    /// being passed, a ditch turned away from), kept until the rover has driven
+    /// `memory_m` (hazards: `hazard_memory_m`) past them. Remembered points
+    /// that are back in view are dropped: the frame shows whether they are
+    /// still there. Returns false for a repeat of the last frame, which plans
+    /// with exactly what that frame did.
+    pub(super) fn merge_obstacles(&mut self, input: &PlanInput<'_>) -> bool {
         let p = self.params;
         // A repeat of the last frame (same pose and cloud size, as when a
         // simulator re-sends an instant) plans with exactly what that frame did.
         let digest = digest(input);
         let repeat = input.pose.is_some() && self.last_pose == input.pose && self.last_digest == digest;
         if repeat && p.memory_m > 0.0 {
-            return;
+            return false;
         }
         self.merged.clear();
         for q in input.obstacle_points {
-            let h = self.height(q, input.plane);
+            let h = self.height(q, input.ground);
             if h >= p.min_obstacle_height_m && h <= p.max_obstacle_height_m {
                 self.merged.push([q[0], q[1]]);
             }
         }
+        let obstacles = self.merged.len();
+        self.merged.extend(input.hazard_points.iter().filter(|q| q[0].hypot(q[1]) <= p.lookahead_m).map(|q| [q[0], q[1]]));
+        self.current_obstacles = obstacles;
+        self.current = self.merged.len();
         let Some(pose) = input.pose.filter(|_| p.memory_m > 0.0) else {
             self.memory.clear();
-            return;
+            self.local_map.clear();
+            return true;
         };
         if let Some(lp) = self.last_pose {
             self.travelled += (pose.x_m - lp.x_m).hypot(pose.y_m - lp.y_m);
@@ -53,7 +77,7 @@ impl Planner {
         self.frame_age += 1;
         self.last_pose = Some(pose);
         self.last_digest = digest;
-        let now = self.frame_age as f32;
+        let now = self.frame_age;
         let current = self.merged.len();
         let (s, c) = pose.yaw_rad.sin_cos();
         let cam = p.ground.camera_xy_m;
@@ -61,33 +85,45 @@ impl Planner {
         let travelled = self.travelled;
         let mut memory = std::mem::take(&mut self.memory);
         memory.retain(|m| {
-            if travelled - m[2] > p.memory_m || now - m[3] > p.memory_frames as f32 {
+            let age_m = travelled - m.travelled;
+            if (m.hazard && age_m > p.hazard_memory_m) || (!m.hazard && (age_m > p.memory_m || now - m.frame > p.memory_frames as u64)) {
                 return false;
             }
-            let (dx, dy) = (m[0] - pose.x_m, m[1] - pose.y_m);
+            let (dx, dy) = (m.xy[0] - pose.x_m, m.xy[1] - pose.y_m);
             let (x, y) = (c * dx + s * dy, -s * dx + c * dy);
             if x.hypot(y) > p.lookahead_m {
                 return false;
             }
             let (cx, cy) = (x - cam[0], y - cam[1]);
-            if cy.atan2(cx).abs() < fov && cx.hypot(cy) > 0.3 {
+            // Ground closer than near_m is below the camera's view: a hazard there stays remembered.
+            let visible_from = if m.hazard { p.ground.near_m - cam[0] } else { 0.3 };
+            if cy.atan2(cx).abs() < fov && cx.hypot(cy) > visible_from {
                 return false;
             }
             self.merged.push([x, y]);
             true
         });
-        // Remember this frame's points in the odometry frame, one per 5 cm cell.
+        self.memory = memory;
+        // Remember this frame's points in the odometry frame.
+        let seen: Vec<([f32; 2], bool)> = self.merged[..current].iter().enumerate().map(|(i, q)| (*q, i >= obstacles)).collect();
+        self.remember(pose, seen);
+        true
+    }
+
+    /// Adds points seen in this frame (rover frame; `true` for hazards) to the
+    /// memory, one per 5 cm cell, capped in size (oldest go first).
+    pub(super) fn remember(&mut self, pose: Pose2D, points: impl IntoIterator<Item = ([f32; 2], bool)>) {
+        let (s, c) = pose.yaw_rad.sin_cos();
         self.cells.clear();
-        for q in &self.merged[..current] {
+        for (q, hazard) in points {
             let (ox, oy) = (pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]);
-            if self.cells.insert(((ox / 0.05).floor() as i32, (oy / 0.05).floor() as i32)) {
-                memory.push([ox, oy, travelled, now]);
+            if self.cells.insert(((ox / 0.05).floor() as i32, (oy / 0.05).floor() as i32, hazard)) {
+                self.memory.push(Remembered { xy: [ox, oy], travelled: self.travelled, frame: self.frame_age, hazard });
             }
         }
-        if memory.len() > 20_000 {
-            memory.drain(..memory.len() - 20_000);
+        if self.memory.len() > 20_000 {
+            self.memory.drain(..self.memory.len() - 20_000);
         }
-        self.memory = memory;
     }
 
     /// Per sector: distance the footprint's front travels before its corridor meets obstacle points.

@@ -58,7 +58,10 @@ pub struct PlannerParams {
     /// Footprint rectangle centred on the rover origin (m).
     pub footprint_length_m: f32,
     pub footprint_width_m: f32,
-    /// Extra lateral room kept on each side of the footprint (m).
+    /// Extra lateral room kept on each side of the footprint (m): covers the
+    /// rover's localisation and control error, and the depth noise at the
+    /// obstacle's edge. 10 cm by default; gaps narrower than the footprint plus
+    /// twice this are not driven through.
     pub margin_m: f32,
     pub max_linear_mps: f32,
     pub max_angular_radps: f32,
@@ -109,6 +112,13 @@ pub struct PlannerParams {
     pub memory_m: f32,
     /// ...and for at most this many frames, so a moving obstacle's trail fades.
     pub memory_frames: u32,
+    /// Hazards (missing or sunken ground) are remembered until the rover has
+    /// driven this far (m): they do not move.
+    pub hazard_memory_m: f32,
+    /// Aim along a route to the goal round what the local map holds (else straight at the goal).
+    pub route: bool,
+    /// The local map forgets a cell not seen occupied since the rover drove this far (m).
+    pub map_forget_m: f32,
     /// A heading is blocked at the distance of the n-th nearest point in its
     /// corridor (n > 1 ignores single speckle points).
     pub hit_points: usize,
@@ -120,7 +130,7 @@ impl Default for PlannerParams {
         PlannerParams {
             footprint_length_m: 0.4,
             footprint_width_m: 0.4,
-            margin_m: 0.05,
+            margin_m: 0.1,
             max_linear_mps: 0.5,
             max_angular_radps: 1.2,
             decel_mps2: 0.8,
@@ -146,6 +156,9 @@ impl Default for PlannerParams {
             hit_points: 2,
             memory_m: 1.0,
             memory_frames: 20,
+            hazard_memory_m: 3.0,
+            route: true,
+            map_forget_m: 8.0,
             ground: GroundCheckParams::default(),
         }
     }
@@ -191,6 +204,8 @@ impl PlannerParams {
             ("clearance_cost", self.clearance_cost),
             ("min_obstacle_height_m", self.min_obstacle_height_m),
             ("memory_m", self.memory_m),
+            ("hazard_memory_m", self.hazard_memory_m),
+            ("map_forget_m", self.map_forget_m),
             ("ground.near_m", self.ground.near_m),
         ];
         for (name, v) in non_negative {

@@ -36,7 +36,7 @@ fn block(x0: f32, x1: f32, y0: f32, y1: f32) -> Vec<[f32; 3]> {
 }
 
 fn plan(pl: &mut Planner, obstacles: &[[f32; 3]], cloud: &[[f32; 3]], pose: Option<Pose2D>) -> Plan {
-    pl.plan(&PlanInput { obstacle_points: obstacles, cloud, plane: Some([0.0, 0.0, 1.0, 0.0]), pose, latency_s: 0.1 })
+    pl.plan(&PlanInput { obstacle_points: obstacles, hazard_points: &[], cloud, ground: &GroundSurface::Plane([0.0, 0.0, 1.0, 0.0]), pose, latency_s: 0.1 })
 }
 
 fn planner() -> Planner {
@@ -154,8 +154,9 @@ fn a_plane_far_below_is_not_the_ground() {
     cloud.extend(ground(3.0).into_iter().filter(|q| q[0] > 1.0).map(|q| [q[0], q[1], -1.0]));
     let out = pl.plan(&PlanInput {
         obstacle_points: &[],
+        hazard_points: &[],
         cloud: &cloud,
-        plane: Some([0.0, 0.0, 1.0, 1.0]),
+        ground: &GroundSurface::Plane([0.0, 0.0, 1.0, 1.0]),
         pose: None,
         latency_s: 0.1,
     });

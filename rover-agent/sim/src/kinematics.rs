@@ -16,6 +16,9 @@ pub struct RoverSpec {
     pub max_angular_accel_radps2: f32,
     /// Highest step the wheels climb; a taller step is a collision.
     pub max_step_m: f32,
+    /// Steepest slope the rover climbs or descends (deg); steeper ground stops
+    /// it like a wall (pitch or roll of the body past this).
+    pub max_slope_deg: f32,
 }
 
 impl Default for RoverSpec {
@@ -28,12 +31,12 @@ impl Default for RoverSpec {
             max_linear_accel_mps2: 1.0,
             max_angular_accel_radps2: 4.0,
             max_step_m: 0.04,
+            max_slope_deg: 25.0,
         }
     }
 }
 
 impl RoverSpec {
-    /// Checks all limits are positive and finite.
     /// Checks every value; keys are relative to the `rover` table.
     pub fn validate(&self) -> Result<(), ConfigError> {
         for (v, what) in [
@@ -44,10 +47,14 @@ impl RoverSpec {
             (self.max_linear_accel_mps2, "max_linear_accel_mps2"),
             (self.max_angular_accel_radps2, "max_angular_accel_radps2"),
             (self.max_step_m, "max_step_m"),
+            (self.max_slope_deg, "max_slope_deg"),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ConfigError::new(what, format!("must be > 0 (got {v})")));
             }
+        }
+        if self.max_slope_deg >= 90.0 {
+            return Err(ConfigError::new("max_slope_deg", format!("must be below 90 (got {})", self.max_slope_deg)));
         }
         Ok(())
     }

@@ -388,7 +388,7 @@ impl Sim {
         }
         let before = self.drive;
         self.drive.step(&self.cfg.rover, twist.linear_mps, twist.angular_radps, h);
-        let blocked = self.blocked_by_solid();
+        let blocked = self.blocked_by_solid() || self.too_steep();
         if blocked {
             // The body cannot pass through solid obstacles: stay put, wheels stalled.
             self.drive = DiffDrive { v: 0.0, w: 0.0, ..before };
@@ -429,6 +429,34 @@ impl Sim {
         })
     }
 
+    /// The body's height, pitch and roll where it stands, from the ground
+    /// under the middles of its four sides (a side over a hole rests at the
+    /// height of the centre).
+    pub fn attitude(&self) -> RoverPose {
+        let (x, y, yaw) = (self.drive.x as f32, self.drive.y as f32, self.drive.yaw as f32);
+        let r = &self.cfg.rover;
+        let centre = self.world.support_height(x, y).unwrap_or(0.0);
+        let (s, c) = yaw.sin_cos();
+        let at = |f: f32, l: f32| self.world.support_height(x + c * f - s * l, y + s * f + c * l).unwrap_or(centre);
+        let (hf, hb) = (at(r.length_m / 2.0, 0.0), at(-r.length_m / 2.0, 0.0));
+        let (hl, hr) = (at(0.0, r.width_m / 2.0), at(0.0, -r.width_m / 2.0));
+        RoverPose {
+            x,
+            y,
+            yaw,
+            z: (hf + hb + hl + hr) / 4.0,
+            pitch: -((hf - hb) / r.length_m).atan(),
+            roll: ((hl - hr) / r.width_m).atan(),
+        }
+    }
+
+    /// Ground steeper than the rover climbs (pitch or roll): its wheels slip back.
+    fn too_steep(&self) -> bool {
+        let a = self.attitude();
+        let max = self.cfg.rover.max_slope_deg.to_radians();
+        a.pitch.abs() > max || a.roll.abs() > max
+    }
+
     fn blocked_by_solid(&self) -> bool {
         let fp = self.footprint();
         self.prims.iter().chain(self.tall_steps().collect::<Vec<_>>().iter()).any(|p| prim_distance(&fp, p) <= 0.0)
@@ -465,10 +493,7 @@ impl Sim {
 
     /// Renders the camera's view now into `depth` (mm) and `labels`.
     pub fn render(&mut self, depth: &mut Vec<u16>, labels: &mut Vec<u16>) {
-        let x = self.drive.x as f32;
-        let y = self.drive.y as f32;
-        let z = self.world.support_height(x, y).unwrap_or(0.0);
-        let pose = RoverPose { x, y, yaw: self.drive.yaw as f32, z };
+        let pose = self.attitude();
         let step = self.stats.steps;
         self.renderer.render(&self.world, &self.prims, pose, step, 0.001, RenderTargets { depth, labels });
         self.stats.frames += 1;

@@ -17,10 +17,13 @@ use super::world::{Prim, PrimKind, World};
 
 /// Label of a pixel that hit nothing (sky, beyond range).
 pub const LABEL_NONE: u16 = 0;
-/// Label of a pixel on walkable ground (plane, steps, ramps, hills).
+/// Label of a pixel on the ground's surface (plane, ramps, hills).
 pub const LABEL_GROUND: u16 = 1;
 /// Label of a pixel below the ground: inside a hole or past a drop-off.
 pub const LABEL_DROP: u16 = 2;
+/// Label of a pixel on a step (its top or its faces): ground where the rover
+/// climbs it, an obstacle where it is higher than that.
+pub const LABEL_STEP: u16 = 3;
 /// Obstacle `i` of the world is labelled `LABEL_OBSTACLE0 + i`.
 pub const LABEL_OBSTACLE0: u16 = 16;
 
@@ -83,14 +86,18 @@ impl NoiseParams {
     }
 }
 
-/// The camera's pose in the world for one frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The rover's pose in the world for one frame (the camera rides on it).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct RoverPose {
     pub x: f32,
     pub y: f32,
     pub yaw: f32,
     /// Height of the ground under the rover.
     pub z: f32,
+    /// Body attitude from the ground under the wheels (rad, REP-103 like the
+    /// extrinsics: positive pitch is nose down, positive roll is left side up).
+    pub pitch: f32,
+    pub roll: f32,
 }
 
 /// Ray caster for one camera; owns its buffers and its noise generator.
@@ -185,21 +192,23 @@ impl Renderer {
         out.labels.clear();
         out.labels.resize(n, LABEL_NONE);
         let labels = out.labels;
-        // Camera pose in the world: R_wc = Rz(yaw)·R_cr, o = pose + Rz(yaw)·t_cr.
+        // Camera pose in the world: R_wc = R_wr·R_cr, o = pose + R_wr·t_cr, with
+        // the body's R_wr = Rz(yaw)·Ry(pitch)·Rx(roll) (the same composition as the mount's).
         let (r_cr, t_cr) = self.extr.camera_to_rover();
-        let (sy, cy) = pose.yaw.sin_cos();
-        let rz = [[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]];
-        let mut r = [[0.0f32; 3]; 3];
-        for i in 0..3 {
-            for j in 0..3 {
-                r[i][j] = (0..3).map(|k| rz[i][k] * r_cr[k][j]).sum();
+        let body = Extrinsics { x_m: 0.0, y_m: 0.0, height_m: 0.0, roll_rad: pose.roll, pitch_rad: pose.pitch, yaw_rad: pose.yaw };
+        let r_wr = body.rotation();
+        let mul = |a: &[[f32; 3]; 3], b: &[[f32; 3]; 3]| {
+            let mut m = [[0.0f32; 3]; 3];
+            for i in 0..3 {
+                for j in 0..3 {
+                    m[i][j] = (0..3).map(|k| a[i][k] * b[k][j]).sum();
+                }
             }
-        }
-        let o = [
-            pose.x + cy * t_cr[0] - sy * t_cr[1],
-            pose.y + sy * t_cr[0] + cy * t_cr[1],
-            pose.z + t_cr[2],
-        ];
+            m
+        };
+        let r = mul(&r_wr, &r_cr);
+        let lift = |i: usize| (0..3).map(|k| r_wr[i][k] * t_cr[k]).sum::<f32>();
+        let o = [pose.x + lift(0), pose.y + lift(1), pose.z + lift(2)];
         for (u, c) in self.col.iter_mut().enumerate() {
             let x = self.xn[u];
             *c = [r[0][0] * x, r[1][0] * x, r[2][0] * x];
@@ -236,7 +245,7 @@ impl Renderer {
                 z0: -1.0, // extends below the ground so a step is a solid block
                 height: s.height + 1.0,
             };
-            (prim, LABEL_GROUND)
+            (prim, LABEL_STEP)
         });
         let obstacles = prims.iter().enumerate().map(|(i, p)| (*p, LABEL_OBSTACLE0 + i as u16));
         // Long boxes (walls) are cut into pieces of at most SEGMENT_M: each
@@ -443,12 +452,13 @@ fn ground_march(world: &World, o: [f32; 3], d: [f32; 3], t_max: f32) -> (f32, u1
     // The smooth ground differs from z = 0 only inside the hills' circles and
     // the ramps' rectangles: march only where the ray's ground track crosses
     // them; elsewhere the plane test is exact.
-    let t_plane = if d[2] < -1e-6 { -o[2] / d[2] } else { f32::INFINITY };
+    // z = 0 outside the ramps and hills, hit from above or (a camera down a ramp, below z = 0) from below.
+    let t_plane = if d[2].abs() > 1e-6 && -o[2] / d[2] > 0.0 { -o[2] / d[2] } else { f32::INFINITY };
     let mut spans: [(f32, f32); 16] = [(0.0, 0.0); 16];
     let mut n = 0;
     let mut add = |a: f32, b: f32| {
         if n < spans.len() && b > a && b > 0.0 {
-            spans[n] = (a.max(0.05), b);
+            spans[n] = (a.max(0.0), b);
             n += 1;
         }
     };
@@ -492,7 +502,8 @@ fn ground_march(world: &World, o: [f32; 3], d: [f32; 3], t_max: f32) -> (f32, u1
         if t_plane >= a && t_plane <= b {
             plane_covered = true;
         }
-        if let Some(t) = march(&f, a, b.min(t_max)) {
+        // The march starts a little out: a camera standing on the surface is not a hit.
+        if let Some(t) = march(&f, a.max(0.05), b.min(t_max)) {
             return hole_or_ground(world, o, d, t);
         }
     }
@@ -645,7 +656,7 @@ mod tests {
         let mut prims = Vec::new();
         w.prims_at(0.0, &mut prims);
         let (mut d, mut l) = (Vec::new(), Vec::new());
-        r.render(w, &prims, RoverPose { x: 0.0, y: 0.0, yaw: 0.0, z: 0.0 }, 0, 0.001, RenderTargets { depth: &mut d, labels: &mut l });
+        r.render(w, &prims, RoverPose::default(), 0, 0.001, RenderTargets { depth: &mut d, labels: &mut l });
         (intr, extr, d, l)
     }
 
@@ -672,7 +683,7 @@ mod tests {
         let mut r = Renderer::new(intr, extr, NoiseParams { enabled: false, ..Default::default() }, 1);
         let (mut d, mut l) = (Vec::new(), Vec::new());
         // Standing 1.5 m before the hill's centre, looking at it.
-        let pose = RoverPose { x: 1.5, y: 0.0, yaw: 0.0, z: 0.0 };
+        let pose = RoverPose { x: 1.5, ..Default::default() };
         r.render(&w, &[], pose, 0, 0.001, RenderTargets { depth: &mut d, labels: &mut l });
         let img = DepthImage { width: intr.width, height: intr.height, depth_unit_m: 0.001, data: d };
         let mut pts = Vec::new();
@@ -686,6 +697,33 @@ mod tests {
             on_hill += (h > 0.05) as usize;
         }
         assert!(on_hill > 500, "the hill is in view: {on_hill} points on it");
+    }
+
+    /// A rover pitched down a ramp (its camera below z = 0, or just at it) or up one, and rolled:
+    /// every ground point it sees lies on the height field, in the world frame.
+    #[test]
+    fn a_tilted_rover_sees_the_ground_where_it_is() {
+        let intr = Intrinsics::from_fov(212, 120, 87f32.to_radians(), 58f32.to_radians());
+        let extr = Extrinsics::default();
+        for (name, x, pitch_deg, roll_deg) in [("ramp_down_10", 2.8, 10.0f32, 0.0f32), ("ramp_down_10", 2.72, 10.0, 0.0), ("ramp_up_20", 2.0, -20.0, 0.0), ("bumps", 2.0, 4.0, -5.0)] {
+            let w = World::bundled(name).unwrap();
+            let mut r = Renderer::new(intr, extr, NoiseParams { enabled: false, ..Default::default() }, 1);
+            let (mut d, mut l) = (Vec::new(), Vec::new());
+            let pose = RoverPose { x, y: 0.0, yaw: 0.0, z: w.smooth_height(x, 0.0), pitch: pitch_deg.to_radians(), roll: roll_deg.to_radians() };
+            r.render(&w, &[], pose, 0, 0.001, RenderTargets { depth: &mut d, labels: &mut l });
+            let img = DepthImage { width: intr.width, height: intr.height, depth_unit_m: 0.001, data: d };
+            let mut pts = Vec::new();
+            deproject(&img, &intr, RangeLimits { min_m: 0.1, max_m: 10.0 }, 1, &mut pts).unwrap();
+            extr.to_rover_frame(&mut pts);
+            assert!(pts.len() > intr.pixels() / 3, "{name}: only {} points", pts.len());
+            let body = Extrinsics { x_m: 0.0, y_m: 0.0, height_m: 0.0, roll_rad: pose.roll, pitch_rad: pose.pitch, yaw_rad: 0.0 }.rotation();
+            for p in &pts {
+                let wp: Vec<f32> = (0..3).map(|i| (0..3).map(|k| body[i][k] * p[k]).sum::<f32>()).collect();
+                let (gx, gy, gz) = (wp[0] + pose.x, wp[1] + pose.y, wp[2] + pose.z);
+                let h = w.smooth_height(gx, gy);
+                assert!((gz - h).abs() < 0.02, "{name}: point {p:?} is {:.3} m off the surface ({h:.3})", gz - h);
+            }
+        }
     }
 
     #[test]

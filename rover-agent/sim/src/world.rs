@@ -438,7 +438,8 @@ impl World {
     }
 }
 
-/// Worlds shipped with the agent, by name: the paper's indoor course and the scenario set.
+/// Worlds shipped with the simulator, by name: the paper's indoor course, the
+/// scenario set and the ground set (ramps, hills, bumps, kerb, ditch, drop-offs, a low box).
 pub const BUNDLED: &[(&str, &str)] = &[
     ("indoor_three", include_str!("../worlds/indoor_three.toml")),
     ("clutter", include_str!("../worlds/clutter.toml")),
@@ -447,6 +448,16 @@ pub const BUNDLED: &[(&str, &str)] = &[
     ("crossing", include_str!("../worlds/crossing.toml")),
     ("drop_off", include_str!("../worlds/drop_off.toml")),
     ("hill", include_str!("../worlds/hill.toml")),
+    ("ramp_up_10", include_str!("../worlds/ramp_up_10.toml")),
+    ("ramp_up_20", include_str!("../worlds/ramp_up_20.toml")),
+    ("ramp_down_10", include_str!("../worlds/ramp_down_10.toml")),
+    ("ramp_down_20", include_str!("../worlds/ramp_down_20.toml")),
+    ("rolling_hills", include_str!("../worlds/rolling_hills.toml")),
+    ("bumps", include_str!("../worlds/bumps.toml")),
+    ("kerb", include_str!("../worlds/kerb.toml")),
+    ("ditch", include_str!("../worlds/ditch.toml")),
+    ("drop_off_round", include_str!("../worlds/drop_off_round.toml")),
+    ("low_box", include_str!("../worlds/low_box.toml")),
 ];
 
 #[cfg(test)]
