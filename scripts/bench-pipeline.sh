@@ -8,6 +8,7 @@
 #
 #   scripts/bench-pipeline.sh [ROUNDS] [REPEAT]      (defaults 7 rounds × 20 repeats)
 #   THREADS=2 CORES=0,1 scripts/bench-pipeline.sh   (our two-thread figure; PCL stays single)
+#   ONLY=848x480 scripts/bench-pipeline.sh          (only the clouds whose name has that in it)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROUNDS=${1:-7}
@@ -38,16 +39,25 @@ for n in table_scene_mug_stereo_textured milk_cartoon_all_small_clorox frame_201
 done
 CASES+=("synthetic 848x480, leaf 5 cm|$SYNTH|z 0.1 4 0.05 0.02 1000 0.1 10 1000000")
 CASES+=("synthetic 848x480, leaf 2 cm|$SYNTH|z 0.1 4 0.02 0.02 1000 0.04 10 1000000")
+# Ours with the zone-wise ground (in the rover frame, by the default mount; the station's
+# default) against PCL's single plane on the same frame.
+CASES+=("synthetic 848x480, leaf 5 cm, zones|$SYNTH|z 0.1 4 0.05 0.02 1000 0.1 10 1000000")
 
 printf '%-40s %10s %10s %7s  %s\n' cloud "PCL ms" "ours ms" ratio "outputs (pass/voxel/clusters)"
 for c in "${CASES[@]}"; do
   IFS='|' read -r name file args <<<"$c"
+  [[ -n ${ONLY:-} && $name != *"$ONLY"* ]] && continue
   read -r axis lo hi leaf dist iters tol minc maxc <<<"$args"
   pcl_out="$WORK/pcl.jsonl"; our_out="$WORK/ours.jsonl"; : >"$pcl_out"; : >"$our_out"
   for ((r = 0; r < ROUNDS; r++)); do
     OMP_NUM_THREADS=1 taskset -c 0 "$HARNESS" "$file" $axis $lo $hi $leaf $dist $iters $tol $minc $maxc "$REPEAT" >>"$pcl_out"
-    taskset -c "$CORES" "$OURS" detect "$file" --pass "$axis:$lo:$hi" --leaf "$leaf" --plane-dist "$dist" \
-      --plane-iters "$iters" --cluster-tol "$tol" --cluster-min "$minc" --cluster-max "$maxc" --up none \
+    if [[ $name == *zones ]]; then
+      ground=(--frame rover --ground zones --pass "x:$lo:$hi")
+    else
+      ground=(--pass "$axis:$lo:$hi" --plane-dist "$dist" --plane-iters "$iters" --up none)
+    fi
+    taskset -c "$CORES" "$OURS" detect "$file" "${ground[@]}" --leaf "$leaf" \
+      --cluster-tol "$tol" --cluster-min "$minc" --cluster-max "$maxc" \
       --repeat "$REPEAT" --threads "$THREADS" --json >>"$our_out"
   done
   python3 - "$name" "$pcl_out" "$our_out" <<'PY'
@@ -57,7 +67,8 @@ tp = statistics.median(r["median_ms"]["total"] for r in pcl)
 to = statistics.median(r["median_ms"]["total"] for r in ours)
 p, o = pcl[-1], ours[-1]
 same = all(p[k] == o[k] for k in ("points_in", "after_pass", "after_voxel")) and p["clusters"] == o["clusters"]
-print(f"{name:40s} {tp:10.3f} {to:10.3f} {tp / to:6.1f}x  {'same' if same else 'DIFFERENT'}"
+verdict = "zones, not PCL's plane" if name.endswith("zones") else ("same" if same else "DIFFERENT")
+print(f"{name:40s} {tp:10.3f} {to:10.3f} {tp / to:6.1f}x  {verdict}"
       f" ({o['after_pass']}/{o['after_voxel']}/{o['clusters']} vs PCL {p['after_pass']}/{p['after_voxel']}/{p['clusters']};"
       f" sizes {o['cluster_sizes'][:6]} vs {p['cluster_sizes'][:6]})")
 PY

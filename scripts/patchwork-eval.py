@@ -3,13 +3,13 @@
 Reads DIR/index.json ({"sensor_height_m": h, "worlds": {name: ["0000.pcd", ...]}}) and the binary
 PCDs DIR/<world>/<frame>.pcd (float32 x y z, uint32 label; z up, sensor at the origin; label 1 =
 ground, 2 = below the ground, 3 = obstacle). Runs pypatchworkpp 1.4.1 with its default Parameters
-except sensor_height = h, verbose off and RNR off (RNR needs an intensity column, which depth
+except sensor_height = h (and min_range with --min-range), verbose off and RNR off (RNR needs an intensity column, which depth
 clouds lack; with x y z input it only prints a warning and returns, so this changes no result),
 one estimator per world fed its frames in order (Patchwork++ adapts its thresholds between frames),
 and reports point-level ground precision / recall / F1 against label == 1, summed over the frames
 of each world and over all worlds, with the mean wall time of estimateGround per frame.
 
-Usage: scripts/patchwork-eval.sh DIR [--json]   (sets up the virtualenv, then runs this)
+Usage: scripts/patchwork-eval.sh DIR [--json] [--min-range M]   (sets up the virtualenv, then runs this)
 """
 
 import argparse
@@ -116,9 +116,11 @@ def quiet_stdout():
         os.close(saved)
 
 
-def evaluate_world(root, world, frames, height):
+def evaluate_world(root, world, frames, height, min_range):
     params = pypatchworkpp.Parameters()
     params.sensor_height = height
+    if min_range is not None:
+        params.min_range = min_range
     params.verbose = False
     params.enable_RNR = False
     with quiet_stdout():
@@ -172,20 +174,27 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dir", help="directory written by `ground-station eval --export`")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--min-range", type=float, default=None,
+                        help="Patchwork++'s min_range (m; its default, 2.7, suits a LiDAR: a depth "
+                             "camera sees most of its ground nearer than that)")
     args = parser.parse_args()
+    if args.min_range is not None and not args.min_range >= 0:
+        print(f"patchwork-eval: error: --min-range must be >= 0, got {args.min_range}", file=sys.stderr)
+        return 2
     try:
         height, worlds = read_index(args.dir)
-        counts = {w: evaluate_world(args.dir, w, frames, height) for w, frames in worlds.items()}
+        counts = {w: evaluate_world(args.dir, w, frames, height, args.min_range) for w, frames in worlds.items()}
     except InputError as e:
         print(f"patchwork-eval: error: {e}", file=sys.stderr)
         return 2
     total = {k: sum(c[k] for c in counts.values()) for k in ("frames", "points", "tp", "fp", "fn", "s")}
     results = {w: scores(c) for w, c in counts.items()}
     if args.json:
-        print(json.dumps({"method": "patchwork++", "version": VERSION, "worlds": results,
-                          "all": scores(total)}))
+        print(json.dumps({"method": "patchwork++", "version": VERSION, "min_range": args.min_range,
+                          "worlds": results, "all": scores(total)}))
     else:
-        print(f"Patchwork++ {VERSION}, sensor_height {height} m")
+        rng = "default min_range" if args.min_range is None else f"min_range {args.min_range} m"
+        print(f"Patchwork++ {VERSION}, sensor_height {height} m, {rng}")
         print_table(results, scores(total))
     return 0
 

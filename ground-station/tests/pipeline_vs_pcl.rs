@@ -203,3 +203,47 @@ fn whole_pipeline_matches_pcl_clusters() {
         assert_eq!(d.obstacles.len(), d.clusters.len() + d.oversized.len());
     }
 }
+
+/// Where the ground is flat, the zone-wise ground is PCL's plane: each real
+/// cloud's voxels, moved into a rover-like frame (PCL's plane as z = 0, the
+/// camera above the origin, x along its view) and split by the zones with
+/// PCL's inlier band, keep PCL's ground; what the zones add is where the real
+/// surface bends away from one plane (within the climbable step of it).
+#[test]
+fn zone_ground_agrees_with_pcl_where_the_ground_is_flat() {
+    use ground_station::pipeline::zone_ground::{zone_ground, ZoneGroundParams};
+    for name in CLOUDS {
+        let p = params(name);
+        let voxel = load(&format!("reference/{name}_voxel.pcd"));
+        let pcl_mask = obstacle_mask(&voxel, &load(&format!("reference/{name}_obstacles.pcd")));
+        // Normal up (towards the camera at the origin), then a frame with it as z.
+        let mut n = pcl_plane(name);
+        if n[3] < 0.0 {
+            n = n.map(|v| -v);
+        }
+        let up = [n[0], n[1], n[2]];
+        let view = [0.0f32, 0.0, 1.0];
+        let along = view[0] * up[0] + view[1] * up[1] + view[2] * up[2];
+        let fwd = [view[0] - along * up[0], view[1] - along * up[1], view[2] - along * up[2]];
+        let fl = (fwd[0] * fwd[0] + fwd[1] * fwd[1] + fwd[2] * fwd[2]).sqrt();
+        let fwd = fwd.map(|v| v / fl);
+        let left = [up[1] * fwd[2] - up[2] * fwd[1], up[2] * fwd[0] - up[0] * fwd[2], up[0] * fwd[1] - up[1] * fwd[0]];
+        let dot = |a: &[f32; 3], b: [f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+        // The camera is n[3] above the plane: the origin below it is at height 0.
+        let rover: Vec<[f32; 3]> = voxel.iter().map(|q| [dot(q, fwd), dot(q, left), dot(q, up) + n[3]]).collect();
+        let zp = ZoneGroundParams { zone_m: 0.25, distance_m: p.ransac.distance, distance_per_m2: 0.0, ..Default::default() };
+        let (_, is_ground) = zone_ground(&rover, &zp).unwrap();
+        let pcl_ground = pcl_mask.iter().filter(|o| !**o).count();
+        let kept = is_ground.iter().zip(&pcl_mask).filter(|(g, o)| **g && !**o).count();
+        // What the zones add follows the real surface where it bends away from one plane.
+        let added: Vec<f32> = rover.iter().zip(is_ground.iter().zip(&pcl_mask)).filter(|(_, (g, o))| **g && **o).map(|(q, _)| q[2].abs()).collect();
+        let near = added.iter().filter(|h| **h <= zp.max_step_m).count();
+        eprintln!(
+            "{name}: zones keep {kept} of PCL's {pcl_ground} ground voxels and add {} ({near} within {} m of its plane)",
+            added.len(),
+            zp.max_step_m
+        );
+        assert!(kept as f64 >= 0.99 * pcl_ground as f64, "{name}: zones keep only {kept} of PCL's {pcl_ground} ground voxels");
+        assert!(near as f64 >= 0.95 * added.len() as f64 && (added.len() as f64) < 0.1 * pcl_ground as f64, "{name}: zones add {} voxels, {near} near PCL's plane", added.len());
+    }
+}

@@ -33,3 +33,22 @@ fn rover_toml_shows_the_defaults() {
     let d = rover_agent::link::AgentConfig::new(&c.rover_id, c.station, c.tls.clone());
     assert_eq!(c, d);
 }
+
+/// The commented `[processor]` example in station.toml, uncommented, parses and
+/// shows the real defaults of the keys it names.
+#[test]
+fn station_toml_processor_example_shows_the_defaults() {
+    let text = std::fs::read_to_string(deploy("station.toml")).unwrap();
+    let start = text.find("# [processor]\n").expect("the [processor] example");
+    let example: String = text[start..]
+        .lines()
+        .take_while(|l| l.starts_with('#'))
+        .map(|l| l.trim_start_matches('#').trim())
+        .filter(|l| l.starts_with('[') || l.split_once(" = ").is_some_and(|(k, _)| k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let table: toml::Table = toml::from_str(&example).unwrap_or_else(|e| panic!("{example}\n{e}"));
+    let c: ground_station::detect_and_plan::DetectAndPlanConfig = table["processor"].clone().try_into().unwrap();
+    assert_eq!(c, ground_station::detect_and_plan::DetectAndPlanConfig::default(), "{example}");
+    assert!(example.contains("ground = \"zones\"") && example.contains("margin_m"), "{example}");
+}

@@ -11,8 +11,9 @@
 //! - point level, over the points the pipeline keeps: ground precision /
 //!   recall / F1, and obstacle precision / recall / F1 (an obstacle point is one
 //!   the planner acts on: in a cluster, within its height band);
-//! - obstacle level: obstacles at least 10 cm tall with points within 3 m that
-//!   were found, and the reported obstacles within 3 m that are real;
+//! - obstacle level: obstacles at least 10 cm tall, seen within 3 m in at least
+//!   as many voxels as the smallest cluster the pipeline reports, that were
+//!   found; and the reported obstacles within 3 m that are real;
 //! - frames with a false obstacle in the rover's corridor;
 //! - each hole (ditch, drop-off): the distance at which it was first seen
 //!   below the ground, against the rover's stopping distance;
@@ -230,7 +231,7 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
             }
             // Points: class from their voxel, truth from their label.
             let mut seen: HashMap<u32, bool> = HashMap::new();
-            let mut near_count: HashMap<u32, u32> = HashMap::new();
+            let mut near_voxels: HashMap<u32, std::collections::HashSet<[i32; 3]>> = HashMap::new();
             for (q, t) in points.iter().zip(&truth) {
                 let Some(v) = voxels.get_mut(&key(q)) else { continue };
                 sc.points += 1;
@@ -243,21 +244,25 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
                 sc.obstacle.add(matches!(t, Truth::Obstacle(_)), v.0 == Class::Obstacle);
                 if let Truth::Obstacle(k) = *t {
                     if q[0].hypot(q[1]) <= 3.0 && obstacle_height(k) >= 0.1 {
-                        *near_count.entry(k).or_default() += 1;
+                        near_voxels.entry(k).or_default().insert(key(q));
                         *seen.entry(k).or_default() |= v.0 == Class::Obstacle;
                     }
                 }
             }
-            for (k, n) in near_count {
-                if n >= 10 {
+            // Visible: as many voxels of it within 3 m as the smallest cluster the pipeline
+            // reports (fewer is below its resolution, whatever the method).
+            for (k, cells) in near_voxels {
+                if cells.len() >= opts.pipeline.cluster.min_size {
                     sc.obstacles_visible += 1;
                     sc.obstacles_found += seen[&k] as u64;
                 }
             }
-            // A voxel is on a real obstacle if it or a neighbour holds obstacle points: the
-            // flying pixels at an obstacle's edge are where the obstacle is.
+            // A voxel is on a real obstacle if it or a neighbour holds obstacle points (the
+            // flying pixels at an obstacle's edge are where the obstacle is), or if it is
+            // mostly a hole's wall or floor: the rover must keep out of there too.
             let on_obstacle = |k: &[i32; 3]| {
-                (-1..=1).any(|a| (-1..=1).any(|b| (-1..=1).any(|c| voxels.get(&[k[0] + a, k[1] + b, k[2] + c]).is_some_and(|v| v.1[2] > 0))))
+                voxels.get(k).is_some_and(|v| v.1[1] * 2 > v.1.iter().sum::<u32>())
+                    || (-1..=1).any(|a| (-1..=1).any(|b| (-1..=1).any(|c| voxels.get(&[k[0] + a, k[1] + b, k[2] + c]).is_some_and(|v| v.1[2] > 0))))
             };
             for (keys, nearest) in &reported {
                 if *nearest <= 3.0 {

@@ -63,7 +63,8 @@ pub struct Scores {
     pub ground: Prf,
     /// Point level: is this point part of an obstacle the planner acts on?
     pub obstacle: Prf,
-    /// Obstacles at least 10 cm tall with points within 3 m, per frame: seen, and found.
+    /// Obstacles at least 10 cm tall seen within 3 m (in at least `cluster.min_size`
+    /// voxels), per frame: seen, and found.
     pub obstacles_visible: u64,
     pub obstacles_found: u64,
     /// Obstacles reported within 3 m (clusters in the planner's height band), and

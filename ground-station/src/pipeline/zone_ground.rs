@@ -21,6 +21,13 @@
 //!    best plane breaks away (a kerb top, a box top, a ditch floor), the points
 //!    that continue the prediction are tried instead; if they are too few the
 //!    zone is not ground.
+//! 5. A zone with no ground beside it, only across a gap (ground hidden past a
+//!    crest), is ground if its own plane, followed back towards the rover,
+//!    meets the last ground seen on the way there.
+//! 6. A second sweep retries the zones that failed before a neighbour became ground.
+//!
+//! Seeds near the rover are first sought within a step of z = 0, and only if
+//! none is found within `seed_height_m` (the camera pitched over a bump).
 //!
 //! A point is ground if its zone is and it lies within the range-dependent
 //! tolerance `distance_m + distance_per_m2·r²` of the zone's plane (stereo
@@ -270,111 +277,24 @@ pub fn zone_ground_validated(points: &[[f32; 3]], p: &ZoneGroundParams, scratch:
     };
     s.visit.sort_by(|&a, &b| d2(a).total_cmp(&d2(b)));
     let max_grade = p.max_slope_deg.to_radians().tan();
-    let (nx, ny) = (map.nx as i64, map.ny as i64);
-    for vi in 0..nz {
-        let k = s.visit[vi] as usize;
-        let c = map.centre(k);
-        let (i, j) = ((k / map.ny) as i64, (k % map.ny) as i64);
-        // Prediction: the mean of the ground neighbours' planes (8-neighbourhood, else 5×5).
-        let mut neigh: [(usize, [f32; 2]); 24] = [(0, [0.0; 2]); 24];
-        let mut n_neigh = 0;
-        let mut ring_found = 0;
-        for ring in 1..=2i64 {
-            for di in -ring..=ring {
-                for dj in -ring..=ring {
-                    if di.abs().max(dj.abs()) != ring {
-                        continue;
-                    }
-                    let (a, b) = (i + di, j + dj);
-                    if a < 0 || b < 0 || a >= nx || b >= ny {
-                        continue;
-                    }
-                    let kk = (a * ny + b) as usize;
-                    if map.zones[kk].state == ZoneState::Ground {
-                        let cn = map.centre(kk);
-                        neigh[n_neigh] = (kk, [(c[0] + cn[0]) / 2.0, (c[1] + cn[1]) / 2.0]);
-                        n_neigh += 1;
-                    }
-                }
+    // Seeds first only where the mount puts the ground (within a step of z = 0):
+    // a box or kerb top near the rover must not start the ground. Only if that
+    // finds none (the camera pitched over a bump) are seeds sought within
+    // `seed_height_m`.
+    for seed_band in [p.max_step_m + p.distance_m, p.seed_height_m] {
+        if seed_band < p.seed_height_m || map.ground_zones() == 0 {
+            for z in map.zones.iter_mut() {
+                *z = Zone { plane: [0.0; 3], state: ZoneState::Unseen, inliers: 0, points: 0 };
             }
-            if n_neigh > 0 {
-                ring_found = ring;
-                break;
-            }
-        }
-        let neigh = &neigh[..n_neigh];
-        let centre_range = c[0].hypot(c[1]);
-        let seed = neigh.is_empty();
-        let pred = if seed {
-            [0.0, 0.0, 0.0]
         } else {
-            let mut acc = [0.0f32; 3];
-            for (kk, _) in neigh {
-                for (a, v) in acc.iter_mut().zip(map.zones[*kk].plane) {
-                    *a += v;
-                }
-            }
-            acc.map(|v| v / neigh.len() as f32)
-        };
-        let members = &s.sorted[s.start[k] as usize..s.start[k + 1] as usize];
-        let pred_zone = Zone { plane: pred, state: ZoneState::NotGround, inliers: 0, points: members.len() as u32 };
-        map.zones[k] = Zone { state: if members.is_empty() { ZoneState::Unseen } else { ZoneState::NotGround }, ..pred_zone };
-        if members.len() < p.min_points {
-            continue;
+            break;
         }
-        let tol = map.distance_m + map.distance_per_m2 * centre_range * centre_range;
-        let mut fit = None;
-        if ring_found == 1 || (seed && centre_range <= p.seed_range_m) {
-            // Beside the ground (or, near the rover, where the mount puts it): the plane
-            // among the points near the prediction that meets its neighbours.
-            let band = if seed { p.seed_height_m } else { p.max_step_m + p.zone_m * max_grade + tol };
-            s.candidates.clear();
-            s.candidates.extend(members.iter().map(|&m| points[m as usize]).filter(|q| (q[2] - pred_zone.z(q[0], q[1])).abs() <= band));
-            if s.candidates.len() >= p.min_points {
-                // Continuity: the plane meets each ground neighbour at their shared edge (or,
-                // for a seed, passes within seed_height_m of the mount's plane at the centre).
-                let step_tol = p.max_step_m + 0.25 * tol;
-                let continuous = |pl: &[f32; 3]| {
-                    let z = |q: [f32; 2]| pl[0] * q[0] + pl[1] * q[1] + pl[2];
-                    if pl[0].hypot(pl[1]) > max_grade {
-                        return false;
-                    }
-                    if seed {
-                        return z(c).abs() <= p.seed_height_m;
-                    }
-                    let err: f32 = neigh.iter().map(|(kk, m)| (z(*m) - map.zones[*kk].z(m[0], m[1])).abs()).sum::<f32>() / neigh.len() as f32;
-                    err <= step_tol
-                };
-                let best = ransac_zone(&s.candidates, pred, tol, max_grade, p.hypotheses, k as u64);
-                fit = refine(&s.candidates, best, tol, &mut s.inliers).filter(|(pl, _)| continuous(pl));
-                if fit.is_none() {
-                    // The best plane broke away (a kerb or box top, a ditch floor, or the foot
-                    // of a wall tilting the fit): the points that continue the prediction,
-                    // with its tilt, are the ground if there are enough of them.
-                    fit = continuation(&s.candidates, pred, tol).filter(|(pl, _)| continuous(pl));
-                }
+        // A second sweep retries zones that failed before a neighbour became ground.
+        for (pass, vi) in (0..2).flat_map(|pass| (0..nz).map(move |vi| (pass, vi))) {
+            let k = s.visit[vi] as usize;
+            if let Some(zone) = fit_zone(k, pass, map, s, points, p, seed_band, max_grade) {
+                map.zones[k] = zone;
             }
-        }
-        if fit.is_none() && !seed {
-            // Across a gap in the view (ground hidden behind a crest, or the slope of a
-            // crest itself): the zone's own best plane is ground if, followed back
-            // towards the rover, it meets the last ground seen on the way there. A
-            // plateau past a ramp's crest does; a ditch's or a drop-off's floor, a
-            // kerb or a box top does not.
-            s.candidates.clear();
-            s.candidates.extend(members.iter().map(|&m| points[m as usize]));
-            let best = ransac_zone(&s.candidates, pred, tol, max_grade, p.hypotheses, k as u64 ^ 0x5bd1);
-            if let Some((pl, n)) = refine(&s.candidates, best, tol, &mut s.inliers).filter(|(pl, _)| pl[0].hypot(pl[1]) <= max_grade) {
-                if let Some(e) = last_ground_before(map, &s.sorted, &s.start, points, c) {
-                    let gap_tol = p.max_step_m + map.distance_m + map.distance_per_m2 * (e[0] * e[0] + e[1] * e[1]);
-                    if (pl[0] * e[0] + pl[1] * e[1] + pl[2] - e[2]).abs() <= gap_tol {
-                        fit = Some((pl, n));
-                    }
-                }
-            }
-        }
-        if let Some((pl, n)) = fit.filter(|(_, n)| *n >= p.min_points) {
-            map.zones[k] = Zone { plane: pl, state: ZoneState::Ground, inliers: n as u32, ..pred_zone };
         }
     }
     is_ground.clear();
@@ -384,6 +304,123 @@ pub fn zone_ground_validated(points: &[[f32; 3]], p: &ZoneGroundParams, scratch:
             z.state == ZoneState::Ground && (q[2] - z.z(q[0], q[1])).abs() <= map.tolerance(q)
         }
     }));
+}
+
+/// Fits zone `k` (seeds within `seed_band` of z = 0): the zone it becomes, or
+/// `None` to leave it as it is (the second sweep, `pass` 1, retries only zones
+/// that failed before a neighbour became ground).
+#[allow(clippy::too_many_arguments)]
+fn fit_zone(k: usize, pass: usize, map: &ZoneMap, s: &mut ZoneScratch, points: &[[f32; 3]], p: &ZoneGroundParams, seed_band: f32, max_grade: f32) -> Option<Zone> {
+    let ZoneScratch { sorted, start, candidates, inliers, .. } = s;
+    let (nx, ny) = (map.nx as i64, map.ny as i64);
+    let before = map.zones[k].state;
+    let c = map.centre(k);
+    let (i, j) = ((k / map.ny) as i64, (k % map.ny) as i64);
+    // Prediction: the mean of the ground neighbours' planes (8-neighbourhood, else 5×5).
+    let mut neigh: [(usize, [f32; 2]); 24] = [(0, [0.0; 2]); 24];
+    let mut n_neigh = 0;
+    let mut ring_found = 0;
+    for ring in 1..=2i64 {
+        for di in -ring..=ring {
+            for dj in -ring..=ring {
+                if di.abs().max(dj.abs()) != ring {
+                    continue;
+                }
+                let (a, b) = (i + di, j + dj);
+                if a < 0 || b < 0 || a >= nx || b >= ny {
+                    continue;
+                }
+                let kk = (a * ny + b) as usize;
+                if map.zones[kk].state == ZoneState::Ground {
+                    let cn = map.centre(kk);
+                    neigh[n_neigh] = (kk, [(c[0] + cn[0]) / 2.0, (c[1] + cn[1]) / 2.0]);
+                    n_neigh += 1;
+                }
+            }
+        }
+        if n_neigh > 0 {
+            ring_found = ring;
+            break;
+        }
+    }
+    if pass == 1 && (ring_found != 1 || before != ZoneState::NotGround) {
+        return None;
+    }
+    let neigh = &neigh[..n_neigh];
+    let centre_range = c[0].hypot(c[1]);
+    let seed = neigh.is_empty();
+    let pred = if seed {
+        [0.0, 0.0, 0.0]
+    } else {
+        let mut acc = [0.0f32; 3];
+        for (kk, _) in neigh {
+            for (a, v) in acc.iter_mut().zip(map.zones[*kk].plane) {
+                *a += v;
+            }
+        }
+        acc.map(|v| v / neigh.len() as f32)
+    };
+    let members = &sorted[start[k] as usize..start[k + 1] as usize];
+    let pred_zone = Zone { plane: pred, state: ZoneState::NotGround, inliers: 0, points: members.len() as u32 };
+    let pred_zone = Zone { state: if members.is_empty() { ZoneState::Unseen } else { ZoneState::NotGround }, ..pred_zone };
+    if members.len() < p.min_points {
+        return Some(pred_zone);
+    }
+    let tol = map.distance_m + map.distance_per_m2 * centre_range * centre_range;
+    let mut fit = None;
+    if ring_found == 1 || (seed && centre_range <= p.seed_range_m) {
+        // Beside the ground (or, near the rover, where the mount puts it): the plane
+        // among the points near the prediction that meets its neighbours.
+        let band = if seed { seed_band } else { p.max_step_m + p.zone_m * max_grade + tol };
+        candidates.clear();
+        candidates.extend(members.iter().map(|&m| points[m as usize]).filter(|q| (q[2] - pred_zone.z(q[0], q[1])).abs() <= band));
+        if candidates.len() >= p.min_points {
+            // Continuity: the plane meets each ground neighbour at their shared edge (or,
+            // for a seed, passes within seed_height_m of the mount's plane at the centre).
+            let step_tol = p.max_step_m + 0.25 * tol;
+            let continuous = |pl: &[f32; 3]| {
+                let z = |q: [f32; 2]| pl[0] * q[0] + pl[1] * q[1] + pl[2];
+                if pl[0].hypot(pl[1]) > max_grade {
+                    return false;
+                }
+                if seed {
+                    return z(c).abs() <= seed_band;
+                }
+                let err: f32 = neigh.iter().map(|(kk, m)| (z(*m) - map.zones[*kk].z(m[0], m[1])).abs()).sum::<f32>() / neigh.len() as f32;
+                err <= step_tol
+            };
+            let best = ransac_zone(&candidates, pred, tol, max_grade, p.hypotheses, k as u64);
+            fit = refine(&candidates, best, tol, inliers).filter(|(pl, _)| continuous(pl));
+            if fit.is_none() {
+                // The best plane broke away (a kerb or box top, a ditch floor, or the foot
+                // of a wall tilting the fit): the points that continue the prediction,
+                // with its tilt, are the ground if there are enough of them.
+                fit = continuation(&candidates, pred, tol).filter(|(pl, _)| continuous(pl));
+            }
+        }
+    }
+    if fit.is_none() && ring_found != 1 && !(seed && centre_range <= p.seed_range_m) {
+        // Across a gap in the view, no ground beside it (ground hidden behind a
+        // crest): the zone's own best plane is ground if, followed back
+        // towards the rover, it meets the last ground seen on the way there. A
+        // plateau past a ramp's crest does; a ditch's or a drop-off's floor, a
+        // kerb or a box top does not.
+        candidates.clear();
+        candidates.extend(members.iter().map(|&m| points[m as usize]));
+        let best = ransac_zone(&candidates, pred, tol, max_grade, p.hypotheses, k as u64 ^ 0x5bd1);
+        if let Some((pl, n)) = refine(&candidates, best, tol, inliers).filter(|(pl, _)| pl[0].hypot(pl[1]) <= max_grade) {
+            if let Some(e) = last_ground_before(map, sorted, start, points, c) {
+                let gap_tol = p.max_step_m + map.distance_m + map.distance_per_m2 * (e[0] * e[0] + e[1] * e[1]);
+                if (pl[0] * e[0] + pl[1] * e[1] + pl[2] - e[2]).abs() <= gap_tol {
+                    fit = Some((pl, n));
+                }
+            }
+        }
+    }
+    Some(match fit.filter(|(_, n)| *n >= p.min_points) {
+        Some((pl, n)) => Zone { plane: pl, state: ZoneState::Ground, inliers: n as u32, ..pred_zone },
+        None => pred_zone,
+    })
 }
 
 /// The farthest ground point seen on the way from the rover towards `c`

@@ -25,14 +25,16 @@
 //! Hazards count like obstacles: points below the ground (a ditch's floor)
 //! and the first ground the camera should see but does not, on each line of
 //! each sector. Both are remembered with the obstacles, in the odometry
-//! frame, so the rover routes round a ditch or along a ledge while it is out
-//! of view.
+//! frame. The goal bearing the sectors are scored against is the bearing of a
+//! route round what the local map holds (`local_map`), so the rover heads for
+//! the end of a kerb or a ditch across the way instead of stopping at it.
 //!
 //! Files by concern: `params` ([`PlannerParams`], [`GroundCheckParams`],
 //! [`PlannerParamError`]: defaults and validation), `obstacles` (the obstacle
 //! points a frame plans with: height band, memory of points out of view,
-//! repeated frames; and the clearance they leave per sector) and `ground`
-//! (heights above the ground plane, and the ground-ahead check on its grid).
+//! repeated frames; and the clearance they leave per sector), `ground`
+//! (heights above the ground, and the ground-ahead check on its grid) and
+//! `local_map` (the odometry-frame map and the route on it).
 //! This module holds [`Planner`], [`PlanInput`] and [`Plan`], and the choice
 //! of heading and speed. The behaviour tests, which drive [`Planner::plan`]
 //! through all of these, are in `tests`.
@@ -220,35 +222,7 @@ impl Planner {
             self.remember(pose, found);
         }
         // The route round what the local map holds sets the bearing to aim for.
-        let route = match (p.goal, input.pose) {
-            (Some(goal), Some(pose)) if p.route => {
-                if fresh {
-                    // What was seen: obstacles, ground seen below where it should be, and ground
-                    // that should have been seen but was not (only a cost to the route: it is
-                    // also what a ramp's crest looks like from below).
-                    let mut seen: Vec<([f32; 2], local_map::Kind)> = Vec::with_capacity(self.current + self.hazards.len());
-                    seen.extend(self.merged[..self.current].iter().enumerate().map(|(i, q)| {
-                        (*q, if i >= self.current_obstacles { local_map::Kind::Hazard } else { local_map::Kind::Obstacle })
-                    }));
-                    seen.extend(self.hazards.iter().map(|q| (*q, local_map::Kind::Unseen)));
-                    let g = p.ground;
-                    let view = local_map::View {
-                        camera: g.camera_xy_m,
-                        half_fov_rad: g.fov_half_deg.to_radians(),
-                        near_m: g.near_m - g.camera_xy_m[0],
-                        obstacle_m: p.lookahead_m,
-                        // Sunken ground hides behind its own edge as the rover comes closer:
-                        // not seeing it then is no sign it has gone (seeing ground there is).
-                        hazard_m: 0.0,
-                    };
-                    let mut map = std::mem::take(&mut self.local_map);
-                    map.update(pose, self.travelled, &seen, &view, p.map_forget_m, |x, y| self.saw_ground(x, y));
-                    self.local_map = map;
-                }
-                self.local_map.route_bearing(pose, goal, p.half_width())
-            }
-            _ => None,
-        };
+        let route = self.route(input, fresh);
         // Without a route (none left, or no goal) the goal's own bearing is aimed for.
         let aim = route.unwrap_or(goal_bearing);
         let zero = sectors.len() / 2;
@@ -333,6 +307,41 @@ impl Planner {
             goal_bearing_rad: goal_bearing,
             goal_distance_m: goal_dist,
         }
+    }
+
+    /// Takes this frame into the local map (unless it repeats the last) and
+    /// returns the bearing of the route to the goal, if there is a goal, a
+    /// pose and a route.
+    fn route(&mut self, input: &PlanInput<'_>, fresh: bool) -> Option<f32> {
+        let p = self.params;
+        let (Some(goal), Some(pose)) = (p.goal, input.pose) else { return None };
+        if !p.route {
+            return None;
+        }
+        if fresh {
+            // What was seen: obstacles, ground seen below where it should be, and ground
+            // that should have been seen but was not (only a cost to the route: it is
+            // also what a ramp's crest looks like from below).
+            let mut seen: Vec<([f32; 2], local_map::Kind)> = Vec::with_capacity(self.current + self.hazards.len());
+            seen.extend(self.merged[..self.current].iter().enumerate().map(|(i, q)| {
+                (*q, if i >= self.current_obstacles { local_map::Kind::Hazard } else { local_map::Kind::Obstacle })
+            }));
+            seen.extend(self.hazards.iter().map(|q| (*q, local_map::Kind::Unseen)));
+            let g = p.ground;
+            let view = local_map::View {
+                camera: g.camera_xy_m,
+                half_fov_rad: g.fov_half_deg.to_radians(),
+                near_m: g.near_m - g.camera_xy_m[0],
+                obstacle_m: p.lookahead_m,
+                // Sunken ground hides behind its own edge as the rover comes closer:
+                // not seeing it then is no sign it has gone (seeing ground there is).
+                hazard_m: 0.0,
+            };
+            let mut map = std::mem::take(&mut self.local_map);
+            map.update(pose, self.travelled, &seen, &view, p.map_forget_m, |x, y| self.saw_ground(x, y));
+            self.local_map = map;
+        }
+        self.local_map.route_bearing(pose, goal, p.half_width())
     }
 
     /// No heading qualifies: turn in place (the same way as last time), or stop for good after a full turn.

@@ -257,3 +257,18 @@ fn hysteresis_keeps_the_previous_gap() {
         assert_eq!(h.signum(), first.signum(), "stays on the side it chose");
     }
 }
+
+#[test]
+fn a_wall_across_the_way_is_driven_round_its_open_end() {
+    // A wall 2 m ahead from far right to y = 0.9; the goal straight behind it.
+    let g = ground(3.0);
+    let wall = block(2.0, 2.05, -2.0, 0.9);
+    let at = Some(Pose2D::default());
+    let mut routed = Planner::new(PlannerParams { goal: Some([5.0, 0.0]), ..Default::default() }).unwrap();
+    let out = plan(&mut routed, &wall, &g, at);
+    assert!(out.heading_rad.unwrap() > 10f32.to_radians() && out.twist.angular_radps > 0.0, "heads for the open end: {out:?}");
+    // Without the route the sectors aim straight at the goal, into the wall.
+    let mut straight = Planner::new(PlannerParams { goal: Some([5.0, 0.0]), route: false, ..Default::default() }).unwrap();
+    let out = plan(&mut straight, &wall, &g, at);
+    assert!(out.heading_rad.unwrap().abs() < 10f32.to_radians(), "{out:?}");
+}
