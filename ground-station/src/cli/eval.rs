@@ -29,7 +29,8 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "zones,plane")]
     pub methods: Vec<MethodArg>,
     /// Write the scored frames with their truth as labelled PCDs into this directory
-    /// (DIR/<world>/<frame>.pcd and DIR/index.json), e.g. for scripts/patchwork-eval.sh.
+    /// (DIR/<world>/<frame>.pcd and DIR/index.json), e.g. for scripts/patchwork-eval.sh;
+    /// about 4 MB a frame at 848x480, so mind --frames.
     #[arg(long)]
     pub export: Option<PathBuf>,
 }

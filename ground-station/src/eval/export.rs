@@ -8,7 +8,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::{export_error, EvalError, EvalOptions};
+use protocol::camera::Extrinsics;
+
+use super::{export_error, EvalError};
 
 /// Writes the frames of an evaluation; [`Exporter::finish`] writes the index.
 pub struct Exporter {
@@ -19,10 +21,10 @@ pub struct Exporter {
 }
 
 impl Exporter {
-    pub fn create(dir: &Path, _opts: &EvalOptions) -> Result<Exporter, EvalError> {
+    /// Creates `dir`; points are exported relative to the camera at `mount` (rover frame).
+    pub fn create(dir: &Path, mount: &Extrinsics) -> Result<Exporter, EvalError> {
         std::fs::create_dir_all(dir).map_err(|e| export_error(dir, e))?;
-        let e = rover_sim::SimConfig::default().camera.extrinsics;
-        Ok(Exporter { dir: dir.to_path_buf(), camera: [e.x_m, e.y_m, e.height_m], worlds: BTreeMap::new(), buf: Vec::new() })
+        Ok(Exporter { dir: dir.to_path_buf(), camera: [mount.x_m, mount.y_m, mount.height_m], worlds: BTreeMap::new(), buf: Vec::new() })
     }
 
     /// Writes one frame's points (rover frame) with their truth labels.

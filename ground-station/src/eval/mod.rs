@@ -331,7 +331,8 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
 /// Runs `worlds` one after the other (see [`eval_world`]).
 pub fn eval_worlds(worlds: &[World], opts: &EvalOptions, on_frame: &mut dyn FnMut(&str)) -> Result<Vec<(String, Vec<Scores>)>, EvalError> {
     let mut exporter = match &opts.export {
-        Some(dir) => Some(Exporter::create(dir, opts)?),
+        // eval_world renders with the simulator's default camera mount.
+        Some(dir) => Some(Exporter::create(dir, &SimConfig::default().camera.extrinsics)?),
         None => None,
     };
     let mut out = Vec::new();
