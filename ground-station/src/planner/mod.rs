@@ -108,7 +108,7 @@ pub struct Planner {
     hits: Vec<f32>,
     /// Obstacle points planned with this frame (rover frame x, y).
     merged: Vec<[f32; 2]>,
-    /// The short-memory local map: obstacle and hazard points seen, odometry frame.
+    /// The short memory: obstacle and hazard points seen, odometry frame.
     memory: Vec<obstacles::Remembered>,
     /// Hazards the ground check found this frame (rover frame x, y).
     hazards: Vec<[f32; 2]>,

@@ -1,6 +1,6 @@
 //! The obstacle points a frame plans with (the height band, hazards, the
-//! short-memory local map of points out of the camera's view, repeated
-//! frames) and the clearance they leave per sector.
+//! short memory of points out of the camera's view, repeated frames) and the
+//! clearance they leave per sector.
 
 use protocol::messages::Pose2D;
 
@@ -24,7 +24,8 @@ fn digest(input: &PlanInput<'_>) -> u64 {
     h
 }
 
-/// A point of the planner's short-memory local map, in the odometry frame.
+/// A point of the planner's short memory (what the sectors still avoid once it
+/// has left the view), in the odometry frame; the route's map is `local_map`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Remembered {
     pub xy: [f32; 2],
