@@ -7,3 +7,4 @@ pub mod link;
 pub mod pipeline;
 pub mod planner;
 pub mod processor;
+pub mod tracker;

@@ -1,0 +1,292 @@
+//! Multi-object tracking of obstacles in the odometry frame: one
+//! constant-velocity Kalman filter per track, association by Mahalanobis
+//! distance inside a χ² gate (nearest pairs first), and k-of-n confirmation,
+//! so a one-frame ghost never becomes a track.
+//!
+//! Groundwork for the moving-obstacle issue (#12): the tracker is complete
+//! and tested on its own; the station does not feed it yet.
+
+use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
+use serde::{Deserialize, Serialize};
+
+/// Parameters of [`Tracker`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackerParams {
+    /// Standard deviation of a measured obstacle centre (m).
+    pub measurement_sigma_m: f32,
+    /// White-noise acceleration of the motion model (m/s²): how fast a track may change velocity.
+    pub accel_sigma_mps2: f32,
+    /// Gate: squared Mahalanobis distance (χ², 2 degrees of freedom; 9.21 keeps 99 %).
+    pub gate_chi2: f32,
+    /// A track is confirmed after `confirm_hits` detections within its last `confirm_window` frames.
+    pub confirm_hits: u32,
+    pub confirm_window: u32,
+    /// A confirmed track unseen this long is dropped (s); a tentative one at its first miss.
+    pub max_unseen_s: f32,
+    /// Speeds above this, and above twice their own uncertainty, label a track moving (m/s).
+    pub moving_speed_mps: f32,
+}
+
+impl Default for TrackerParams {
+    fn default() -> Self {
+        TrackerParams {
+            measurement_sigma_m: 0.05,
+            accel_sigma_mps2: 1.5,
+            gate_chi2: 9.21,
+            confirm_hits: 3,
+            confirm_window: 5,
+            max_unseen_s: 1.0,
+            moving_speed_mps: 0.15,
+        }
+    }
+}
+
+impl TrackerParams {
+    /// Checks every value (errors name the parameter as `tracker.<field>`).
+    pub fn validate(&self) -> Result<(), crate::planner::PlannerParamError> {
+        let err = |name: &'static str, problem: String| Err(crate::planner::PlannerParamError { name, problem });
+        for (name, v) in [
+            ("tracker.measurement_sigma_m", self.measurement_sigma_m),
+            ("tracker.accel_sigma_mps2", self.accel_sigma_mps2),
+            ("tracker.gate_chi2", self.gate_chi2),
+            ("tracker.max_unseen_s", self.max_unseen_s),
+            ("tracker.moving_speed_mps", self.moving_speed_mps),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return err(name, format!("must be > 0 and finite, got {v}"));
+            }
+        }
+        if self.confirm_hits == 0 || self.confirm_window < self.confirm_hits || self.confirm_window > 32 {
+            return err("tracker.confirm_hits", format!("need 1 <= confirm_hits <= confirm_window <= 32, got {} of {}", self.confirm_hits, self.confirm_window));
+        }
+        Ok(())
+    }
+}
+
+/// One tracked obstacle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    /// Stable for the track's life; never reused.
+    pub id: u64,
+    /// State `[x, y, vx, vy]` (odometry frame, m and m/s) and its covariance.
+    x: Vector4<f32>,
+    p: Matrix4<f32>,
+    /// Frames with a detection, newest in bit 0.
+    hits: u32,
+    pub confirmed: bool,
+    /// Time of the last detection (s).
+    pub last_seen_s: f64,
+}
+
+impl Track {
+    pub fn position(&self) -> [f32; 2] {
+        [self.x[0], self.x[1]]
+    }
+    pub fn velocity(&self) -> [f32; 2] {
+        [self.x[2], self.x[3]]
+    }
+    /// One standard deviation of the speed (m/s), from the velocity covariance.
+    pub fn speed_sigma(&self) -> f32 {
+        (0.5 * (self.p[(2, 2)] + self.p[(3, 3)])).max(0.0).sqrt()
+    }
+    /// Moving: faster than `moving_speed_mps` and than twice its own uncertainty.
+    pub fn is_moving(&self, params: &TrackerParams) -> bool {
+        let v = self.x[2].hypot(self.x[3]);
+        v > params.moving_speed_mps && v > 2.0 * self.speed_sigma()
+    }
+}
+
+/// The tracks and the filter that keeps them.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    params: TrackerParams,
+    tracks: Vec<Track>,
+    next_id: u64,
+    time_s: Option<f64>,
+}
+
+impl Tracker {
+    pub fn new(params: TrackerParams) -> Result<Tracker, crate::planner::PlannerParamError> {
+        params.validate()?;
+        Ok(Tracker { params, tracks: Vec::new(), next_id: 1, time_s: None })
+    }
+
+    /// All live tracks, tentative ones included (see [`Track::confirmed`]).
+    pub fn tracks(&self) -> &[Track] {
+        &self.tracks
+    }
+
+    /// Takes one frame's obstacle centres (odometry frame) measured at `time_s`.
+    /// A frame older than the last is ignored.
+    pub fn update(&mut self, time_s: f64, detections: &[[f32; 2]]) {
+        let dt = match self.time_s {
+            Some(t) if time_s < t => return,
+            Some(t) => (time_s - t) as f32,
+            None => 0.0,
+        };
+        self.time_s = Some(time_s);
+        let pr = self.params;
+        // Predict: constant velocity, white-noise acceleration.
+        let f = Matrix4::new(1.0, 0.0, dt, 0.0, 0.0, 1.0, 0.0, dt, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+        let q = {
+            let (d2, d3, d4) = (dt * dt, dt * dt * dt / 2.0, dt * dt * dt * dt / 4.0);
+            let a = pr.accel_sigma_mps2 * pr.accel_sigma_mps2;
+            Matrix4::new(d4, 0.0, d3, 0.0, 0.0, d4, 0.0, d3, d3, 0.0, d2, 0.0, 0.0, d3, 0.0, d2) * a
+        };
+        for t in &mut self.tracks {
+            t.x = f * t.x;
+            t.p = f * t.p * f.transpose() + q;
+            t.hits <<= 1;
+        }
+        // Associate: every gated (track, detection) pair by Mahalanobis distance, nearest first.
+        let r = Matrix2::identity() * (pr.measurement_sigma_m * pr.measurement_sigma_m);
+        let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
+        for (ti, t) in self.tracks.iter().enumerate() {
+            let s = t.p.fixed_view::<2, 2>(0, 0) + r;
+            let Some(si) = s.try_inverse() else { continue };
+            for (di, d) in detections.iter().enumerate() {
+                let y = Vector2::new(d[0] - t.x[0], d[1] - t.x[1]);
+                let m = (y.transpose() * si * y)[0];
+                if m <= pr.gate_chi2 {
+                    pairs.push((m, ti, di));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (mut track_used, mut det_used) = (vec![false; self.tracks.len()], vec![false; detections.len()]);
+        for (_, ti, di) in pairs {
+            if track_used[ti] || det_used[di] {
+                continue;
+            }
+            track_used[ti] = true;
+            det_used[di] = true;
+            let t = &mut self.tracks[ti];
+            let s = t.p.fixed_view::<2, 2>(0, 0) + r;
+            let Some(si) = s.try_inverse() else { continue };
+            let k = t.p.fixed_view::<4, 2>(0, 0) * si;
+            let y = Vector2::new(detections[di][0] - t.x[0], detections[di][1] - t.x[1]);
+            t.x += k * y;
+            let mut h = nalgebra::Matrix2x4::zeros();
+            h[(0, 0)] = 1.0;
+            h[(1, 1)] = 1.0;
+            t.p = (Matrix4::identity() - k * h) * t.p;
+            t.hits |= 1;
+            t.last_seen_s = time_s;
+            let window = if pr.confirm_window >= 32 { u32::MAX } else { (1u32 << pr.confirm_window) - 1 };
+            if (t.hits & window).count_ones() >= pr.confirm_hits {
+                t.confirmed = true;
+            }
+        }
+        // Tentative tracks go at their first miss; confirmed ones after max_unseen_s.
+        self.tracks.retain(|t| t.hits & 1 == 1 || (t.confirmed && time_s - t.last_seen_s <= pr.max_unseen_s as f64));
+        // New tentative tracks: position measured, velocity unknown (a walker's pace as 1 σ).
+        for (d, _) in detections.iter().zip(&det_used).filter(|(_, u)| !**u) {
+            let mut p = Matrix4::zeros();
+            p[(0, 0)] = pr.measurement_sigma_m * pr.measurement_sigma_m;
+            p[(1, 1)] = p[(0, 0)];
+            p[(2, 2)] = 1.0;
+            p[(3, 3)] = 1.0;
+            self.tracks.push(Track { id: self.next_id, x: Vector4::new(d[0], d[1], 0.0, 0.0), p, hits: 1, confirmed: pr.confirm_hits == 1, last_seen_s: time_s });
+            self.next_id += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn noisy(rng: &mut ChaCha8Rng, p: [f32; 2]) -> [f32; 2] {
+        // ±0.05 m uniform noise: within the measurement sigma's spirit.
+        [p[0] + rng.gen_range(-0.05..0.05), p[1] + rng.gen_range(-0.05..0.05)]
+    }
+
+    #[test]
+    fn a_walker_is_tracked_with_its_velocity_and_a_box_stands_still() {
+        let params = TrackerParams::default();
+        let mut tr = Tracker::new(params).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for i in 0..45 {
+            let t = i as f64 / 15.0;
+            let walker = [3.0 - 0.6 * t as f32, 0.2];
+            tr.update(t, &[noisy(&mut rng, walker), noisy(&mut rng, [2.0, -1.0])]);
+        }
+        let confirmed: Vec<&Track> = tr.tracks().iter().filter(|t| t.confirmed).collect();
+        assert_eq!(confirmed.len(), 2, "{:?}", tr.tracks());
+        let walker = confirmed.iter().find(|t| t.position()[1] > 0.0).unwrap();
+        let v = walker.velocity();
+        assert!((v[0] + 0.6).abs() < 0.1 && v[1].abs() < 0.1, "walker velocity {v:?}");
+        assert!(walker.is_moving(&params));
+        let still = confirmed.iter().find(|t| t.position()[1] < 0.0).unwrap();
+        assert!(still.velocity()[0].hypot(still.velocity()[1]) < 0.1 && !still.is_moving(&params), "{still:?}");
+        assert_eq!((confirmed[0].id.min(confirmed[1].id), confirmed[0].id.max(confirmed[1].id)), (1, 2), "ids are stable from the first frame");
+    }
+
+    #[test]
+    fn a_one_frame_ghost_never_becomes_a_track() {
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        tr.update(0.0, &[[1.0, 1.0]]);
+        tr.update(0.1, &[]);
+        tr.update(0.2, &[[1.0, -1.0]]);
+        tr.update(0.3, &[]);
+        assert!(tr.tracks().iter().all(|t| !t.confirmed));
+        assert!(tr.tracks().is_empty(), "tentative tracks go at their first miss: {:?}", tr.tracks());
+    }
+
+    #[test]
+    fn a_track_survives_a_short_occlusion_and_keeps_its_id() {
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        let at = |t: f64| [1.0 + 0.5 * t as f32, 0.0];
+        for i in 0..10 {
+            tr.update(i as f64 * 0.1, &[at(i as f64 * 0.1)]);
+        }
+        let id = tr.tracks()[0].id;
+        for i in 10..16 {
+            tr.update(i as f64 * 0.1, &[]); // 0.6 s unseen
+        }
+        tr.update(1.6, &[at(1.6)]);
+        assert_eq!(tr.tracks().len(), 1, "{:?}", tr.tracks());
+        assert_eq!(tr.tracks()[0].id, id);
+        for i in 17..40 {
+            tr.update(i as f64 * 0.1, &[]);
+        }
+        assert!(tr.tracks().is_empty(), "dropped after max_unseen_s");
+    }
+
+    #[test]
+    fn two_walkers_crossing_keep_their_ids() {
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut ids = None;
+        for i in 0..60 {
+            let t = i as f32 / 15.0;
+            let a = [2.0, -1.2 + 0.6 * t];
+            let b = [2.4, 1.2 - 0.6 * t];
+            tr.update(t as f64, &[noisy(&mut rng, a), noisy(&mut rng, b)]);
+            if i == 10 {
+                let find = |y: f32| tr.tracks().iter().find(|k| k.confirmed && (k.position()[1] - y).abs() < 0.2).unwrap().id;
+                ids = Some((find(a[1]), find(b[1])));
+            }
+        }
+        let (ia, ib) = ids.unwrap();
+        let get = |id: u64| tr.tracks().iter().find(|k| k.id == id).unwrap();
+        assert!(get(ia).velocity()[1] > 0.4 && get(ib).velocity()[1] < -0.4, "{:?}", tr.tracks());
+    }
+
+    #[test]
+    fn bad_parameters_are_named() {
+        let cases: [(fn(&mut TrackerParams), &str); 3] = [
+            (|p| p.gate_chi2 = 0.0, "tracker.gate_chi2"),
+            (|p| p.confirm_hits = 6, "tracker.confirm_hits"),
+            (|p| p.measurement_sigma_m = f32::NAN, "tracker.measurement_sigma_m"),
+        ];
+        for (edit, name) in cases {
+            let mut p = TrackerParams::default();
+            edit(&mut p);
+            assert_eq!(Tracker::new(p).unwrap_err().name, name);
+        }
+    }
+}
