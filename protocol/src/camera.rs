@@ -249,12 +249,39 @@ pub fn deproject(
     decimation: u32,
     out: &mut Vec<[f32; 3]>,
 ) -> Result<(), CameraError> {
+    deproject_inner(depth, intr, limits, decimation, out, None)
+}
+
+/// [`deproject`], also giving each point's pixel index (`v * width + u`) in
+/// `pixels`, for whoever needs per-pixel data beside the points (labels, colour).
+pub fn deproject_with_pixels(
+    depth: &DepthImage,
+    intr: &Intrinsics,
+    limits: RangeLimits,
+    decimation: u32,
+    out: &mut Vec<[f32; 3]>,
+    pixels: &mut Vec<u32>,
+) -> Result<(), CameraError> {
+    deproject_inner(depth, intr, limits, decimation, out, Some(pixels))
+}
+
+fn deproject_inner(
+    depth: &DepthImage,
+    intr: &Intrinsics,
+    limits: RangeLimits,
+    decimation: u32,
+    out: &mut Vec<[f32; 3]>,
+    mut pixels: Option<&mut Vec<u32>>,
+) -> Result<(), CameraError> {
     intr.validate()?;
     if depth.width != intr.width || depth.height != intr.height || depth.data.len() != intr.pixels() {
         return Err(CameraError::SizeMismatch { got: depth.data.len(), width: intr.width, height: intr.height });
     }
     let step = decimation.max(1) as usize;
     out.clear();
+    if let Some(px) = pixels.as_deref_mut() {
+        px.clear();
+    }
     let (w, h) = (intr.width as usize, intr.height as usize);
     let (inv_fx, inv_fy) = (1.0 / intr.fx, 1.0 / intr.fy);
     let unit = depth.depth_unit_m;
@@ -276,6 +303,9 @@ pub fn deproject(
                 (x, y) = undistort(intr, x, y);
             }
             out.push([x * z, y * z, z]);
+            if let Some(px) = pixels.as_deref_mut() {
+                px.push((v * w + u) as u32);
+            }
         }
     }
     Ok(())
@@ -335,6 +365,21 @@ mod tests {
         let (u, v) = project(&intr, pts[0]).unwrap();
         assert!((u - 200.0).abs() < 1e-3 && (v - 100.0).abs() < 1e-3, "{u} {v}");
         assert!((pts[0][2] - 1.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn deproject_with_pixels_names_each_point_s_pixel() {
+        let intr = Intrinsics::d435_848x480();
+        let mut data = vec![0u16; intr.pixels()];
+        for (i, d) in [(10 * 848 + 3, 900u16), (5, 50), (300 * 848 + 700, 2500)] {
+            data[i] = d;
+        }
+        let img = DepthImage { width: 848, height: 480, depth_unit_m: 0.001, data };
+        let (mut with, mut pixels, mut plain) = (Vec::new(), Vec::new(), Vec::new());
+        deproject_with_pixels(&img, &intr, RangeLimits::default(), 1, &mut with, &mut pixels).unwrap();
+        deproject(&img, &intr, RangeLimits::default(), 1, &mut plain).unwrap();
+        assert_eq!(with, plain);
+        assert_eq!(pixels, [10 * 848 + 3, 300 * 848 + 700], "the 5 cm pixel gives no point and no index");
     }
 
     #[test]

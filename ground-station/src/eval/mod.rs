@@ -29,7 +29,7 @@ pub mod scores;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use protocol::camera::RangeLimits;
+use protocol::camera::{deproject_with_pixels, DepthImage, RangeLimits};
 use protocol::messages::Twist;
 use rover_sim::collision::hole_distance;
 use rover_sim::kinematics::wrap_angle;
@@ -87,6 +87,8 @@ pub enum EvalError {
     Sim(#[from] rover_sim::SimError),
     #[error("pipeline: {0}")]
     Pipeline(#[from] PipelineError),
+    #[error("deprojecting a frame: {0}")]
+    Camera(#[from] protocol::camera::CameraError),
     #[error("export to {path}: {source}")]
     Export { path: PathBuf, source: std::io::Error },
 }
@@ -145,8 +147,7 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
             .collect();
     }
     let (mut depth, mut labels) = (Vec::new(), Vec::new());
-    let (mut points, mut truth): (Vec<[f32; 3]>, Vec<Truth>) = (Vec::new(), Vec::new());
-    let range = RangeLimits::default();
+    let (mut points, mut pixels, mut truth): (Vec<[f32; 3]>, Vec<u32>, Vec<Truth>) = (Vec::new(), Vec::new(), Vec::new());
     let inv_leaf = 1.0 / opts.pipeline.voxel.leaf;
     let key = |p: &[f32; 3]| [(p[0] * inv_leaf).floor() as i32, (p[1] * inv_leaf).floor() as i32, (p[2] * inv_leaf).floor() as i32];
     let mut voxels: HashMap<[i32; 3], (Class, [u32; 3])> = HashMap::new();
@@ -155,33 +156,24 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
     for frame in 0..opts.max_frames {
         let pose = sim.attitude();
         sim.render(&mut depth, &mut labels);
-        // Deproject as the station does (protocol::camera::deproject), keeping each point's label.
-        points.clear();
-        truth.clear();
-        let (lo, hi) = ((range.min_m / 0.001).ceil() as u32, (range.max_m / 0.001).floor() as u32);
-        let (w, h) = (intr.width as usize, intr.height as usize);
+        // Deproject as the station does, keeping each point's pixel for its label.
+        let img = DepthImage { width: intr.width, height: intr.height, depth_unit_m: 0.001, data: std::mem::take(&mut depth) };
+        let deprojected = deproject_with_pixels(&img, &intr, RangeLimits::default(), 1, &mut points, &mut pixels);
+        depth = img.data;
+        deprojected?;
         let body = protocol::camera::Extrinsics { x_m: 0.0, y_m: 0.0, height_m: 0.0, roll_rad: pose.roll, pitch_rad: pose.pitch, yaw_rad: pose.yaw }.rotation();
-        for v in 0..h {
-            for u in 0..w {
-                let d = depth[v * w + u] as u32;
-                if d < lo || d > hi {
-                    continue;
-                }
-                let z = d as f32 * 0.001;
-                points.push([(u as f32 - intr.ppx) / intr.fx * z, (v as f32 - intr.ppy) / intr.fy * z, z]);
-                truth.push(match labels[v * w + u] {
-                    LABEL_GROUND => Truth::Ground,
-                    LABEL_DROP => Truth::Below,
-                    LABEL_STEP => Truth::Step, // decided below, where the point lies
-                    l if l >= LABEL_OBSTACLE0 => Truth::Obstacle((l - LABEL_OBSTACLE0) as u32),
-                    _ => Truth::Below, // LABEL_NONE has no depth; never reached
-                });
-            }
-        }
+        truth.clear();
+        truth.extend(pixels.iter().map(|&i| match labels[i as usize] {
+            LABEL_GROUND => Truth::Ground,
+            LABEL_DROP => Truth::Below,
+            LABEL_STEP => Truth::Step, // decided below, where the point lies
+            l if l >= LABEL_OBSTACLE0 => Truth::Obstacle((l - LABEL_OBSTACLE0) as u32),
+            _ => Truth::Below, // LABEL_NONE has no depth; never reached
+        }));
         extr.to_rover_frame(&mut points);
         // World position of each point, for steps and holes.
         let world_xy = |p: &[f32; 3]| {
-            let q: Vec<f32> = (0..3).map(|i| (0..3).map(|k| body[i][k] * p[k]).sum::<f32>()).collect();
+            let q = [0, 1].map(|i| body[i][0] * p[0] + body[i][1] * p[1] + body[i][2] * p[2]);
             [q[0] + pose.x, q[1] + pose.y]
         };
         for (q, t) in points.iter().zip(truth.iter_mut()).filter(|(_, t)| **t == Truth::Step) {
