@@ -1,19 +1,66 @@
 //! [`DetectAndPlan`]: the station's per-frame processor. Decodes the frame's
 //! depth, deprojects it, moves the points into the rover frame, runs the
-//! detection pipeline (zone-wise ground by default) and the planner.
+//! detection pipeline (zone-wise ground by default), tracks the obstacles in
+//! the odometry frame, and plans: still obstacles as points (remembered once
+//! out of view), confirmed moving tracks by their predicted paths.
 
 use std::time::Instant;
 
-use protocol::camera::{deproject, DepthImage, RangeLimits};
+use protocol::camera::{deproject, DepthImage, Extrinsics, Intrinsics, RangeLimits};
 use protocol::config::ConfigError;
 use protocol::depth_codec::{decode_frame_into, decode_points, DepthDecoder};
-use protocol::messages::{CloudFrame, CodecId};
+use protocol::messages::{CloudFrame, CodecId, Pose2D};
 use serde::{Deserialize, Serialize};
 
 use crate::pipeline::obstacles::Obstacle;
 use crate::pipeline::{Detection, GroundSurface, Pipeline, PipelineError, PipelineParams};
-use crate::planner::{Plan, PlanInput, Planner, PlannerParamError, PlannerParams};
+use crate::planner::{height_above_ground, MovingObstacle, Plan, PlanInput, Planner, PlannerParamError, PlannerParams};
 use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
+use crate::tracker::{Measurement, Tracker, TrackerParams};
+
+/// Clusters with a point within this of the image's left or right side are
+/// not measured by the tracker (rad, about 3°).
+const EDGE_BAND_RAD: f32 = 0.05;
+
+/// What the tracker measures of each of a detection's clusters (`det.clusters`
+/// order), in the odometry frame at `pose`: the mean of its points (robust to
+/// the flying pixels a cluster's box stretches to) and the radius round it
+/// that holds 90 % of them. None for a cluster the planner would not act on
+/// (fewer than `planner.hit_points` points in its height band above the
+/// ground), one outside the tracker's `min_radius_m..=max_radius_m` (a pole,
+/// a face seen edge-on, a wall seen in part), or one cut
+/// by the side of the image (`mount` and `intr` say where that is): their
+/// centres slide as more comes into view.
+pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, intr: &Intrinsics, tracker: &TrackerParams, planner: &PlannerParams) -> Vec<Option<Measurement>> {
+    let (s, c) = pose.yaw_rad.sin_cos();
+    let (left, right) = ((intr.ppx / intr.fx).atan() - EDGE_BAND_RAD, -((intr.width as f32 - intr.ppx) / intr.fx).atan() + EDGE_BAND_RAD);
+    let mut dist = Vec::new();
+    det.clusters
+        .iter()
+        .map(|cluster| {
+            let points = || cluster.iter().map(|&i| det.obstacle_cloud[i as usize]);
+            let in_band = points()
+                .filter(|q| {
+                    let h = height_above_ground(&det.ground, q, planner.ground.max_plane_offset_m);
+                    h >= planner.min_obstacle_height_m && h <= planner.max_obstacle_height_m
+                })
+                .count();
+            if cluster.is_empty() || in_band < planner.hit_points || points().any(|q| {
+                let b = (q[1] - mount.y_m).atan2(q[0] - mount.x_m) - mount.yaw_rad;
+                b > left || b < right
+            }) {
+                return None;
+            }
+            let n = cluster.len() as f32;
+            let centre = points().fold([0.0f32; 2], |a, q| [a[0] + q[0] / n, a[1] + q[1] / n]);
+            dist.clear();
+            dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
+            let k = ((dist.len() - 1) as f32 * 0.9) as usize;
+            let radius_m = *dist.select_nth_unstable_by(k, f32::total_cmp).1;
+            (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: [pose.x_m + c * centre[0] - s * centre[1], pose.y_m + s * centre[0] + c * centre[1]], radius_m })
+        })
+        .collect()
+}
 
 /// Settings of [`DetectAndPlan`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -25,6 +72,7 @@ pub struct DetectAndPlanConfig {
     pub decimation: u32,
     pub pipeline: PipelineParams,
     pub planner: PlannerParams,
+    pub tracker: TrackerParams,
     /// Plan with this latency (s) instead of the measured one. The lock-step
     /// simulator sets it to its frame period so decisions do not depend on
     /// host timing; leave `None` on a real rover.
@@ -38,6 +86,7 @@ impl Default for DetectAndPlanConfig {
             decimation: 1,
             pipeline: PipelineParams::default(),
             planner: PlannerParams::default(),
+            tracker: TrackerParams::default(),
             fixed_latency_s: None,
         }
     }
@@ -63,6 +112,7 @@ impl DetectAndPlanConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.pipeline.validate()?;
         self.planner.validate()?;
+        self.tracker.validate().map_err(|e| ConfigError::new(e.name.trim_start_matches("tracker."), e.problem).within("tracker"))?;
         protocol::config::in_range("decimation", self.decimation, 1, 16)?;
         if !(self.range.min_m >= 0.0 && self.range.max_m > self.range.min_m && self.range.max_m.is_finite()) {
             return Err(ConfigError::new("range", format!("{}..{} m is not a valid interval", self.range.min_m, self.range.max_m)));
@@ -76,14 +126,34 @@ impl DetectAndPlanConfig {
     }
 }
 
+/// One obstacle the station reports: the cluster's summary and its track.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ReportedObstacle {
+    /// In the rover frame.
+    #[serde(flatten)]
+    pub obstacle: Obstacle,
+    /// The track it belongs to (0: not tracked, as without odometry or when too large to be one thing).
+    pub track_id: u64,
+    /// Velocity over the ground in rover-frame axes (m/s), and its one-sigma speed uncertainty.
+    pub velocity_mps: [f32; 2],
+    pub speed_sigma_mps: f32,
+    /// Its track is confirmed (k of n frames) and labelled moving.
+    pub confirmed: bool,
+    pub moving: bool,
+}
+
 /// What the last frame gave, for displays and logs.
 #[derive(Debug, Clone, Default)]
 pub struct FrameReport {
     pub frame_sequence: u64,
     pub points: usize,
     pub plan: Option<Plan>,
-    /// Obstacles in the rover frame.
-    pub obstacles: Vec<Obstacle>,
+    /// Obstacles in the rover frame, with their tracks.
+    pub obstacles: Vec<ReportedObstacle>,
+    /// The moving tracks the planner was given (rover frame), those out of view included.
+    pub moving: Vec<MovingObstacle>,
+    /// Time the tracker took (ms).
+    pub tracking_ms: f64,
     pub plane: Option<[f32; 4]>,
     pub ground: GroundSurface,
     pub pipeline_ms: f64,
@@ -101,6 +171,8 @@ pub struct DetectAndPlan {
     depth: DepthImage,
     points: Vec<[f32; 3]>,
     obstacle_points: Vec<[f32; 3]>,
+    tracker: Tracker,
+    measurements: Vec<Measurement>,
     report: FrameReport,
 }
 
@@ -115,8 +187,15 @@ impl DetectAndPlan {
             depth: DepthImage { width: 0, height: 0, depth_unit_m: 0.0, data: Vec::new() },
             points: Vec::new(),
             obstacle_points: Vec::new(),
+            tracker: Tracker::new(cfg.tracker).map_err(|e| ConfigError::new(e.name, e.problem))?,
+            measurements: Vec::new(),
             report: FrameReport::default(),
         })
+    }
+
+    /// The tracker, with its live tracks (odometry frame).
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
     }
 
     /// The last frame's details.
@@ -147,10 +226,9 @@ impl DetectAndPlan {
         } else {
             self.pipeline.run(&self.points).map_err(|e| ProcessError::Pipeline(e.to_string()))?
         };
-        self.obstacle_points.clear();
-        for c in det.oversized.iter().chain(&det.clusters) {
-            self.obstacle_points.extend(c.iter().map(|&i| det.obstacle_cloud[i as usize]));
-        }
+        let t_track = Instant::now();
+        let (obstacles, moving) = self.track(&det, frame, &ctx.hello.extrinsics);
+        let tracking_ms = t_track.elapsed().as_secs_f64() * 1e3;
         let latency_s = self.cfg.fixed_latency_s.unwrap_or(ctx.latency_s);
         let plan = self.planner.plan(&PlanInput {
             obstacle_points: &self.obstacle_points,
@@ -159,6 +237,7 @@ impl DetectAndPlan {
             ground: &det.ground,
             pose: frame.odometry,
             latency_s,
+            moving: &moving,
         });
         self.report = FrameReport {
             frame_sequence: frame.sequence,
@@ -167,10 +246,82 @@ impl DetectAndPlan {
             plane: det.plane,
             ground: det.ground,
             pipeline_ms: det.timings.total,
-            obstacles: det.obstacles,
+            obstacles,
+            moving,
+            tracking_ms,
             total_ms: t0.elapsed().as_secs_f32() * 1e3,
         };
         Ok(plan)
+    }
+
+    /// Tracks the frame's clusters in the odometry frame; fills
+    /// `obstacle_points` with the points of all but the confirmed moving ones,
+    /// which go to the planner as predicted paths instead (with the moving
+    /// tracks not seen this frame, by their prediction). Without odometry
+    /// nothing is tracked: every obstacle is planned as still.
+    fn track(&mut self, det: &Detection, frame: &CloudFrame, mount: &Extrinsics) -> (Vec<ReportedObstacle>, Vec<MovingObstacle>) {
+        self.obstacle_points.clear();
+        for c in &det.oversized {
+            self.obstacle_points.extend(c.iter().map(|&i| det.obstacle_cloud[i as usize]));
+        }
+        let untracked = |o: &Obstacle| ReportedObstacle { obstacle: o.clone(), track_id: 0, velocity_mps: [0.0; 2], speed_sigma_mps: 0.0, confirmed: false, moving: false };
+        let Some(pose) = frame.odometry else {
+            for c in &det.clusters {
+                self.obstacle_points.extend(c.iter().map(|&i| det.obstacle_cloud[i as usize]));
+            }
+            return (det.obstacles.iter().map(untracked).collect(), Vec::new());
+        };
+        let (s, c) = pose.yaw_rad.sin_cos();
+        let to_rover = |p: [f32; 2]| {
+            let (dx, dy) = (p[0] - pose.x_m, p[1] - pose.y_m);
+            [c * dx + s * dy, -s * dx + c * dy]
+        };
+        let rotate_to_rover = |v: [f32; 2]| [c * v[0] + s * v[1], -s * v[0] + c * v[1]];
+        let (oversized, clustered) = det.obstacles.split_at(det.oversized.len().min(det.obstacles.len()));
+        let measured = cluster_measurements(det, pose, mount, &frame.intrinsics, &self.cfg.tracker, &self.cfg.planner);
+        self.measurements.clear();
+        self.measurements.extend(measured.iter().flatten());
+        let time_s = frame.source_us as f64 * 1e-6;
+        let ids = self.tracker.update(time_s, &self.measurements).to_vec();
+        let mut next = ids.iter();
+        let mut reported: Vec<ReportedObstacle> = oversized.iter().map(untracked).collect();
+        let mut moving_ids = Vec::new();
+        for ((o, cluster), m) in clustered.iter().zip(&det.clusters).zip(&measured) {
+            let id = if m.is_some() { next.next().copied().unwrap_or(0) } else { 0 };
+            let track = self.tracker.tracks().iter().find(|t| t.id == id);
+            let mut rep = untracked(o);
+            if let Some(t) = track {
+                rep.track_id = t.id;
+                rep.velocity_mps = rotate_to_rover(t.velocity());
+                rep.speed_sigma_mps = t.speed_sigma();
+                rep.confirmed = t.confirmed;
+                rep.moving = t.confirmed && t.is_moving();
+            }
+            if rep.moving {
+                moving_ids.push(rep.track_id);
+            } else {
+                self.obstacle_points.extend(cluster.iter().map(|&i| det.obstacle_cloud[i as usize]));
+            }
+            reported.push(rep);
+        }
+        // Every confirmed moving track, seen this frame or not (occluded, or out of
+        // the view); and still ones that may set off again the way they went.
+        let resume_s = self.cfg.tracker.resume_within_s;
+        let moving = self
+            .tracker
+            .tracks()
+            .iter()
+            .filter(|t| t.confirmed)
+            .filter_map(|t| {
+                let velocity = if t.is_moving() && (moving_ids.contains(&t.id) || t.last_seen_s < time_s) {
+                    t.velocity()
+                } else {
+                    t.may_resume(time_s, resume_s)?
+                };
+                Some(MovingObstacle { track_id: t.id, position: to_rover(t.position()), velocity: rotate_to_rover(velocity), radius_m: t.radius_m })
+            })
+            .collect();
+        (reported, moving)
     }
 }
 
@@ -242,6 +393,7 @@ mod tests {
         CloudFrame {
             sequence: 1,
             capture_us: 0,
+            source_us: 0,
             sent_us: 0,
             codec,
             width: intr.width,

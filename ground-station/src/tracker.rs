@@ -3,8 +3,8 @@
 //! distance inside a χ² gate (nearest pairs first), and k-of-n confirmation,
 //! so a one-frame ghost never becomes a track.
 //!
-//! Groundwork for the moving-obstacle issue (#12): the tracker is complete
-//! and tested on its own; the station does not feed it yet.
+//! The station feeds it each frame's cluster centres (`DetectAndPlan`), and
+//! the planner plans with the confirmed moving tracks' predicted paths.
 
 use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
 use serde::{Deserialize, Serialize};
@@ -26,6 +26,15 @@ pub struct TrackerParams {
     pub max_unseen_s: f32,
     /// Speeds above this, and above twice their own uncertainty, label a track moving (m/s).
     pub moving_speed_mps: f32,
+    /// A still track that moved within this long (s) is planned as if it may
+    /// set off again the way it went.
+    pub resume_within_s: f32,
+    /// Obstacles larger than this radius (m) are not tracked: a wall seen in
+    /// part has a centre that slides along it as more comes into view.
+    pub max_radius_m: f32,
+    /// Nor thinner than this (m): a pole does not walk, and a face seen edge-on
+    /// (a sliver whose visible part slides along the face) is no pedestrian.
+    pub min_radius_m: f32,
 }
 
 impl Default for TrackerParams {
@@ -36,8 +45,11 @@ impl Default for TrackerParams {
             gate_chi2: 9.21,
             confirm_hits: 3,
             confirm_window: 5,
-            max_unseen_s: 1.0,
+            max_unseen_s: 2.0,
             moving_speed_mps: 0.15,
+            max_radius_m: 0.8,
+            min_radius_m: 0.05,
+            resume_within_s: 5.0,
         }
     }
 }
@@ -52,10 +64,15 @@ impl TrackerParams {
             ("tracker.gate_chi2", self.gate_chi2),
             ("tracker.max_unseen_s", self.max_unseen_s),
             ("tracker.moving_speed_mps", self.moving_speed_mps),
+            ("tracker.max_radius_m", self.max_radius_m),
+            ("tracker.resume_within_s", self.resume_within_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return err(name, format!("must be > 0 and finite, got {v}"));
             }
+        }
+        if !(self.min_radius_m >= 0.0 && self.min_radius_m < self.max_radius_m) {
+            return err("tracker.min_radius_m", format!("must be >= 0 and below max_radius_m ({}), got {}", self.max_radius_m, self.min_radius_m));
         }
         if self.confirm_hits == 0 || self.confirm_window < self.confirm_hits || self.confirm_window > 32 {
             return err("tracker.confirm_hits", format!("need 1 <= confirm_hits <= confirm_window <= 32, got {} of {}", self.confirm_hits, self.confirm_window));
@@ -64,11 +81,36 @@ impl TrackerParams {
     }
 }
 
+/// One obstacle as measured in one frame (odometry frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    /// Centre (m).
+    pub xy: [f32; 2],
+    /// Radius of a circle round the centre that holds what was seen (m).
+    pub radius_m: f32,
+}
+
+impl Measurement {
+    /// A point-sized measurement at `xy`.
+    pub fn at(xy: [f32; 2]) -> Measurement {
+        Measurement { xy, radius_m: 0.0 }
+    }
+}
+
 /// One tracked obstacle.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Track {
     /// Stable for the track's life; never reused.
     pub id: u64,
+    /// The largest radius measured (m): a side seen first grows into the whole.
+    pub radius_m: f32,
+    /// Frames since the track began (its first detection is frame 1).
+    pub frames: u32,
+    /// The moving/stationary label, with hysteresis (see [`Track::is_moving`]).
+    moving: bool,
+    /// The velocity it last moved with (the fastest of its last stretch of moving), and when it stopped (see [`Track::may_resume`]).
+    last_moving_velocity: Option<[f32; 2]>,
+    stopped_at_s: f64,
     /// State `[x, y, vx, vy]` (odometry frame, m and m/s) and its covariance.
     x: Vector4<f32>,
     p: Matrix4<f32>,
@@ -90,10 +132,40 @@ impl Track {
     pub fn speed_sigma(&self) -> f32 {
         (0.5 * (self.p[(2, 2)] + self.p[(3, 3)])).max(0.0).sqrt()
     }
-    /// Moving: faster than `moving_speed_mps` and than twice its own uncertainty.
-    pub fn is_moving(&self, params: &TrackerParams) -> bool {
+    /// Moving: it became so when its speed exceeded `moving_speed_mps` and twice
+    /// its own uncertainty, and stays so until the speed drops below half that
+    /// (hysteresis, so a walker slowing down does not flicker).
+    pub fn is_moving(&self) -> bool {
+        self.moving
+    }
+
+    /// Where the constant-velocity model puts it `dt_s` from its last update.
+    pub fn predicted(&self, dt_s: f32) -> [f32; 2] {
+        [self.x[0] + self.x[2] * dt_s, self.x[1] + self.x[3] * dt_s]
+    }
+
+    /// A still track that moved before, stopped less than `within_s` ago:
+    /// the velocity it may set off with again (a pedestrian waiting, a cart
+    /// that paused), for the planner to keep out of that way.
+    pub fn may_resume(&self, now_s: f64, within_s: f32) -> Option<[f32; 2]> {
+        self.last_moving_velocity.filter(|_| !self.moving && now_s - self.stopped_at_s <= within_s as f64)
+    }
+
+    fn update_label(&mut self, params: &TrackerParams, time_s: f64) {
         let v = self.x[2].hypot(self.x[3]);
-        v > params.moving_speed_mps && v > 2.0 * self.speed_sigma()
+        let was = self.moving;
+        self.moving = if self.moving {
+            v > 0.5 * params.moving_speed_mps
+        } else {
+            v > params.moving_speed_mps && v > 2.0 * self.speed_sigma()
+        };
+        if self.moving && self.confirmed {
+            // The fastest of this stretch of moving: the filter lags a stop, so its last estimates are too slow.
+            let fastest = self.last_moving_velocity.filter(|l| was && l[0].hypot(l[1]) > v);
+            self.last_moving_velocity = Some(fastest.unwrap_or(self.velocity()));
+        } else if was {
+            self.stopped_at_s = time_s;
+        }
     }
 }
 
@@ -104,12 +176,14 @@ pub struct Tracker {
     tracks: Vec<Track>,
     next_id: u64,
     time_s: Option<f64>,
+    /// Per detection of the last update: the id of the track it updated or began.
+    assigned: Vec<u64>,
 }
 
 impl Tracker {
     pub fn new(params: TrackerParams) -> Result<Tracker, crate::planner::PlannerParamError> {
         params.validate()?;
-        Ok(Tracker { params, tracks: Vec::new(), next_id: 1, time_s: None })
+        Ok(Tracker { params, tracks: Vec::new(), next_id: 1, time_s: None, assigned: Vec::new() })
     }
 
     /// All live tracks, tentative ones included (see [`Track::confirmed`]).
@@ -117,11 +191,51 @@ impl Tracker {
         &self.tracks
     }
 
-    /// Takes one frame's obstacle centres (odometry frame) measured at `time_s`.
-    /// A frame older than the last is ignored.
-    pub fn update(&mut self, time_s: f64, detections: &[[f32; 2]]) {
+    pub fn params(&self) -> &TrackerParams {
+        &self.params
+    }
+
+    /// Every (track, detection) pair inside the gate, by Mahalanobis distance, nearest first.
+    fn gated_pairs(&self, detections: &[Measurement]) -> Vec<(f32, usize, usize)> {
+        let sigma2 = self.params.measurement_sigma_m * self.params.measurement_sigma_m;
+        let r = Matrix2::identity() * sigma2;
+        let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
+        for (ti, t) in self.tracks.iter().enumerate() {
+            let s = t.p.fixed_view::<2, 2>(0, 0) + r;
+            let Some(si) = s.try_inverse() else { continue };
+            for (di, d) in detections.iter().enumerate() {
+                let y = Vector2::new(d.xy[0] - t.x[0], d.xy[1] - t.x[1]);
+                let m = (y.transpose() * si * y)[0];
+                if m <= self.params.gate_chi2 {
+                    pairs.push((m, ti, di));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        pairs
+    }
+
+    /// Takes one frame's obstacles (odometry frame) measured at `time_s`, and
+    /// returns, per detection, the id of the track it updated or began. A
+    /// frame older than the last is ignored (no ids). A repeat of the last
+    /// frame's time changes nothing but the assignment.
+    pub fn update(&mut self, time_s: f64, detections: &[Measurement]) -> &[u64] {
+        self.assigned.clear();
         let dt = match self.time_s {
-            Some(t) if time_s < t => return,
+            Some(t) if time_s < t => return &self.assigned,
+            Some(t) if time_s == t => {
+                // The same instant again (a re-sent frame): name the tracks, change nothing.
+                let pairs = self.gated_pairs(detections);
+                self.assigned.resize(detections.len(), 0);
+                let mut used = vec![false; self.tracks.len()];
+                for (_, ti, di) in pairs {
+                    if !used[ti] && self.assigned[di] == 0 {
+                        used[ti] = true;
+                        self.assigned[di] = self.tracks[ti].id;
+                    }
+                }
+                return &self.assigned;
+            }
             Some(t) => (time_s - t) as f32,
             None => 0.0,
         };
@@ -141,20 +255,9 @@ impl Tracker {
         }
         // Associate: every gated (track, detection) pair by Mahalanobis distance, nearest first.
         let r = Matrix2::identity() * (pr.measurement_sigma_m * pr.measurement_sigma_m);
-        let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
-        for (ti, t) in self.tracks.iter().enumerate() {
-            let s = t.p.fixed_view::<2, 2>(0, 0) + r;
-            let Some(si) = s.try_inverse() else { continue };
-            for (di, d) in detections.iter().enumerate() {
-                let y = Vector2::new(d[0] - t.x[0], d[1] - t.x[1]);
-                let m = (y.transpose() * si * y)[0];
-                if m <= pr.gate_chi2 {
-                    pairs.push((m, ti, di));
-                }
-            }
-        }
-        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let pairs = self.gated_pairs(detections);
         let (mut track_used, mut det_used) = (vec![false; self.tracks.len()], vec![false; detections.len()]);
+        self.assigned.resize(detections.len(), 0);
         for (_, ti, di) in pairs {
             if track_used[ti] || det_used[di] {
                 continue;
@@ -162,10 +265,12 @@ impl Tracker {
             track_used[ti] = true;
             det_used[di] = true;
             let t = &mut self.tracks[ti];
+            self.assigned[di] = t.id;
+            t.radius_m = t.radius_m.max(detections[di].radius_m);
             let s = t.p.fixed_view::<2, 2>(0, 0) + r;
             let Some(si) = s.try_inverse() else { continue };
             let k = t.p.fixed_view::<4, 2>(0, 0) * si;
-            let y = Vector2::new(detections[di][0] - t.x[0], detections[di][1] - t.x[1]);
+            let y = Vector2::new(detections[di].xy[0] - t.x[0], detections[di].xy[1] - t.x[1]);
             t.x += k * y;
             let mut h = nalgebra::Matrix2x4::zeros();
             h[(0, 0)] = 1.0;
@@ -178,18 +283,36 @@ impl Tracker {
                 t.confirmed = true;
             }
         }
+        for t in &mut self.tracks {
+            t.frames += 1;
+            t.update_label(&pr, time_s);
+        }
         // Tentative tracks go at their first miss; confirmed ones after max_unseen_s.
         self.tracks.retain(|t| t.hits & 1 == 1 || (t.confirmed && time_s - t.last_seen_s <= pr.max_unseen_s as f64));
         // New tentative tracks: position measured, velocity unknown (a walker's pace as 1 σ).
-        for (d, _) in detections.iter().zip(&det_used).filter(|(_, u)| !**u) {
+        for (di, d) in detections.iter().enumerate().filter(|(i, _)| !det_used[*i]) {
+            self.assigned[di] = self.next_id;
             let mut p = Matrix4::zeros();
             p[(0, 0)] = pr.measurement_sigma_m * pr.measurement_sigma_m;
             p[(1, 1)] = p[(0, 0)];
             p[(2, 2)] = 1.0;
             p[(3, 3)] = 1.0;
-            self.tracks.push(Track { id: self.next_id, x: Vector4::new(d[0], d[1], 0.0, 0.0), p, hits: 1, confirmed: pr.confirm_hits == 1, last_seen_s: time_s });
+            self.tracks.push(Track {
+                id: self.next_id,
+                radius_m: d.radius_m,
+                frames: 1,
+                moving: false,
+                last_moving_velocity: None,
+                stopped_at_s: time_s,
+                x: Vector4::new(d.xy[0], d.xy[1], 0.0, 0.0),
+                p,
+                hits: 1,
+                confirmed: pr.confirm_hits == 1,
+                last_seen_s: time_s,
+            });
             self.next_id += 1;
         }
+        &self.assigned
     }
 }
 
@@ -199,9 +322,13 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    fn noisy(rng: &mut ChaCha8Rng, p: [f32; 2]) -> [f32; 2] {
+    fn noisy(rng: &mut ChaCha8Rng, p: [f32; 2]) -> Measurement {
         // ±0.05 m uniform noise: within the measurement sigma's spirit.
-        [p[0] + rng.gen_range(-0.05..0.05), p[1] + rng.gen_range(-0.05..0.05)]
+        Measurement::at([p[0] + rng.gen_range(-0.05..0.05), p[1] + rng.gen_range(-0.05..0.05)])
+    }
+
+    fn at(p: [f32; 2]) -> [Measurement; 1] {
+        [Measurement::at(p)]
     }
 
     #[test]
@@ -219,18 +346,56 @@ mod tests {
         let walker = confirmed.iter().find(|t| t.position()[1] > 0.0).unwrap();
         let v = walker.velocity();
         assert!((v[0] + 0.6).abs() < 0.1 && v[1].abs() < 0.1, "walker velocity {v:?}");
-        assert!(walker.is_moving(&params));
+        assert!(walker.is_moving());
         let still = confirmed.iter().find(|t| t.position()[1] < 0.0).unwrap();
-        assert!(still.velocity()[0].hypot(still.velocity()[1]) < 0.1 && !still.is_moving(&params), "{still:?}");
+        assert!(still.velocity()[0].hypot(still.velocity()[1]) < 0.1 && !still.is_moving(), "{still:?}");
         assert_eq!((confirmed[0].id.min(confirmed[1].id), confirmed[0].id.max(confirmed[1].id)), (1, 2), "ids are stable from the first frame");
+    }
+
+    #[test]
+    fn ids_per_detection_and_a_label_that_follows_stop_and_start() {
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let first = tr.update(0.0, &[Measurement { xy: [2.0, 0.0], radius_m: 0.2 }, Measurement::at([5.0, 5.0])]).to_vec();
+        assert_eq!(first, vec![1, 2]);
+        // Moves at 0.5 m/s for 2 s, stands for 2 s, moves again.
+        let mut y = 0.0f32;
+        let mut labels = Vec::new();
+        let mut resume = None;
+        for i in 1..90 {
+            let t = i as f32 / 15.0;
+            if !(2.0..4.0).contains(&t) {
+                y += 0.5 / 15.0;
+            }
+            let ids = tr.update(t as f64, &[Measurement { xy: noisy(&mut rng, [2.0, y]).xy, radius_m: 0.3 }]).to_vec();
+            assert_eq!(ids, vec![1], "frame {i}: the same track all along");
+            labels.push((t, tr.tracks()[0].is_moving()));
+            if i == 55 {
+                resume = tr.tracks()[0].may_resume(t as f64, 5.0);
+                assert!(tr.tracks()[0].may_resume(t as f64 + 6.0, 5.0).is_none(), "not after resume_within_s");
+            }
+        }
+        let track = &tr.tracks()[0];
+        assert_eq!((track.radius_m, track.frames), (0.3, 90));
+        let moving_in = |a: f32, b: f32| labels.iter().filter(|(t, _)| (a..b).contains(t)).all(|(_, m)| *m);
+        let still_in = |a: f32, b: f32| labels.iter().filter(|(t, _)| (a..b).contains(t)).all(|(_, m)| !*m);
+        assert!(moving_in(0.7, 2.0) && still_in(2.7, 4.0) && moving_in(4.7, 6.0), "{labels:?}");
+        assert!(resume.is_some_and(|v| v[1] > 0.3), "standing, it may go on the way it went: {resume:?}");
+        let p = track.predicted(1.0);
+        assert!((p[1] - track.position()[1] - 0.5).abs() < 0.15, "one second ahead: {p:?}");
+        assert!(tr.update(1.0, &[Measurement::at([0.0, 0.0])]).is_empty(), "an older frame is ignored");
+        let before = tr.tracks().to_vec();
+        let last = 89.0f32 / 15.0;
+        let again = tr.update(last as f64, &[Measurement::at(before[0].position()), Measurement::at([9.0, 9.0])]).to_vec();
+        assert_eq!((again, tr.tracks()), (vec![1, 0], &before[..]), "the same instant again changes nothing");
     }
 
     #[test]
     fn a_one_frame_ghost_never_becomes_a_track() {
         let mut tr = Tracker::new(TrackerParams::default()).unwrap();
-        tr.update(0.0, &[[1.0, 1.0]]);
+        tr.update(0.0, &at([1.0, 1.0]));
         tr.update(0.1, &[]);
-        tr.update(0.2, &[[1.0, -1.0]]);
+        tr.update(0.2, &at([1.0, -1.0]));
         tr.update(0.3, &[]);
         assert!(tr.tracks().iter().all(|t| !t.confirmed));
         assert!(tr.tracks().is_empty(), "tentative tracks go at their first miss: {:?}", tr.tracks());
@@ -239,15 +404,15 @@ mod tests {
     #[test]
     fn a_track_survives_a_short_occlusion_and_keeps_its_id() {
         let mut tr = Tracker::new(TrackerParams::default()).unwrap();
-        let at = |t: f64| [1.0 + 0.5 * t as f32, 0.0];
+        let pos = |t: f64| [1.0 + 0.5 * t as f32, 0.0];
         for i in 0..10 {
-            tr.update(i as f64 * 0.1, &[at(i as f64 * 0.1)]);
+            tr.update(i as f64 * 0.1, &at(pos(i as f64 * 0.1)));
         }
         let id = tr.tracks()[0].id;
         for i in 10..16 {
             tr.update(i as f64 * 0.1, &[]); // 0.6 s unseen
         }
-        tr.update(1.6, &[at(1.6)]);
+        tr.update(1.6, &at(pos(1.6)));
         assert_eq!(tr.tracks().len(), 1, "{:?}", tr.tracks());
         assert_eq!(tr.tracks()[0].id, id);
         for i in 17..40 {

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{Extrinsics, Intrinsics};
 
 /// Version of the message set; a peer with another version is refused.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 
 /// Identifies a depth/point codec on the wire and in recordings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -93,8 +93,13 @@ pub enum HelloReply {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CloudFrame {
     pub sequence: u64,
-    /// Capture time on the rover clock (µs).
+    /// Capture time on the rover clock (µs): what latency is measured from.
     pub capture_us: u64,
+    /// The source's own time of the capture (µs): the camera's frame clock,
+    /// the simulator's time, a recording's original time. Motion (obstacle
+    /// tracking) is measured on it, so a lock-step simulation or a replay
+    /// gives the same velocities however fast the host runs.
+    pub source_us: u64,
     /// Time the rover handed the frame to the link (µs, rover clock).
     pub sent_us: u64,
     pub codec: CodecId,
@@ -136,6 +141,9 @@ pub enum SteerReason {
     OperatorStop,
     /// The station has no recent frame to base a command on.
     StaleFrame,
+    /// Giving way to a moving obstacle: waiting for it to pass, or backing off
+    /// from one coming at the rover.
+    Yield,
 }
 
 /// Velocity command in ROS Twist units.

@@ -25,7 +25,7 @@ use crate::messages::{CloudFrame, RoverMessage, StationMessage};
 /// First byte of every encoded message: cheaply rejects stray bytes.
 pub const WIRE_TAG: u8 = 0xD4;
 /// Second byte: the wire layout version (bumped with [`crate::messages::PROTOCOL_VERSION`]).
-pub const WIRE_VERSION: u8 = 2;
+pub const WIRE_VERSION: u8 = 3;
 
 /// Largest control message (Hello, command, telemetry, ping) in bytes.
 pub const MAX_CONTROL_MESSAGE: usize = 64 * 1024;
@@ -277,6 +277,7 @@ mod tests {
         CloudFrame {
             sequence: 7,
             capture_us: 1_000_000,
+            source_us: 1_000_000,
             sent_us: 1_000_500,
             codec: CodecId::Raw16,
             width: 4,

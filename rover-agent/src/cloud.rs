@@ -107,6 +107,7 @@ pub fn encode_frame(
     Ok(CloudFrame {
         sequence: frame.sequence,
         capture_us: frame.capture_us,
+        source_us: frame.capture_us,
         sent_us: 0,
         codec,
         width: depth.width,

@@ -647,6 +647,7 @@ fn small_frame(codec: CodecId, seq: u64, w: u32, h: u32, odometry: bool) -> Clou
     CloudFrame {
         sequence: seq,
         capture_us: 1_000_000 + seq * 33_333,
+        source_us: seq * 33_333,
         sent_us: 1_002_000 + seq * 33_333,
         codec,
         width: w,

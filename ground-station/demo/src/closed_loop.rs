@@ -157,7 +157,8 @@ impl FrameProcessor for ViewedProcessor {
         let detected = r
             .obstacles
             .iter()
-            .map(|o| {
+            .map(|r| {
+                let o = &r.obstacle;
                 let c = odom_to_world(self.start, odom, [o.centroid[0], o.centroid[1]]);
                 (c, [(o.max[0] - o.min[0]) / 2.0, (o.max[1] - o.min[1]) / 2.0])
             })
@@ -165,7 +166,7 @@ impl FrameProcessor for ViewedProcessor {
         if self.trace {
             if let Some(p) = &r.plan {
                 eprintln!(
-                    "frame {:4} odom ({:+.2}, {:+.2}, {:+4.0}°) {:?} v {:+.2} w {:+.2} heading {:?} clear {:.2} obstacles {} points {} plane {:?}",
+                    "frame {:4} odom ({:+.2}, {:+.2}, {:+4.0}°) {:?} v {:+.2} w {:+.2} heading {:?} aim {:+.0}° clear {:.2} obstacles {} points {} plane {:?}",
                     frame.sequence,
                     odom.x_m,
                     odom.y_m,
@@ -174,11 +175,18 @@ impl FrameProcessor for ViewedProcessor {
                     p.twist.linear_mps,
                     p.twist.angular_radps,
                     p.heading_rad.map(|h| (h.to_degrees() * 10.0).round() / 10.0),
+                    p.aim_rad.to_degrees(),
                     p.clearance_m,
                     r.obstacles.len(),
                     r.points,
                     r.plane.map(|q| q.map(|v| (v * 1000.0).round() / 1000.0)),
                 );
+                for m in &r.moving {
+                    eprintln!(
+                        "           track {} at ({:+.2}, {:+.2}) moving ({:+.2}, {:+.2}) m/s r {:.2}",
+                        m.track_id, m.position[0], m.position[1], m.velocity[0], m.velocity[1], m.radius_m
+                    );
+                }
             }
         }
         if let Ok(mut v) = self.view.lock() {

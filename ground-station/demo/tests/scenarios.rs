@@ -158,3 +158,20 @@ fn drop_off_is_driven_round_on_the_high_side() {
 fn low_box_is_an_obstacle() {
     check("low_box");
 }
+
+// Moving obstacles (#12): tracked, their paths predicted; escape is possible in each.
+
+#[test]
+fn pedestrian_walking_head_on() {
+    check("pedestrian_head_on");
+}
+
+#[test]
+fn pedestrian_overtaking_from_behind() {
+    check("overtaking");
+}
+
+#[test]
+fn moving_box_beside_still_clutter() {
+    check("moving_box_clutter");
+}

@@ -141,5 +141,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
         }
     }
+    println!();
+    println!(
+        "{:<20} {:<6} {:>21}  {:>17}  {:>15}  {:>6} {:>12}  {:>6}",
+        "tracking", "method", "velocity err mean/p95", "labels right %", "moving right", "id sw", "false /min", "ms"
+    );
+    for (w, scores) in &results {
+        for s in scores {
+            let t = &s.tracking;
+            println!(
+                "{:<20} {:<6} {:>21}  {:>17}  {:>15}  {:>6} {:>12}  {:>6.3}",
+                w,
+                s.method,
+                if t.velocity_samples == 0 { "-".into() } else { format!("{:.3}/{:.3} m/s", t.velocity_error_mean_mps, t.velocity_error_p95_mps) },
+                format!("{} ({}/{})", pct(t.label_accuracy()), t.labels_correct, t.labels_scored),
+                format!("{}/{}", t.moving_labels_correct, t.moving_labels_scored),
+                t.id_switches,
+                format!("{} ({:.1})", t.false_tracks, t.false_tracks_per_min),
+                t.ms_per_frame
+            );
+        }
+    }
     Ok(())
 }

@@ -17,7 +17,10 @@
 //! - frames with a false obstacle in the rover's corridor;
 //! - each hole (ditch, drop-off): the distance at which it was first seen
 //!   below the ground, against the rover's stopping distance;
-//! - pipeline time per frame.
+//! - pipeline time per frame;
+//! - obstacle tracking, fed each method's clusters as the station feeds it
+//!   (`tracking`): velocity error, moving/stationary labels, id switches,
+//!   false tracks, time per frame.
 //!
 //! Climbable steps count as ground, higher ones as obstacles (the rover's
 //! `max_step_m`). `export` writes the scored points with their truth, for
@@ -25,13 +28,14 @@
 
 mod export;
 pub mod scores;
+pub mod tracking;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use protocol::camera::{deproject_with_pixels, DepthImage, RangeLimits};
 use protocol::messages::Twist;
-use rover_sim::collision::hole_distance;
+use rover_sim::collision::{hole_distance, prim_distance};
 use rover_sim::kinematics::wrap_angle;
 use rover_sim::render::{LABEL_DROP, LABEL_GROUND, LABEL_OBSTACLE0, LABEL_STEP};
 use rover_sim::world::World;
@@ -41,6 +45,7 @@ use crate::pipeline::{GroundMethod, Pipeline, PipelineError, PipelineParams};
 use crate::planner::{height_above_ground, PlannerParams};
 pub use export::Exporter;
 pub use scores::{HazardScore, Prf, Scores};
+pub use tracking::TrackingScores;
 
 /// How `eval` runs.
 #[derive(Debug, Clone)]
@@ -59,6 +64,7 @@ pub struct EvalOptions {
     pub pipeline: PipelineParams,
     pub planner: PlannerParams,
     pub methods: Vec<GroundMethod>,
+    pub tracker: crate::tracker::TrackerParams,
     /// Write the scored frames here (see [`Exporter`]).
     pub export: Option<PathBuf>,
 }
@@ -75,6 +81,7 @@ impl Default for EvalOptions {
             pipeline: PipelineParams::default(),
             planner: PlannerParams::default(),
             methods: vec![GroundMethod::Zones, GroundMethod::Plane],
+            tracker: Default::default(),
             export: None,
         }
     }
@@ -137,6 +144,9 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
     }
     let mut scores: Vec<Scores> = opts.methods.iter().map(|&m| Scores { method: method_name(m).into(), ..Default::default() }).collect();
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); methods.len()];
+    let mut trackers: Vec<tracking::TrackingEval> = methods.iter().map(|_| tracking::TrackingEval::new(opts.tracker)).collect();
+    let start = [world.start.x, world.start.y, world.start.yaw_deg.to_radians()];
+    let moving_world = world.obstacles.iter().any(|o| o.path.is_some());
     let pp = &opts.planner;
     // Stopping from top speed: latency (a frame) and reaction, braking, and the stop distance kept.
     let reaction = 1.0 / opts.fps + pp.reaction_s;
@@ -189,9 +199,11 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
             k => world.obstacles[k as usize].shape.prim(None).height,
         };
         let fp = sim.footprint();
+        let (odom, now_s) = (sim.odometry(), sim.stats().sim_time_s);
         for (mi, (_, pipeline)) in methods.iter_mut().enumerate() {
             let det = pipeline.run(&points)?;
             times[mi].push(det.timings.total);
+            trackers[mi].frame(&det, now_s, odom, start, world, sim.prims(), &extr, &intr, pp);
             let sc = &mut scores[mi];
             // Each voxel's class, and the truth of the points in it.
             voxels.clear();
@@ -307,15 +319,30 @@ pub fn eval_world(world: &World, opts: &EvalOptions, exporter: Option<&mut Expor
         let goal = world.goal;
         let wp = sim.world_pose();
         let bearing = wrap_angle(((goal.y - wp.y_m).atan2(goal.x - wp.x_m) - wp.yaw_rad) as f64) as f32;
-        let twist = Twist { linear_mps: opts.speed_mps * bearing.cos().max(0.0), angular_radps: (2.0 * bearing).clamp(-1.0, 1.0) };
+        let mut twist = Twist { linear_mps: opts.speed_mps * bearing.cos().max(0.0), angular_radps: (2.0 * bearing).clamp(-1.0, 1.0) };
+        // Moving obstacles: wait while one is close (they pass), end only short of still ones.
+        let clearance = |sim: &Sim, moving: bool| {
+            let fp = sim.footprint();
+            world.obstacles.iter().zip(sim.prims()).filter(|(o, _)| o.path.is_some() == moving).map(|(_, q)| prim_distance(&fp, q)).fold(f32::INFINITY, f32::min)
+        };
+        if moving_world && clearance(&sim, true) < opts.stop_short_m + 0.3 {
+            twist = Twist::STOP;
+        }
         sim.advance(1.0 / opts.fps as f64, twist);
         let st = sim.stats();
-        if sim.is_finished() || st.fell || st.min_clearance_m < opts.stop_short_m {
+        let fp = sim.footprint();
+        let near_still = if moving_world {
+            clearance(&sim, false).min(world.ground.holes.iter().map(|h| hole_distance(&fp, h)).fold(f32::INFINITY, f32::min)) < opts.stop_short_m
+        } else {
+            st.min_clearance_m < opts.stop_short_m
+        };
+        if sim.is_finished() || st.fell || near_still {
             break;
         }
     }
-    for (s, t) in scores.iter_mut().zip(&mut times) {
+    for ((s, t), tr) in scores.iter_mut().zip(&mut times).zip(trackers) {
         s.ms_per_frame = scores::median(t);
+        s.tracking = tr.finish();
     }
     Ok(scores)
 }

@@ -76,6 +76,7 @@ pub struct Scores {
     pub hazards: Vec<HazardScore>,
     /// Pipeline time per frame, median (ms).
     pub ms_per_frame: f64,
+    pub tracking: super::TrackingScores,
 }
 
 impl Scores {
@@ -108,6 +109,20 @@ impl Scores {
             "false_obstacle_frame_rate": self.false_obstacle_rate(),
             "hazards": self.hazards,
             "ms_per_frame": self.ms_per_frame,
+            "tracking": {
+                "velocity_error_mean_mps": self.tracking.velocity_error_mean_mps,
+                "velocity_error_p95_mps": self.tracking.velocity_error_p95_mps,
+                "velocity_samples": self.tracking.velocity_samples,
+                "label_accuracy": self.tracking.label_accuracy(),
+                "labels_scored": self.tracking.labels_scored,
+                "labels_correct": self.tracking.labels_correct,
+                "moving_labels_scored": self.tracking.moving_labels_scored,
+                "moving_labels_correct": self.tracking.moving_labels_correct,
+                "id_switches": self.tracking.id_switches,
+                "false_tracks": self.tracking.false_tracks,
+                "false_tracks_per_min": self.tracking.false_tracks_per_min,
+                "ms_per_frame": self.tracking.ms_per_frame,
+            },
         })
     }
 }

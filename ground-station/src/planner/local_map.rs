@@ -134,6 +134,27 @@ impl LocalMap {
         }
     }
 
+    /// Forgets the obstacle cells whose centre (odometry frame) `inside` holds.
+    pub fn forget_obstacles_where(&mut self, inside: impl Fn([f32; 2]) -> bool) {
+        self.cells.retain(|k, cell| cell.kind != Kind::Obstacle || !inside([(k.0 as f32 + 0.5) * CELL_M, (k.1 as f32 + 0.5) * CELL_M]));
+    }
+
+    /// Distance behind the rover's centre (m) to the nearest obstacle or
+    /// hazard cell within `half_width` of its axis (`WINDOW_M` if none).
+    pub fn room_behind(&self, pose: Pose2D, half_width: f32) -> f32 {
+        let (s, c) = pose.yaw_rad.sin_cos();
+        let reach = half_width + CELL_M / 2.0;
+        self.cells
+            .iter()
+            .filter(|(_, cell)| cell.kind != Kind::Unseen)
+            .filter_map(|(k, _)| {
+                let (ox, oy) = ((k.0 as f32 + 0.5) * CELL_M - pose.x_m, (k.1 as f32 + 0.5) * CELL_M - pose.y_m);
+                let (x, y) = (c * ox + s * oy, -s * ox + c * oy);
+                (x < 0.0 && y.abs() <= reach).then_some(-x - CELL_M / 2.0)
+            })
+            .fold(WINDOW_M, f32::min)
+    }
+
     /// The bearing (rover frame, rad) of the route to `goal` (odometry frame),
     /// `AIM_M` along it; `None` when no route is left within the window.
     pub fn route_bearing(&mut self, pose: Pose2D, goal: [f32; 2], inflate_m: f32) -> Option<f32> {

@@ -41,12 +41,14 @@
 
 mod ground;
 mod local_map;
+mod moving;
 mod obstacles;
 mod params;
 #[cfg(test)]
 mod tests;
 
 pub use ground::height_above_ground;
+pub use moving::MovingObstacle;
 pub use params::{GroundCheckParams, PlannerParamError, PlannerParams};
 
 use protocol::messages::{Pose2D, SteerReason, Twist};
@@ -68,6 +70,8 @@ pub struct PlanInput<'a> {
     pub pose: Option<Pose2D>,
     /// Capture → command applied (s).
     pub latency_s: f32,
+    /// Confirmed moving tracks (not in `obstacle_points`: their points are not remembered where they were).
+    pub moving: &'a [MovingObstacle],
 }
 
 /// The planner's answer, with what it based it on (for displays and logs).
@@ -83,6 +87,8 @@ pub struct Plan {
     pub goal_bearing_rad: f32,
     /// Distance to the goal (m), when goal and pose are known.
     pub goal_distance_m: Option<f32>,
+    /// Bearing aimed for (rad): the route's round what the local map holds, else the goal's.
+    pub aim_rad: f32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -103,7 +109,10 @@ pub struct Planner {
     boxed: Option<Boxed>,
     gave_up: bool,
     // Reused per frame.
+    /// Per sector: clearance left by everything, by still obstacles and ground only, by moving obstacles.
     clear: Vec<f32>,
+    still_clear: Vec<f32>,
+    moving_clear: Vec<moving::MovingClearance>,
     grid: Vec<u32>,
     hits: Vec<f32>,
     /// Obstacle points planned with this frame (rover frame x, y).
@@ -144,6 +153,8 @@ impl Planner {
             boxed: None,
             gave_up: false,
             clear: Vec::new(),
+            still_clear: Vec::new(),
+            moving_clear: Vec::new(),
             grid: Vec::new(),
             hits: Vec::new(),
             merged: Vec::new(),
@@ -204,6 +215,7 @@ impl Planner {
             clearance_m,
             goal_bearing_rad: goal_bearing,
             goal_distance_m: goal_dist,
+            aim_rad: goal_bearing,
         };
         if goal_dist.is_some_and(|d| d <= p.goal_tolerance_m) {
             self.boxed = None;
@@ -214,8 +226,10 @@ impl Planner {
             return stop(SteerReason::NoGround, 0.0);
         }
         let sectors = self.sectors();
+        self.forget_trails(input.pose, input.moving);
         let fresh = self.merge_obstacles(input);
         self.obstacle_clearance(&sectors);
+        self.moving_clearance(&sectors, input.moving, input.latency_s);
         let ground_clear = self.ground_clearance(&sectors, input);
         if let Some(pose) = input.pose.filter(|_| fresh && p.memory_m > 0.0) {
             let found: Vec<([f32; 2], bool)> = self.hazards.iter().map(|q| (*q, true)).collect();
@@ -228,12 +242,18 @@ impl Planner {
         let zero = sectors.len() / 2;
         // No ground right ahead that an obstacle does not explain (an obstacle occludes the ground behind it).
         let ahead_ground = ground_clear[zero];
-        if ahead_ground <= p.stop_distance_m && self.clear[zero] > ahead_ground + p.ground.cell_m {
+        let ahead_obstacle = self.clear[zero].min(self.moving_clear[zero].clearance_m);
+        if ahead_ground <= p.stop_distance_m && ahead_obstacle > ahead_ground + p.ground.cell_m {
             self.prev_heading = None;
             return stop(SteerReason::NoGround, ahead_ground.max(0.0));
         }
         for (c, g) in self.clear.iter_mut().zip(&ground_clear) {
             *c = c.min(*g);
+        }
+        // Still obstacles and ground limit the sweep into a heading; moving ones the heading itself.
+        self.still_clear.clone_from(&self.clear);
+        for (c, m) in self.clear.iter_mut().zip(&self.moving_clear) {
+            *c = c.min(m.clearance_m);
         }
         let need = if self.boxed.is_some() || self.gave_up { p.resume_distance_m } else { p.stop_distance_m };
         let detour = p.max_detour_deg.to_radians();
@@ -282,8 +302,14 @@ impl Planner {
         self.prev_heading = Some(th);
         // The rover sweeps from straight ahead to the chosen heading: the least clearance on the way counts.
         let (lo, hi) = if bi < zero { (bi, zero) } else { (zero, bi) };
-        let sweep = self.clear[lo..=hi].iter().copied().fold(f32::INFINITY, f32::min);
+        let sweep = self.still_clear[lo..=hi].iter().copied().fold(f32::INFINITY, f32::min);
         let mut v = self.safe_speed(sweep - p.brake_buffer_m, input.latency_s).min(p.max_linear_mps);
+        // Something coming along the heading: stop short of it, with the gap closing from both ends.
+        let mc = self.moving_clear[bi];
+        let yielding = mc.clearance_m < p.lookahead_m;
+        if yielding {
+            v = v.min(self.safe_speed_closing(mc.clearance_m - p.brake_buffer_m, input.latency_s, mc.closing_mps));
+        }
         // Slow into turns and when the way is behind; come to a stop at the goal.
         v *= th.cos().max(0.0) * aim.cos().max(0.0);
         if let Some(d) = goal_dist {
@@ -292,8 +318,9 @@ impl Planner {
         let at_edge = th.abs() >= p.max_steer_deg.to_radians() - 1e-3 && th.signum() == aim.signum();
         let w = if cramped {
             0.0
-        } else if aim.abs() > p.max_steer_deg.to_radians() && at_edge {
-            // The way is outside the view, on the side we steer to: turn towards it.
+        } else if (aim.abs() > p.max_steer_deg.to_radians() && at_edge) || aim.abs() >= std::f32::consts::FRAC_PI_2 {
+            // The way is outside the view on the side we steer to, or beside or behind
+            // the rover (no speed then): turn towards it.
             aim.signum() * p.max_angular_radps
         } else {
             (p.heading_gain * th).clamp(-p.max_angular_radps, p.max_angular_radps)
@@ -301,11 +328,18 @@ impl Planner {
         let limited = self.clear[bi] < p.lookahead_m || (th - target).abs() > p.sector_deg.to_radians();
         Plan {
             twist: Twist { linear_mps: v, angular_radps: w },
-            reason: if limited { SteerReason::Obstacle } else { SteerReason::Clear },
+            reason: if yielding {
+                SteerReason::Yield
+            } else if limited {
+                SteerReason::Obstacle
+            } else {
+                SteerReason::Clear
+            },
             heading_rad: Some(th),
             clearance_m: self.clear[bi],
             goal_bearing_rad: goal_bearing,
             goal_distance_m: goal_dist,
+            aim_rad: aim,
         }
     }
 
@@ -348,6 +382,15 @@ impl Planner {
     fn boxed_in(&mut self, input: &PlanInput<'_>, aim: f32, goal_bearing: f32, goal_dist: Option<f32>, zero: usize, cramped: bool) -> Plan {
         let p = self.params;
         self.prev_heading = None;
+        let clearance = self.clear[zero];
+        let plan = |twist, reason| Plan { twist, reason, heading_rad: None, clearance_m: clearance, goal_bearing_rad: goal_bearing, goal_distance_m: goal_dist, aim_rad: aim };
+        // Something is coming at the rover: back off while there is room, rather than wait to be hit.
+        if self.threat(input.moving).is_some() {
+            if p.reverse_mps > 0.0 && self.room_behind(input.pose) >= p.reverse_room_m {
+                return plan(Twist { linear_mps: -p.reverse_mps.min(p.max_linear_mps), angular_radps: 0.0 }, SteerReason::Yield);
+            }
+            return plan(Twist::STOP, SteerReason::Yield);
+        }
         let yaw = input.pose.map(|q| q.yaw_rad);
         let mut b = self.boxed.unwrap_or_else(|| {
             // Turn towards the side with more room (sum of clearances), the goal's side on a tie.
@@ -361,8 +404,6 @@ impl Planner {
         }
         b.last_yaw = yaw;
         self.boxed = Some(b);
-        let clearance = self.clear[zero];
-        let plan = |twist, reason| Plan { twist, reason, heading_rad: None, clearance_m: clearance, goal_bearing_rad: goal_bearing, goal_distance_m: goal_dist };
         if self.gave_up || b.turned_rad >= p.give_up_turn_deg.to_radians() {
             self.gave_up = true;
             return plan(Twist::STOP, SteerReason::Blocked);

@@ -122,6 +122,18 @@ pub struct PlannerParams {
     /// A heading is blocked at the distance of the n-th nearest point in its
     /// corridor (n > 1 ignores single speckle points).
     pub hit_points: usize,
+    /// Moving obstacles' paths are predicted this far ahead (s), in steps of
+    /// `prediction_step_s`: a heading is closed where the rover could meet one.
+    pub prediction_horizon_s: f32,
+    pub prediction_step_s: f32,
+    /// With no heading open, a moving obstacle that will reach the stopped
+    /// rover within this (s) makes it back off (when there is room behind).
+    pub yield_ttc_s: f32,
+    /// Backing-off speed (m/s); 0 never backs off.
+    pub reverse_mps: f32,
+    /// Backing off needs this much room behind the footprint, by what the
+    /// rover remembers (m); it stops instead.
+    pub reverse_room_m: f32,
     pub ground: GroundCheckParams,
 }
 
@@ -159,6 +171,11 @@ impl Default for PlannerParams {
             hazard_memory_m: 3.0,
             route: true,
             map_forget_m: 8.0,
+            prediction_horizon_s: 3.0,
+            prediction_step_s: 0.1,
+            yield_ttc_s: 2.5,
+            reverse_mps: 0.25,
+            reverse_room_m: 0.3,
             ground: GroundCheckParams::default(),
         }
     }
@@ -188,6 +205,7 @@ impl PlannerParams {
             ("ground.cell_m", self.ground.cell_m),
             ("ground.fov_half_deg", self.ground.fov_half_deg),
             ("ground.max_plane_offset_m", self.ground.max_plane_offset_m),
+            ("prediction_step_s", self.prediction_step_s),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -207,6 +225,10 @@ impl PlannerParams {
             ("hazard_memory_m", self.hazard_memory_m),
             ("map_forget_m", self.map_forget_m),
             ("ground.near_m", self.ground.near_m),
+            ("prediction_horizon_s", self.prediction_horizon_s),
+            ("yield_ttc_s", self.yield_ttc_s),
+            ("reverse_mps", self.reverse_mps),
+            ("reverse_room_m", self.reverse_room_m),
         ];
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
@@ -221,6 +243,9 @@ impl PlannerParams {
         }
         if self.min_obstacle_height_m >= self.max_obstacle_height_m {
             return err("min_obstacle_height_m", "must be below max_obstacle_height_m".into());
+        }
+        if self.prediction_horizon_s.max(self.yield_ttc_s) / self.prediction_step_s > 1000.0 {
+            return err("prediction_step_s", format!("at most 1000 steps over the horizon, got {} s in steps of {} s", self.prediction_horizon_s.max(self.yield_ttc_s), self.prediction_step_s));
         }
         if self.hit_points == 0 {
             return err("hit_points", "must be at least 1".into());
@@ -250,13 +275,16 @@ mod tests {
 
     #[test]
     fn bad_parameters_are_named() {
-        let cases: [Case; 6] = [
+        let cases: [Case; 9] = [
             (|p| p.decel_mps2 = 0.0, "decel_mps2"),
             (|p| p.resume_distance_m = 0.0, "resume_distance_m"),
             (|p| p.sector_deg = f32::NAN, "sector_deg"),
             (|p| p.ground.far_m = 0.1, "ground.far_m"),
             (|p| p.hit_points = 0, "hit_points"),
             (|p| p.goal = Some([f32::INFINITY, 0.0]), "goal"),
+            (|p| p.prediction_step_s = 0.0, "prediction_step_s"),
+            (|p| p.prediction_step_s = 1e-4, "prediction_step_s"),
+            (|p| p.reverse_mps = -0.2, "reverse_mps"),
         ];
         for (f, name) in cases {
             let mut p = PlannerParams::default();

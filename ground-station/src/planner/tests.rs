@@ -36,7 +36,7 @@ fn block(x0: f32, x1: f32, y0: f32, y1: f32) -> Vec<[f32; 3]> {
 }
 
 fn plan(pl: &mut Planner, obstacles: &[[f32; 3]], cloud: &[[f32; 3]], pose: Option<Pose2D>) -> Plan {
-    pl.plan(&PlanInput { obstacle_points: obstacles, hazard_points: &[], cloud, ground: &GroundSurface::Plane([0.0, 0.0, 1.0, 0.0]), pose, latency_s: 0.1 })
+    pl.plan(&PlanInput { obstacle_points: obstacles, hazard_points: &[], cloud, ground: &GroundSurface::Plane([0.0, 0.0, 1.0, 0.0]), pose, latency_s: 0.1, moving: &[] })
 }
 
 fn planner() -> Planner {
@@ -159,6 +159,7 @@ fn a_plane_far_below_is_not_the_ground() {
         ground: &GroundSurface::Plane([0.0, 0.0, 1.0, 1.0]),
         pose: None,
         latency_s: 0.1,
+        moving: &[],
     });
     assert_eq!((out.reason, out.twist), (SteerReason::NoGround, Twist::STOP), "{out:?}");
 }
@@ -272,3 +273,90 @@ fn a_wall_across_the_way_is_driven_round_its_open_end() {
     let out = plan(&mut straight, &wall, &g, at);
     assert!(out.heading_rad.unwrap().abs() < 10f32.to_radians(), "{out:?}");
 }
+
+fn plan_moving(pl: &mut Planner, obstacles: &[[f32; 3]], cloud: &[[f32; 3]], pose: Option<Pose2D>, moving: &[MovingObstacle]) -> Plan {
+    pl.plan(&PlanInput { obstacle_points: obstacles, hazard_points: &[], cloud, ground: &GroundSurface::Plane([0.0, 0.0, 1.0, 0.0]), pose, latency_s: 0.1, moving })
+}
+
+fn walker(position: [f32; 2], velocity: [f32; 2]) -> MovingObstacle {
+    MovingObstacle { track_id: 7, position, velocity, radius_m: 0.25 }
+}
+
+#[test]
+fn closing_speed_shortens_the_stopping_distance() {
+    let pl = planner();
+    for (d, l) in [(0.5f32, 0.1f32), (1.0, 0.3)] {
+        assert!((pl.safe_speed_closing(d, l, 0.0) - pl.safe_speed(d, l)).abs() < 1e-5, "still: the plain formula");
+        let (a, lt, c) = (pl.params().decel_mps2, l + pl.params().reaction_s, 0.6);
+        let v = pl.safe_speed_closing(d, l, c);
+        assert!(v < pl.safe_speed(d, l));
+        // vL + v²/2a + c(L + v/a) = d: the gap is used up exactly.
+        assert!((v * lt + v * v / (2.0 * a) + c * (lt + v / a) - d).abs() < 1e-4, "d={d} v={v}");
+    }
+    assert_eq!(pl.safe_speed_closing(0.05, 0.1, 1.0), 0.0, "closing faster than the gap allows: stop");
+}
+
+#[test]
+fn a_walker_coming_head_on_is_avoided_before_it_is_close() {
+    let g = ground(3.0);
+    let w = walker([3.5, 0.0], [-0.6, 0.0]);
+    let coming = plan_moving(&mut planner(), &[], &g, None, &[w]);
+    assert_eq!(coming.reason, SteerReason::Obstacle, "{coming:?}");
+    let th = coming.heading_rad.expect("a heading off its path is open");
+    // Driving that heading at the commanded speed keeps the footprint off the walker's path.
+    let v = coming.twist.linear_mps;
+    for k in 0..30 {
+        let t = k as f32 * 0.1;
+        let (r, o) = ([v * t * th.cos(), v * t * th.sin()], w.at(t));
+        assert!((r[0] - o[0]).hypot(r[1] - o[1]) > 0.2 + 0.25, "t {t}: {coming:?}");
+    }
+    // Standing still there it leaves more of the way ahead open, and going away it limits nothing.
+    let still = plan_moving(&mut planner(), &[], &g, None, &[walker([3.5, 0.0], [0.0, 0.0])]);
+    assert!(still.heading_rad.unwrap().abs() < th.abs(), "{still:?}");
+    let away = plan_moving(&mut planner(), &[], &g, None, &[walker([1.2, 0.0], [0.6, 0.0])]);
+    assert!(away.heading_rad.is_some() && away.twist.linear_mps > 0.0, "{away:?}");
+}
+
+#[test]
+fn a_walker_about_to_cross_makes_the_rover_yield_and_one_going_away_does_not() {
+    let g = ground(3.0);
+    // 0.75 m ahead, 0.7 m to the right, walking left across the way at 0.6 m/s.
+    let crossing = plan_moving(&mut planner(), &[], &g, None, &[walker([0.75, -0.7], [0.0, 0.6])]);
+    assert_eq!(crossing.reason, SteerReason::Yield, "{crossing:?}");
+    assert!(crossing.clearance_m < 0.35, "{crossing:?}");
+    // Walking right, away from the way: no conflict.
+    let leaving = plan_moving(&mut planner(), &[], &g, None, &[walker([0.75, -0.7], [0.0, -0.6])]);
+    assert_eq!(leaving.reason, SteerReason::Clear, "{leaving:?}");
+    assert!((leaving.twist.linear_mps - 0.5).abs() < 1e-6);
+    assert!(crossing.twist.linear_mps < leaving.twist.linear_mps - 0.05, "{crossing:?}");
+}
+
+#[test]
+fn something_coming_at_a_boxed_in_rover_makes_it_back_off_if_there_is_room() {
+    let g = ground(3.0);
+    let pose = Some(Pose2D::default());
+    // Boxed in by a wall 0.15 m from the front with gaps too narrow; a walker 1 m ahead-left closes in.
+    let mut wall = block(0.35, 0.4, -2.0, -0.1);
+    wall.extend(block(0.35, 0.4, 0.1, 2.0));
+    let w = walker([1.0, 0.3], [-0.8, -0.2]);
+    let out = plan_moving(&mut planner(), &wall, &g, pose, &[w]);
+    assert_eq!(out.reason, SteerReason::Yield, "{out:?}");
+    assert!(out.twist.linear_mps < 0.0 && out.twist.angular_radps == 0.0, "backs off: {out:?}");
+    // Without the walker it is only boxed in.
+    let calm = plan_moving(&mut planner(), &wall, &g, pose, &[]);
+    assert_eq!((calm.reason, calm.twist.linear_mps), (SteerReason::Blocked, 0.0), "{calm:?}");
+    // An obstacle remembered right behind: no room to back off, so it stops.
+    let mut pl = planner();
+    let mut behind = wall.clone();
+    behind.extend(block(-0.45, -0.4, -0.3, 0.3));
+    let out = plan_moving(&mut pl, &behind, &g, pose, &[w]);
+    assert_eq!((out.reason, out.twist), (SteerReason::Yield, Twist::STOP), "{out:?}");
+    // Without odometry nothing behind is known: it stops too.
+    let out = plan_moving(&mut planner(), &wall, &g, None, &[w]);
+    assert_eq!(out.twist, Twist::STOP, "{out:?}");
+    // A walker passing by, not towards the rover, is no reason to back off.
+    let by = walker([1.0, 1.5], [0.0, 0.6]);
+    let out = plan_moving(&mut planner(), &wall, &g, pose, &[by]);
+    assert_eq!(out.reason, SteerReason::Blocked, "{out:?}");
+}
+

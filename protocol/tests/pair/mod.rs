@@ -765,6 +765,7 @@ impl Pair {
         let frame = CloudFrame {
             sequence: 1,
             capture_us: 1,
+            source_us: 1,
             sent_us: 1,
             codec,
             width: p.width,

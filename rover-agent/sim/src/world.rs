@@ -175,9 +175,16 @@ pub struct MotionPath {
     pub waypoints: Vec<[f32; 2]>,
     /// m/s along the path.
     pub speed: f32,
-    /// `loop` goes back to the first waypoint; `ping_pong` retraces the path.
+    /// `loop` goes back to the first waypoint; `ping_pong` retraces the path;
+    /// `once` stops at the last waypoint.
     #[serde(default)]
     pub mode: PathMode,
+    /// Seconds it stands still at each waypoint it reaches (a pedestrian that stops and starts).
+    #[serde(default)]
+    pub dwell_s: f32,
+    /// Seconds it stands at the first waypoint before it sets off.
+    #[serde(default)]
+    pub start_s: f32,
 }
 
 /// How a [`MotionPath`] repeats.
@@ -187,6 +194,7 @@ pub enum PathMode {
     Loop,
     #[default]
     PingPong,
+    Once,
 }
 
 /// A primitive the renderer and collision checks work with: an upright box
@@ -220,8 +228,9 @@ impl Prim {
 }
 
 impl MotionPath {
-    /// Centre position at time `t` (s).
-    pub fn position(&self, t: f32) -> [f32; 2] {
+    /// The points visited in one period (the first again at the end for
+    /// `loop`, the way back for `ping_pong`).
+    fn cycle(&self) -> Vec<[f32; 2]> {
         let mut pts = self.waypoints.clone();
         match self.mode {
             PathMode::Loop => pts.push(pts[0]),
@@ -229,22 +238,49 @@ impl MotionPath {
                 let back: Vec<_> = pts.iter().rev().skip(1).copied().collect();
                 pts.extend(back);
             }
+            PathMode::Once => {}
         }
+        pts
+    }
+
+    /// Centre position at time `t` (s).
+    pub fn position(&self, t: f32) -> [f32; 2] {
+        let pts = self.cycle();
         let lens: Vec<f32> = pts.windows(2).map(|w| dist(w[0], w[1])).collect();
         let total: f32 = lens.iter().sum();
         if total <= 0.0 || self.speed <= 0.0 {
             return pts[0];
         }
-        let mut s = (t.max(0.0) * self.speed).rem_euclid(total);
+        let dwell = self.dwell_s.max(0.0);
+        // One period: each segment's travel time, then its dwell at the waypoint it reaches.
+        let period = total / self.speed + dwell * lens.len() as f32;
+        let mut s = (t - self.start_s.max(0.0)).max(0.0);
+        if self.mode == PathMode::Once {
+            s = s.min(period);
+        } else {
+            s = s.rem_euclid(period);
+        }
         for (i, &l) in lens.iter().enumerate() {
-            if s <= l && l > 0.0 {
-                let f = s / l;
-                let (a, b) = (pts[i], pts[i + 1]);
+            let travel = l / self.speed;
+            let (a, b) = (pts[i], pts[i + 1]);
+            if s <= travel && l > 0.0 {
+                let f = s / travel;
                 return [a[0] + (b[0] - a[0]) * f, a[1] + (b[1] - a[1]) * f];
             }
-            s -= l;
+            s -= travel;
+            if s <= dwell {
+                return b;
+            }
+            s -= dwell;
         }
         pts[pts.len() - 1]
+    }
+
+    /// Centre velocity at time `t` (m/s; zero while dwelling), for ground truth.
+    pub fn velocity(&self, t: f32) -> [f32; 2] {
+        let h = 1e-3;
+        let (a, b) = (self.position(t - h), self.position(t + h));
+        [(b[0] - a[0]) / (2.0 * h), (b[1] - a[1]) / (2.0 * h)]
     }
 }
 
@@ -376,6 +412,11 @@ impl World {
                 if !(p.speed.is_finite() && p.speed >= 0.0) {
                     return Err(format!("{what}.path.speed must be >= 0 (got {})", p.speed));
                 }
+                for (name, v) in [("dwell_s", p.dwell_s), ("start_s", p.start_s)] {
+                    if !(v.is_finite() && v >= 0.0) {
+                        return Err(format!("{what}.path.{name} must be >= 0 (got {v})"));
+                    }
+                }
             }
         }
         Ok(())
@@ -458,6 +499,11 @@ pub const BUNDLED: &[(&str, &str)] = &[
     ("ditch", include_str!("../worlds/ditch.toml")),
     ("drop_off_round", include_str!("../worlds/drop_off_round.toml")),
     ("low_box", include_str!("../worlds/low_box.toml")),
+    ("pedestrian_head_on", include_str!("../worlds/pedestrian_head_on.toml")),
+    ("pedestrians_crossing", include_str!("../worlds/pedestrians_crossing.toml")),
+    ("overtaking", include_str!("../worlds/overtaking.toml")),
+    ("stop_and_start", include_str!("../worlds/stop_and_start.toml")),
+    ("moving_box_clutter", include_str!("../worlds/moving_box_clutter.toml")),
 ];
 
 #[cfg(test)]
@@ -489,13 +535,32 @@ mod tests {
 
     #[test]
     fn ping_pong_path_goes_there_and_back() {
-        let p = MotionPath { waypoints: vec![[0.0, 0.0], [2.0, 0.0]], speed: 1.0, mode: PathMode::PingPong };
+        let p = MotionPath { waypoints: vec![[0.0, 0.0], [2.0, 0.0]], speed: 1.0, mode: PathMode::PingPong, dwell_s: 0.0, start_s: 0.0 };
         assert_eq!(p.position(0.0), [0.0, 0.0]);
         assert!((p.position(1.0)[0] - 1.0).abs() < 1e-5);
         assert!((p.position(3.0)[0] - 1.0).abs() < 1e-5);
         assert!((p.position(4.0)[0] - 0.0).abs() < 1e-5);
         let l = MotionPath { mode: PathMode::Loop, ..p };
         assert!((l.position(3.0)[0] - 1.0).abs() < 1e-5, "loop comes back along the closing segment");
+    }
+
+    #[test]
+    fn dwell_start_and_once_paths() {
+        let p = MotionPath { waypoints: vec![[0.0, 0.0], [2.0, 0.0]], speed: 1.0, mode: PathMode::PingPong, dwell_s: 1.0, start_s: 0.5 };
+        assert_eq!(p.position(0.4), [0.0, 0.0], "waits before setting off");
+        assert!((p.position(1.5)[0] - 1.0).abs() < 1e-5);
+        assert_eq!(p.position(3.0), [2.0, 0.0], "stands at the waypoint");
+        assert_eq!(p.velocity(3.0), [0.0, 0.0]);
+        assert!((p.position(4.0)[0] - 1.5).abs() < 1e-5, "and comes back");
+        assert!((p.velocity(4.0)[0] + 1.0).abs() < 1e-3);
+        let once = MotionPath { mode: PathMode::Once, dwell_s: 0.0, start_s: 0.0, ..p };
+        assert_eq!(once.position(10.0), [2.0, 0.0], "stays at the end");
+        assert!((once.velocity(1.0)[0] - 1.0).abs() < 1e-3);
+        let bad = World::from_toml(
+            "name = \"b\"\n[start]\nx = 0.0\ny = 0.0\n[goal]\nx = 1.0\ny = 0.0\n[[obstacles]]\nkind = \"pole\"\nx = 1.0\ny = 1.0\n[obstacles.path]\nwaypoints = [[1.0, 1.0]]\nspeed = 1.0\ndwell_s = -1.0\n",
+            "bad.toml",
+        );
+        assert!(bad.unwrap_err().to_string().contains("obstacles[0].path.dwell_s"));
     }
 
     #[test]

@@ -365,6 +365,7 @@ mod tests {
         CloudFrame {
             sequence: seq,
             capture_us: capture,
+            source_us: capture,
             sent_us: capture,
             codec: CodecId::Raw16,
             width: 1,

@@ -1,0 +1,172 @@
+//! Moving obstacles in the plan: each confirmed moving track's predicted
+//! path (constant velocity over `prediction_horizon_s`) limits the sectors
+//! whose footprint could meet it there, and an obstacle coming at a stopped
+//! rover makes it back off.
+//!
+//! A predicted position limits a sector where the rover, driving it at top
+//! speed once the command acts, would be there at the same time: a walker
+//! crossing far ahead does not block the way unless the rover would meet it,
+//! and a sector that drives into a walker's path is closed short of the
+//! meeting point. Where the obstacle is now limits the sector as a still one
+//! would. The plan is remade every frame, so a rover slower than top speed
+//! sees the meeting point move with it.
+
+use protocol::messages::Pose2D;
+
+use super::Planner;
+
+/// How far back along a moving obstacle's path (s) its still trail is forgotten:
+/// about as long as a track takes to be confirmed and labelled moving.
+const TRAIL_S: f32 = 1.5;
+/// Room round the trail's discs (m): the depth noise at the obstacle's edge.
+const TRAIL_MARGIN_M: f32 = 0.1;
+
+/// A tracked moving obstacle as the planner sees it (rover frame at capture).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MovingObstacle {
+    pub track_id: u64,
+    /// Centre (m).
+    pub position: [f32; 2],
+    /// Velocity over the ground, in rover-frame axes (m/s).
+    pub velocity: [f32; 2],
+    /// Radius round the centre that holds the obstacle (m).
+    pub radius_m: f32,
+}
+
+impl MovingObstacle {
+    /// Centre `t` seconds after capture.
+    pub fn at(&self, t: f32) -> [f32; 2] {
+        [self.position[0] + self.velocity[0] * t, self.position[1] + self.velocity[1] * t]
+    }
+}
+
+/// Per sector, what moving obstacles leave of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct MovingClearance {
+    /// Distance the footprint's front can travel before a predicted position (m).
+    pub clearance_m: f32,
+    /// Speed at which the obstacle that limits it comes towards the rover along the sector (m/s, ≥ 0).
+    pub closing_mps: f32,
+}
+
+impl Planner {
+    /// Fills `self.moving_clear`, one per sector.
+    pub(super) fn moving_clearance(&mut self, sectors: &[f32], moving: &[MovingObstacle], latency_s: f32) {
+        let p = self.params;
+        let hw = p.half_width();
+        let front = p.footprint_length_m / 2.0;
+        let step = p.prediction_step_s;
+        let steps = (p.prediction_horizon_s / step).ceil() as usize;
+        let lead = latency_s.max(0.0) + p.reaction_s;
+        self.moving_clear.clear();
+        for &th in sectors {
+            let (s, c) = th.sin_cos();
+            let mut best = MovingClearance { clearance_m: p.lookahead_m, closing_mps: 0.0 };
+            for m in moving {
+                let closing = (-(m.velocity[0] * c + m.velocity[1] * s)).max(0.0);
+                for k in 0..=steps {
+                    let t = k as f32 * step;
+                    let o = m.at(t);
+                    let along = o[0] * c + o[1] * s;
+                    let lateral = -o[0] * s + o[1] * c;
+                    if lateral.abs() > hw + m.radius_m {
+                        continue;
+                    }
+                    let gap = (along - front - m.radius_m).max(0.0);
+                    if k == 0 {
+                        // Where it is now limits the sector like a still obstacle.
+                        if along > 0.0 && gap < best.clearance_m {
+                            best = MovingClearance { clearance_m: gap, closing_mps: closing };
+                        }
+                        continue;
+                    }
+                    // Where the rover would be then, driving the sector at top speed
+                    // once the command acts: the first instant the footprint would
+                    // meet the obstacle closes the sector there.
+                    let rover = p.max_linear_mps * (t - lead).max(0.0);
+                    if (along - rover).abs() <= front + m.radius_m + p.margin_m {
+                        if gap < best.clearance_m {
+                            best = MovingClearance { clearance_m: gap, closing_mps: closing };
+                        }
+                        break;
+                    }
+                }
+            }
+            self.moving_clear.push(best);
+        }
+    }
+
+    /// Forgets what the short memory and the local map hold along each moving
+    /// obstacle's recent path (where it was before it was known to move): a
+    /// trail of still points behind a walker would block the way it cleared.
+    pub(super) fn forget_trails(&mut self, pose: Option<Pose2D>, moving: &[MovingObstacle]) {
+        let Some(pose) = pose else { return };
+        if moving.is_empty() {
+            return;
+        }
+        let (s, c) = pose.yaw_rad.sin_cos();
+        let step = self.params.prediction_step_s;
+        let steps = (TRAIL_S / step).ceil() as usize;
+        let mut discs = Vec::with_capacity(moving.len() * (steps + 1));
+        for m in moving {
+            for k in 0..=steps {
+                let q = m.at(-(k as f32) * step);
+                discs.push(([pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]], m.radius_m + TRAIL_MARGIN_M));
+            }
+        }
+        let inside = |xy: [f32; 2]| discs.iter().any(|(o, r)| (xy[0] - o[0]).hypot(xy[1] - o[1]) <= *r);
+        self.memory.retain(|m| m.hazard || !inside(m.xy));
+        self.local_map.forget_obstacles_where(inside);
+    }
+
+    /// The speed that still stops within `d` of an obstacle closing at `c` m/s:
+    /// the gap shrinks by `(v + c)` over the latency `L` and by `c` more while
+    /// braking, so `vL + v²/2a + c(L + v/a) ≤ d`:
+    /// **`v ≤ sqrt((aL + c)² + 2a(d − cL)) − (aL + c)`**.
+    pub fn safe_speed_closing(&self, d: f32, latency_s: f32, closing_mps: f32) -> f32 {
+        let a = self.params.decel_mps2;
+        let l = latency_s.max(0.0) + self.params.reaction_s;
+        let c = closing_mps.max(0.0);
+        let k = a * l + c;
+        let disc = k * k + 2.0 * a * (d - c * l);
+        if d <= 0.0 || disc <= 0.0 {
+            return 0.0;
+        }
+        (disc.sqrt() - k).max(0.0)
+    }
+
+    /// A moving obstacle ahead that will reach the stopped rover's footprint
+    /// within `yield_ttc_s`: its time to collision and which side it is on.
+    pub(super) fn threat(&self, moving: &[MovingObstacle]) -> Option<(f32, f32)> {
+        let p = self.params;
+        let reach = (p.footprint_length_m.powi(2) + p.footprint_width_m.powi(2)).sqrt() / 2.0 + p.margin_m;
+        let step = p.prediction_step_s;
+        let steps = (p.yield_ttc_s / step).ceil() as usize;
+        let mut worst: Option<(f32, f32)> = None;
+        for m in moving.iter().filter(|m| m.position[0] > 0.0) {
+            if let Some(k) = (0..=steps).find(|&k| {
+                let o = m.at(k as f32 * step);
+                o[0].hypot(o[1]) < reach + m.radius_m
+            }) {
+                let ttc = k as f32 * step;
+                if worst.is_none_or(|(w, _)| ttc < w) {
+                    worst = Some((ttc, m.position[1]));
+                }
+            }
+        }
+        worst
+    }
+
+    /// Room behind the rover (m): how far its footprint can back up before
+    /// meeting an obstacle or hazard it remembers, in the short memory or the
+    /// local map (it has no camera behind; what it drove through moments ago
+    /// is the best knowledge it has). None without odometry.
+    pub(super) fn room_behind(&self, pose: Option<Pose2D>) -> f32 {
+        let p = self.params;
+        let Some(pose) = pose else { return 0.0 };
+        let hw = p.half_width();
+        let back = p.footprint_length_m / 2.0;
+        let remembered = self.merged.iter().filter(|q| q[0] < 0.0 && q[1].abs() <= hw).map(|q| -q[0] - back).fold(p.lookahead_m, f32::min);
+        remembered.min(self.local_map.room_behind(pose, hw) - back).max(0.0)
+    }
+}
