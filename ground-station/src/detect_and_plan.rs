@@ -28,9 +28,9 @@ const EDGE_BAND_RAD: f32 = 0.05;
 /// that holds 90 % of them. None for a cluster the planner would not act on
 /// (fewer than `planner.hit_points` points in its height band above the
 /// ground), one outside the tracker's `min_radius_m..=max_radius_m` (a pole,
-/// a face seen edge-on, a wall seen in part), or one cut
-/// by the side of the image (`mount` and `intr` say where that is): their
-/// centres slide as more comes into view.
+/// a face seen edge-on, a wall seen in part), or one cut by the side of the
+/// image (`mount` and `intr` say where that is): its centre slides as more
+/// comes into view.
 pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, intr: &Intrinsics, tracker: &TrackerParams, planner: &PlannerParams) -> Vec<Option<Measurement>> {
     let (s, c) = pose.yaw_rad.sin_cos();
     let (left, right) = ((intr.ppx / intr.fx).atan() - EDGE_BAND_RAD, -((intr.width as f32 - intr.ppx) / intr.fx).atan() + EDGE_BAND_RAD);
@@ -45,7 +45,10 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                     h >= planner.min_obstacle_height_m && h <= planner.max_obstacle_height_m
                 })
                 .count();
-            if cluster.is_empty() || in_band < planner.hit_points || points().any(|q| {
+            if cluster.is_empty() || in_band < planner.hit_points {
+                return None;
+            }
+            if points().any(|q| {
                 let b = (q[1] - mount.y_m).atan2(q[0] - mount.x_m) - mount.yaw_rad;
                 b > left || b < right
             }) {

@@ -24,8 +24,10 @@ pub struct TrackerParams {
     pub confirm_window: u32,
     /// A confirmed track unseen this long is dropped (s); a tentative one at its first miss.
     pub max_unseen_s: f32,
-    /// Speeds above this, and above twice their own uncertainty, label a track moving (m/s).
+    /// Speeds above this, and above `moving_sigmas` times their own
+    /// uncertainty, label a track moving (m/s).
     pub moving_speed_mps: f32,
+    pub moving_sigmas: f32,
     /// A still track that moved within this long (s) is planned as if it may
     /// set off again the way it went.
     pub resume_within_s: f32,
@@ -47,6 +49,7 @@ impl Default for TrackerParams {
             confirm_window: 5,
             max_unseen_s: 2.0,
             moving_speed_mps: 0.15,
+            moving_sigmas: 2.0,
             max_radius_m: 0.8,
             min_radius_m: 0.05,
             resume_within_s: 5.0,
@@ -64,6 +67,7 @@ impl TrackerParams {
             ("tracker.gate_chi2", self.gate_chi2),
             ("tracker.max_unseen_s", self.max_unseen_s),
             ("tracker.moving_speed_mps", self.moving_speed_mps),
+            ("tracker.moving_sigmas", self.moving_sigmas),
             ("tracker.max_radius_m", self.max_radius_m),
             ("tracker.resume_within_s", self.resume_within_s),
         ] {
@@ -89,6 +93,8 @@ pub struct Measurement {
     /// Radius of a circle round the centre that holds what was seen (m).
     pub radius_m: f32,
 }
+
+
 
 impl Measurement {
     /// A point-sized measurement at `xy`.
@@ -132,8 +138,8 @@ impl Track {
     pub fn speed_sigma(&self) -> f32 {
         (0.5 * (self.p[(2, 2)] + self.p[(3, 3)])).max(0.0).sqrt()
     }
-    /// Moving: it became so when its speed exceeded `moving_speed_mps` and twice
-    /// its own uncertainty, and stays so until the speed drops below half that
+    /// Moving: it became so when its speed exceeded `moving_speed_mps` and
+    /// `moving_sigmas` times its own uncertainty, and stays so until the speed drops below half that
     /// (hysteresis, so a walker slowing down does not flicker).
     pub fn is_moving(&self) -> bool {
         self.moving
@@ -157,7 +163,7 @@ impl Track {
         self.moving = if self.moving {
             v > 0.5 * params.moving_speed_mps
         } else {
-            v > params.moving_speed_mps && v > 2.0 * self.speed_sigma()
+            v > params.moving_speed_mps && v > params.moving_sigmas * self.speed_sigma()
         };
         if self.moving && self.confirmed {
             // The fastest of this stretch of moving: the filter lags a stop, so its last estimates are too slow.
@@ -195,15 +201,18 @@ impl Tracker {
         &self.params
     }
 
+    /// The covariance of a measurement's error.
+    fn noise(&self) -> Matrix2<f32> {
+        Matrix2::identity() * (self.params.measurement_sigma_m * self.params.measurement_sigma_m)
+    }
+
     /// Every (track, detection) pair inside the gate, by Mahalanobis distance, nearest first.
     fn gated_pairs(&self, detections: &[Measurement]) -> Vec<(f32, usize, usize)> {
-        let sigma2 = self.params.measurement_sigma_m * self.params.measurement_sigma_m;
-        let r = Matrix2::identity() * sigma2;
         let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
         for (ti, t) in self.tracks.iter().enumerate() {
-            let s = t.p.fixed_view::<2, 2>(0, 0) + r;
-            let Some(si) = s.try_inverse() else { continue };
             for (di, d) in detections.iter().enumerate() {
+                let s = t.p.fixed_view::<2, 2>(0, 0) + self.noise();
+                let Some(si) = s.try_inverse() else { continue };
                 let y = Vector2::new(d.xy[0] - t.x[0], d.xy[1] - t.x[1]);
                 let m = (y.transpose() * si * y)[0];
                 if m <= self.params.gate_chi2 {
@@ -254,7 +263,6 @@ impl Tracker {
             t.hits <<= 1;
         }
         // Associate: every gated (track, detection) pair by Mahalanobis distance, nearest first.
-        let r = Matrix2::identity() * (pr.measurement_sigma_m * pr.measurement_sigma_m);
         let pairs = self.gated_pairs(detections);
         let (mut track_used, mut det_used) = (vec![false; self.tracks.len()], vec![false; detections.len()]);
         self.assigned.resize(detections.len(), 0);
@@ -264,6 +272,7 @@ impl Tracker {
             }
             track_used[ti] = true;
             det_used[di] = true;
+            let r = self.noise();
             let t = &mut self.tracks[ti];
             self.assigned[di] = t.id;
             t.radius_m = t.radius_m.max(detections[di].radius_m);

@@ -384,12 +384,10 @@ impl Planner {
         self.prev_heading = None;
         let clearance = self.clear[zero];
         let plan = |twist, reason| Plan { twist, reason, heading_rad: None, clearance_m: clearance, goal_bearing_rad: goal_bearing, goal_distance_m: goal_dist, aim_rad: aim };
-        // Something is coming at the rover: back off while there is room, rather than wait to be hit.
+        // Something is coming at the rover: get out of its way (back off, or edge
+        // forward where still obstacles leave room) rather than wait to be hit.
         if self.threat(input.moving).is_some() {
-            if p.reverse_mps > 0.0 && self.room_behind(input.pose) >= p.reverse_room_m {
-                return plan(Twist { linear_mps: -p.reverse_mps.min(p.max_linear_mps), angular_radps: 0.0 }, SteerReason::Yield);
-            }
-            return plan(Twist::STOP, SteerReason::Yield);
+            return plan(self.evade(input), SteerReason::Yield);
         }
         let yaw = input.pose.map(|q| q.yaw_rad);
         let mut b = self.boxed.unwrap_or_else(|| {

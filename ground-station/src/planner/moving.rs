@@ -11,7 +11,7 @@
 //! would. The plan is remade every frame, so a rover slower than top speed
 //! sees the meeting point move with it.
 
-use protocol::messages::Pose2D;
+use protocol::messages::{Pose2D, Twist};
 
 use super::Planner;
 
@@ -155,6 +155,51 @@ impl Planner {
             }
         }
         worst
+    }
+
+    /// The way out of a moving obstacle's path while boxed in: standing, or
+    /// backing off at `reverse_mps` as far as the room behind allows, whichever
+    /// meets every mover's predicted path latest over `yield_ttc_s` (or, meeting
+    /// none, keeps furthest from them). Standing wins ties: backing off has to
+    /// gain half a step of time or `margin_m` of room. (Edging forward was
+    /// tried: at 424×240 it drove into movers it had not yet labelled.)
+    pub(super) fn evade(&self, input: &super::PlanInput<'_>) -> Twist {
+        let p = self.params;
+        let speed = p.reverse_mps.min(p.max_linear_mps);
+        if speed <= 0.0 {
+            return Twist::STOP;
+        }
+        let lead = input.latency_s.max(0.0) + p.reaction_s;
+        let step = p.prediction_step_s;
+        let steps = (p.yield_ttc_s / step).ceil() as usize;
+        let body = (p.footprint_length_m.powi(2) + p.footprint_width_m.powi(2)).sqrt() / 2.0;
+        // (time of the first contact, least room) moving along `dir` for at most `limit_m`.
+        let outcome = |dir: [f32; 2], limit_m: f32| {
+            let mut least = f32::INFINITY;
+            for k in 0..=steps {
+                let t = k as f32 * step;
+                let d = (speed * (t - lead).max(0.0)).min(limit_m.max(0.0));
+                let r = [dir[0] * d, dir[1] * d];
+                for m in input.moving {
+                    let o = m.at(t);
+                    least = least.min((o[0] - r[0]).hypot(o[1] - r[1]) - m.radius_m - body);
+                }
+                if least < 0.0 {
+                    return (t, least);
+                }
+            }
+            (f32::INFINITY, least)
+        };
+        let better = |a: (f32, f32), b: (f32, f32)| if a.0 == b.0 { a.1 > b.1 + p.margin_m } else { a.0 > b.0 + step * 0.5 };
+        let mut best = (outcome([0.0, 0.0], 0.0), Twist::STOP);
+        let behind = self.room_behind(input.pose);
+        if behind >= p.reverse_room_m {
+            let o = outcome([-1.0, 0.0], behind);
+            if better(o, best.0) {
+                best = (o, Twist { linear_mps: -speed, angular_radps: 0.0 });
+            }
+        }
+        best.1
     }
 
     /// Room behind the rover (m): how far its footprint can back up before
