@@ -1,0 +1,59 @@
+//! Obstacle tracking against the simulator's truth (`ground-station eval`'s
+//! library, zone-wise ground, at 424×240 to keep CI light). The frames are
+//! deterministic (seeded noise, scripted drive), so each score is the same on
+//! every run. The bounds hold what was measured, as regression guards; the
+//! moving-obstacle issue's own targets (labels ≥ 95 %, velocity p95 ≤ 0.15 m/s)
+//! are not all met yet (README, Moving obstacles).
+
+use ground_station::eval::{eval_world, EvalOptions, TrackingScores};
+use ground_station::pipeline::GroundMethod;
+use rover_sim::world::World;
+
+fn track(name: &str) -> TrackingScores {
+    let opts = EvalOptions { width: 424, height: 240, max_frames: 90, methods: vec![GroundMethod::Zones], ..EvalOptions::default() };
+    let s = eval_world(&World::bundled(name).unwrap(), &opts, None, &mut || {}).unwrap();
+    let t = s[0].tracking.clone();
+    eprintln!(
+        "{name:20} velocity error mean {:.3} p95 {:.3} m/s ({} samples); labels {}/{}, moving {}/{}; id switches {}; false tracks {}",
+        t.velocity_error_mean_mps,
+        t.velocity_error_p95_mps,
+        t.velocity_samples,
+        t.labels_correct,
+        t.labels_scored,
+        t.moving_labels_correct,
+        t.moving_labels_scored,
+        t.id_switches,
+        t.false_tracks
+    );
+    t
+}
+
+/// A pedestrian walking at the rover is tracked as one moving obstacle with its velocity.
+#[test]
+fn a_pedestrian_walking_head_on_is_tracked_moving() {
+    let t = track("pedestrian_head_on");
+    assert!(t.moving_labels_scored >= 40, "{t:?}");
+    assert!(t.moving_labels_correct as f64 >= 0.85 * t.moving_labels_scored as f64, "{t:?}");
+    assert!(t.velocity_error_mean_mps <= 0.1, "{t:?}");
+    assert_eq!(t.id_switches, 0, "{t:?}");
+}
+
+/// A box crossing among still boxes and poles: it is moving, they are not.
+#[test]
+fn a_moving_box_among_still_ones_is_told_apart() {
+    let t = track("moving_box_clutter");
+    assert!(t.moving_labels_scored >= 40 && t.labels_scored > t.moving_labels_scored, "both kinds were scored: {t:?}");
+    assert!(t.label_accuracy() >= 0.95, "{t:?}");
+    assert!(t.velocity_error_mean_mps <= 0.1, "{t:?}");
+    assert!(t.id_switches <= 1, "{t:?}");
+}
+
+/// In a world where nothing moves, nothing is labelled moving.
+#[test]
+fn still_obstacles_stay_still() {
+    let t = track("indoor_three");
+    assert!(t.labels_scored >= 40, "{t:?}");
+    assert_eq!(t.labels_correct, t.labels_scored, "{t:?}");
+    assert!(t.velocity_error_p95_mps <= 0.1, "{t:?}");
+    assert_eq!(t.false_tracks, 0, "{t:?}");
+}
