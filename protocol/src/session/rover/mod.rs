@@ -436,7 +436,9 @@ impl RoverSession {
             (true, _) => DriveOutput { twist: Twist::STOP, state: DriveState::CameraStall, command_sequence: None, frame_sequence: None, reason: None, valid_until_us: None },
             (false, None) => DriveOutput { twist: Twist::STOP, state: DriveState::WatchdogStop, command_sequence: None, frame_sequence: None, reason: None, valid_until_us: None },
             (false, Some((c, at))) => {
-                let moving = matches!(c.reason, SteerReason::Clear | SteerReason::Obstacle);
+                // Giving way drives too when it backs off; standing is a commanded stop.
+                let moving = matches!(c.reason, SteerReason::Clear | SteerReason::Obstacle)
+                    || (c.reason == SteerReason::Yield && c.twist != Twist::STOP);
                 DriveOutput {
                     twist: c.twist,
                     state: if moving { DriveState::Driving } else { DriveState::CommandedStop },

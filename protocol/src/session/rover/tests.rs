@@ -198,6 +198,16 @@ fn stop_reasons_report_commanded_stop() {
     c.reason = SteerReason::StaleFrame;
     r.on_command(c, t).unwrap();
     assert_eq!(r.drive(t).state, DriveState::CommandedStop);
+    // Giving way: standing is a commanded stop, backing off is driving.
+    let mut c = cmd(2, t + 100 * MS, 0.0);
+    c.reason = SteerReason::Yield;
+    r.on_command(c, t + MS).unwrap();
+    assert_eq!(r.drive(t + MS).state, DriveState::CommandedStop);
+    let mut c = cmd(3, t + 100 * MS, -0.25);
+    c.reason = SteerReason::Yield;
+    r.on_command(c, t + 2 * MS).unwrap();
+    let out = r.drive(t + 2 * MS);
+    assert_eq!((out.state, out.twist.linear_mps), (DriveState::Driving, -0.25));
 }
 
 #[test]
