@@ -29,12 +29,18 @@
 //! route round what the local map holds (`local_map`), so the rover heads for
 //! the end of a kerb or a ditch across the way instead of stopping at it.
 //!
+//! Tracked moving obstacles come apart from the still points: each closes a
+//! sector where the rover would meet its predicted path, its closing speed
+//! counts in the stopping distance, and one coming at a boxed-in rover makes
+//! it back off (`moving`).
+//!
 //! Files by concern: `params` ([`PlannerParams`], [`GroundCheckParams`],
 //! [`PlannerParamError`]: defaults and validation), `obstacles` (the obstacle
 //! points a frame plans with: height band, memory of points out of view,
 //! repeated frames; and the clearance they leave per sector), `ground`
-//! (heights above the ground, and the ground-ahead check on its grid) and
-//! `local_map` (the odometry-frame map and the route on it).
+//! (heights above the ground, and the ground-ahead check on its grid),
+//! `local_map` (the odometry-frame map and the route on it) and `moving`
+//! ([`MovingObstacle`]: predicted paths, closing speed, backing off).
 //! This module holds [`Planner`], [`PlanInput`] and [`Plan`], and the choice
 //! of heading and speed. The behaviour tests, which drive [`Planner::plan`]
 //! through all of these, are in `tests`.
