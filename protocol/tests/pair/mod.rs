@@ -1143,6 +1143,7 @@ impl Pair {
         let frame = CloudFrame {
             sequence: seq,
             capture_us,
+            source_us: capture_us,
             sent_us: now + encode_us,
             codec: send.codec,
             width: p.width,
