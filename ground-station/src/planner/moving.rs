@@ -161,8 +161,8 @@ impl Planner {
     /// backing off at `reverse_mps` as far as the room behind allows, whichever
     /// meets every mover's predicted path latest over `yield_ttc_s` (or, meeting
     /// none, keeps furthest from them). Standing wins ties: backing off has to
-    /// gain half a step of time or `margin_m` of room. (Edging forward was
-    /// tried: at 424×240 it drove into movers it had not yet labelled.)
+    /// gain half a step of time or `margin_m` of room. (Edging forward along a
+    /// sector as a third choice changed no outcome in the bundled worlds.)
     pub(super) fn evade(&self, input: &super::PlanInput<'_>) -> Twist {
         let p = self.params;
         let speed = p.reverse_mps.min(p.max_linear_mps);
