@@ -392,7 +392,7 @@ impl Planner {
         let plan = |twist, reason| Plan { twist, reason, heading_rad: None, clearance_m: clearance, goal_bearing_rad: goal_bearing, goal_distance_m: goal_dist, aim_rad: aim };
         // Something is coming at the rover: get out of its way (back off, or edge
         // forward where still obstacles leave room) rather than wait to be hit.
-        if self.threat(input.moving).is_some() {
+        if self.threatened(input.moving) {
             return plan(self.evade(input), SteerReason::Yield);
         }
         let yaw = input.pose.map(|q| q.yaw_rad);

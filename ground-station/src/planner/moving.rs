@@ -135,26 +135,19 @@ impl Planner {
         (disc.sqrt() - k).max(0.0)
     }
 
-    /// A moving obstacle ahead that will reach the stopped rover's footprint
-    /// within `yield_ttc_s`: its time to collision and which side it is on.
-    pub(super) fn threat(&self, moving: &[MovingObstacle]) -> Option<(f32, f32)> {
+    /// Whether a moving obstacle ahead will reach the stopped rover's
+    /// footprint within `yield_ttc_s`.
+    pub(super) fn threatened(&self, moving: &[MovingObstacle]) -> bool {
         let p = self.params;
         let reach = (p.footprint_length_m.powi(2) + p.footprint_width_m.powi(2)).sqrt() / 2.0 + p.margin_m;
         let step = p.prediction_step_s;
         let steps = (p.yield_ttc_s / step).ceil() as usize;
-        let mut worst: Option<(f32, f32)> = None;
-        for m in moving.iter().filter(|m| m.position[0] > 0.0) {
-            if let Some(k) = (0..=steps).find(|&k| {
+        moving.iter().filter(|m| m.position[0] > 0.0).any(|m| {
+            (0..=steps).any(|k| {
                 let o = m.at(k as f32 * step);
                 o[0].hypot(o[1]) < reach + m.radius_m
-            }) {
-                let ttc = k as f32 * step;
-                if worst.is_none_or(|(w, _)| ttc < w) {
-                    worst = Some((ttc, m.position[1]));
-                }
-            }
-        }
-        worst
+            })
+        })
     }
 
     /// The way out of a moving obstacle's path while boxed in: standing, or
