@@ -4,6 +4,7 @@
 //! the odometry frame, and plans: still obstacles as points (remembered once
 //! out of view), confirmed moving tracks by their predicted paths.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use protocol::camera::{deproject, DepthImage, Extrinsics, Intrinsics, RangeLimits};
@@ -17,6 +18,7 @@ use crate::pipeline::{Detection, GroundSurface, Pipeline, PipelineError, Pipelin
 use crate::planner::{height_above_ground, MovingObstacle, Plan, PlanInput, Planner, PlannerParamError, PlannerParams};
 use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
 use crate::tracker::{Measurement, Tracker, TrackerParams};
+use crate::view::{DepthThumb, FrameView, StageMs, ViewMover, ViewObstacle, ViewPlan, ViewPoints, ViewPose};
 
 /// Clusters with a point within this of the image's left or right side are
 /// not measured by the tracker (rad, about 3°).
@@ -177,6 +179,8 @@ pub struct DetectAndPlan {
     tracker: Tracker,
     measurements: Vec<Measurement>,
     report: FrameReport,
+    /// The last frame to show; [`FrameProcessor::process`] hands it out.
+    view: FrameView,
 }
 
 impl DetectAndPlan {
@@ -193,6 +197,7 @@ impl DetectAndPlan {
             tracker: Tracker::new(cfg.tracker).map_err(|e| ConfigError::new(e.name, e.problem))?,
             measurements: Vec::new(),
             report: FrameReport::default(),
+            view: FrameView::default(),
         })
     }
 
@@ -231,6 +236,7 @@ impl DetectAndPlan {
         };
         let t_track = Instant::now();
         let (obstacles, moving) = self.track(&det, frame, &ctx.hello.extrinsics);
+        let view_points = ViewPoints::of(&det);
         let tracking_ms = t_track.elapsed().as_secs_f64() * 1e3;
         let latency_s = self.cfg.fixed_latency_s.unwrap_or(ctx.latency_s);
         let plan = self.planner.plan(&PlanInput {
@@ -253,6 +259,22 @@ impl DetectAndPlan {
             moving,
             tracking_ms,
             total_ms: t0.elapsed().as_secs_f32() * 1e3,
+        };
+        let depth = (frame.codec != CodecId::QuantizedPoints).then(|| DepthThumb::of(&self.depth, self.cfg.range.max_m));
+        self.view = FrameView {
+            sequence: frame.sequence,
+            source_us: frame.source_us,
+            width: frame.width,
+            height: frame.height,
+            pose: frame.odometry.map(ViewPose::from),
+            goal: self.planner.params().goal,
+            plane: det.plane,
+            points: view_points,
+            obstacles: self.report.obstacles.iter().map(ViewObstacle::from).collect(),
+            moving: self.report.moving.iter().map(ViewMover::from).collect(),
+            plan: Some(ViewPlan::from(&plan)),
+            depth,
+            stage_ms: StageMs { pipeline: det.timings.total, tracking: tracking_ms, total: t0.elapsed().as_secs_f64() * 1e3 },
         };
         Ok(plan)
     }
@@ -337,7 +359,13 @@ impl FrameProcessor for DetectAndPlan {
             reason: plan.reason,
             obstacles: self.report.obstacles.len(),
             processing_ms: t0.elapsed().as_secs_f32() * 1e3,
+            view: Some(Arc::new(std::mem::take(&mut self.view))),
         })
+    }
+
+    fn set_goal(&mut self, goal: Option<[f32; 2]>) -> bool {
+        self.planner.set_goal(goal);
+        true
     }
 }
 

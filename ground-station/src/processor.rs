@@ -2,7 +2,11 @@
 //! decision out. The link server owns one processor per connected rover and
 //! runs it off the async runtime (it is CPU-bound).
 
+use std::sync::Arc;
+
 use protocol::messages::{CloudFrame, Hello, SteerReason, Twist};
+
+use crate::view::FrameView;
 
 /// What the server knows about a frame besides its contents.
 #[derive(Debug, Clone)]
@@ -23,6 +27,9 @@ pub struct Decision {
     pub obstacles: usize,
     /// Milliseconds spent in decode + pipeline + planner.
     pub processing_ms: f32,
+    /// What the processor saw and decided, to show (dashboard, Foxglove, MCAP);
+    /// None from processors that keep nothing to show.
+    pub view: Option<Arc<FrameView>>,
 }
 
 /// Errors from processing one frame; the server logs them and commands a stop.
@@ -37,4 +44,12 @@ pub enum ProcessError {
 /// Turns frames into steering decisions. One instance per rover connection.
 pub trait FrameProcessor: Send {
     fn process(&mut self, frame: &CloudFrame, ctx: &FrameContext) -> Result<Decision, ProcessError>;
+
+    /// Sets (or clears) the goal to plan towards, in the odometry frame: the
+    /// operator's goal from the dashboard. False when this processor plans
+    /// without goals (the operator is told).
+    fn set_goal(&mut self, goal: Option<[f32; 2]>) -> bool {
+        let _ = goal;
+        false
+    }
 }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{Extrinsics, Intrinsics};
 
 /// Version of the message set; a peer with another version is refused.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;
 
 /// Identifies a depth/point codec on the wire and in recordings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -222,6 +222,8 @@ pub struct Telemetry {
     pub link: LinkStats,
     /// Latency of the last frame whose command was applied.
     pub last_latency: Option<FrameLatency>,
+    /// The rover's degradation level now (0 = best; `session.degrade.levels`).
+    pub degradation_level: u8,
 }
 
 /// Clock-offset probe; either side may send it.

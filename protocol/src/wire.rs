@@ -25,7 +25,7 @@ use crate::messages::{CloudFrame, RoverMessage, StationMessage};
 /// First byte of every encoded message: cheaply rejects stray bytes.
 pub const WIRE_TAG: u8 = 0xD4;
 /// Second byte: the wire layout version (bumped with [`crate::messages::PROTOCOL_VERSION`]).
-pub const WIRE_VERSION: u8 = 3;
+pub const WIRE_VERSION: u8 = 4;
 
 /// Largest control message (Hello, command, telemetry, ping) in bytes.
 pub const MAX_CONTROL_MESSAGE: usize = 64 * 1024;
@@ -306,6 +306,7 @@ mod tests {
                 battery_v: Some(12.1),
                 link: LinkStats { frames_sent: 3, ..Default::default() },
                 last_latency: Some(FrameLatency { frame_sequence: 2, ..Default::default() }),
+                degradation_level: 2,
             }),
             RoverMessage::Ping(Ping { nonce: 9, sent_us: 123 }),
             RoverMessage::Pong(Pong { nonce: 9, ping_sent_us: 123, reply_us: 456 }),

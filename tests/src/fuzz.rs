@@ -678,6 +678,7 @@ fn rover_messages() -> Vec<RoverMessage> {
                 command_issued_us: 4,
                 command_applied_us: 5,
             }),
+            degradation_level: 3,
         }),
         RoverMessage::Telemetry(Telemetry {
             time_us: 0,
@@ -686,6 +687,7 @@ fn rover_messages() -> Vec<RoverMessage> {
             battery_v: None,
             link: LinkStats::default(),
             last_latency: None,
+            degradation_level: 0,
         }),
         RoverMessage::Ping(Ping { nonce: 42, sent_us: 1_000 }),
         RoverMessage::Pong(Pong { nonce: u64::MAX, ping_sent_us: 7, reply_us: 9 }),

@@ -45,6 +45,7 @@ impl FrameProcessor for DecodeProcessor {
             reason: if valid > 0 { SteerReason::Clear } else { SteerReason::NoGround },
             obstacles: 0,
             processing_ms: t.elapsed().as_secs_f32() * 1000.0,
+            view: None,
         })
     }
 }

@@ -5,16 +5,21 @@
 //! outcome on every run and on any machine speed.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use ground_station::dashboard::{Dashboard, DashboardConfig};
 use ground_station::detect_and_plan::{DetectAndPlan, DetectAndPlanConfig};
 use ground_station::link::pairing::pair;
 use ground_station::link::{ProcessorFactory, Server, ServerConfig, ServerEvent};
 use ground_station::planner::Plan;
 use ground_station::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
 use protocol::messages::{Pose2D, SteerReason, Twist};
+use rover_agent::drive::log::LogDrive;
 use rover_agent::drive::sim::SimDrive;
+use rover_agent::drive::tee::Tee;
+use rover_agent::drive::DriveBackend;
 use rover_agent::link::{run_agent, AgentError, AgentConfig};
 use rover_agent::source::sim::SimCamera;
 use rover_sim::render::NoiseParams;
@@ -60,6 +65,10 @@ pub struct DemoOptions {
     pub trace: bool,
     /// Lock-step: how long the camera waits for the command on its frame before re-sending the instant (ms).
     pub lockstep_wait_ms: u64,
+    /// Serve the station's dashboard here (loopback: the demo sets no token).
+    pub dashboard: Option<SocketAddr>,
+    /// Also write every applied command to this log drive file (JSON lines).
+    pub drive_log: Option<PathBuf>,
 }
 
 impl DemoOptions {
@@ -77,6 +86,8 @@ impl DemoOptions {
             noise: NoiseParams::default(),
             trace: false,
             lockstep_wait_ms: SimTiming::default().lockstep_wait_ms,
+            dashboard: None,
+            drive_log: None,
         }
     }
 }
@@ -132,6 +143,8 @@ pub struct Snapshot<'a> {
     pub frames: u64,
     pub fps: f64,
     pub latency: LatencyMs,
+    /// Where the dashboard is served, if it is.
+    pub dashboard: Option<SocketAddr>,
 }
 
 /// What the station's processor last decided, for the view.
@@ -195,6 +208,10 @@ impl FrameProcessor for ViewedProcessor {
         }
         Ok(d)
     }
+
+    fn set_goal(&mut self, goal: Option<[f32; 2]>) -> bool {
+        self.inner.set_goal(goal)
+    }
 }
 
 /// A rover-frame point seen at odometry pose `odom` in world coordinates (start = [x, y, yaw]).
@@ -249,7 +266,11 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
     // Validate once here, so the factory below cannot fail.
     DetectAndPlan::new(station_cfg).map_err(|e| setup("station processor config", e))?;
     let handle = SharedSim::new(sim);
-    let (camera, drive) = (SimCamera::new(handle.clone()), SimDrive::new(handle.clone()));
+    let camera = SimCamera::new(handle.clone());
+    let drive: Box<dyn DriveBackend> = match &opts.drive_log {
+        Some(path) => Box::new(Tee { first: SimDrive::new(handle.clone()), second: LogDrive::open(path).map_err(|e| setup("--drive-log", e))? }),
+        None => Box::new(SimDrive::new(handle.clone())),
+    };
     let dir = tempfile::tempdir().map_err(|e| setup("temp dir for pairing", e))?;
     let paired = pair(dir.path(), "station", "sim-rover").map_err(|e| setup("pairing", e))?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| setup("tokio runtime", e))?;
@@ -267,6 +288,17 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         server_cfg.listen = SocketAddr::from(([127, 0, 0, 1], 0));
         let server = Server::start(server_cfg, factory).await.map_err(|e| setup("starting the station", e))?;
         let mut events = server.subscribe();
+        let dashboard = match opts.dashboard {
+            Some(listen) => {
+                let cfg = DashboardConfig { listen, ..DashboardConfig::default() };
+                cfg.validate().map_err(|e| setup("dashboard", e))?;
+                let d = Dashboard::start(&cfg, None, server.live().clone()).await.map_err(|e| setup("dashboard", e))?;
+                eprintln!("dashboard http://{}/", d.local_addr());
+                Some(d)
+            }
+            None => None,
+        };
+        let dashboard_addr = dashboard.as_ref().map(Dashboard::local_addr);
         let latencies = Arc::new(Mutex::new(Vec::<f64>::new()));
         let last_reason = Arc::new(Mutex::new(None::<SteerReason>));
         let (lat, lr) = (latencies.clone(), last_reason.clone());
@@ -296,7 +328,7 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         let agent = tokio::spawn(run_agent(
             agent_cfg,
             Box::new(camera),
-            Box::new(drive),
+            drive,
             async move {
                 let _ = stop_rx.await;
             },
@@ -340,6 +372,7 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
                         frames,
                         fps: frames as f64 / t0.elapsed().as_secs_f64().max(1e-3),
                         latency: lat,
+                        dashboard: dashboard_addr,
                     });
                 }
             }
@@ -353,6 +386,9 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         let agent_result = tokio::time::timeout(Duration::from_secs(10), agent).await;
         let frames = server.stats().frames_processed.load(std::sync::atomic::Ordering::Relaxed);
         server.shutdown().await;
+        if let Some(d) = dashboard {
+            d.shutdown().await;
+        }
         collector.abort();
         match agent_result {
             Ok(Ok(Err(e))) => return Err(DemoError::Agent(e)),

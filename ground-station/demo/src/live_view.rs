@@ -36,7 +36,8 @@ impl LiveView {
             self.started = true;
         }
         let _ = crossterm::execute!(out, crossterm::cursor::MoveTo(0, 0));
-        let _ = writeln!(out, "rover-demo — {} — {}\x1b[K", s.world.name, s.world.description);
+        let dashboard = s.dashboard.map(|a| format!(" — dashboard http://{a}/")).unwrap_or_default();
+        let _ = writeln!(out, "rover-demo — {} — {}{dashboard}\x1b[K", s.world.name, s.world.description);
         for line in map {
             let _ = writeln!(out, "{line}\x1b[K");
         }

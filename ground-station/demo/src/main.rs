@@ -71,7 +71,20 @@ struct Args {
     /// Time the virtual camera: render N frames of the world at each D435 mode and print ms/frame.
     #[arg(long, value_name = "N")]
     pub bench_render: Option<u32>,
+    /// Serve the station's web dashboard here (open the URL it prints on stderr;
+    /// port 0 picks a free one). Off with --headless unless given.
+    #[arg(long, value_name = "ADDR")]
+    pub dashboard: Option<std::net::SocketAddr>,
+    /// No dashboard.
+    #[arg(long, conflicts_with = "dashboard")]
+    pub no_dashboard: bool,
+    /// Also write every command the rover applies to this file (the log drive's JSON lines).
+    #[arg(long, value_name = "FILE")]
+    pub drive_log: Option<std::path::PathBuf>,
 }
+
+/// Where the live (not headless) demo serves its dashboard by default.
+const DEFAULT_DASHBOARD: &str = "127.0.0.1:8080";
 
 fn run(args: Args) -> anyhow::Result<()> {
     if args.list_worlds {
@@ -100,6 +113,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         trace: args.trace,
         lockstep_wait_ms: args.lockstep_wait_ms,
         noise: NoiseParams { enabled: !args.no_noise, ..NoiseParams::default() },
+        dashboard: match (args.dashboard, args.no_dashboard || args.headless) {
+            (Some(a), _) => Some(a),
+            (None, true) => None,
+            (None, false) => Some(DEFAULT_DASHBOARD.parse().expect("a valid address")),
+        },
+        drive_log: args.drive_log.clone(),
         ..DemoOptions::new(World::bundled("indoor_three")?)
     };
     let report = if args.headless {

@@ -16,7 +16,12 @@ use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 
 use super::{FrameRecord, ServerEvent, Shared};
+use crate::live::RoverLive;
+use crate::metrics;
 use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
+
+/// A status line per rover this often (fps, p99, loss, level, obstacles).
+const STATUS_LINE_INTERVAL: Duration = Duration::from_secs(5);
 
 /// Messages from a connection's reader tasks to its main loop.
 enum Inbound {
@@ -48,6 +53,7 @@ pub(super) async fn run_connection(
     hello: Hello,
     shared: &Arc<Shared>,
     stop: &mut watch::Receiver<bool>,
+    mut live: RoverLive,
 ) -> String {
     let clock = shared.clock;
     let rover_id = hello.rover_id.clone();
@@ -133,8 +139,23 @@ pub(super) async fn run_connection(
 
     let mut processor: Option<Box<dyn FrameProcessor>> = Some((shared.factory)(&hello));
     let mut job: Option<Job> = None;
+    // The operator's wishes: the stop goes to the session at once, a goal to
+    // the processor when it is next home.
+    let operator = *live.operator.borrow_and_update();
+    session.set_operator_stop(operator.stop, clock.now_us());
+    let mut pending_goal = operator.goal;
+    let mut status_line = tokio::time::interval(STATUS_LINE_INTERVAL);
+    status_line.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    status_line.tick().await;
+    let mut last_obstacles = 0usize;
     let reason = loop {
         let now = clock.now_us();
+        if let (Some(p), Some(goal)) = (processor.as_mut(), pending_goal) {
+            pending_goal = None;
+            if !p.set_goal(goal.point()) {
+                tracing::warn!(rover = %rover_id, "operator goal ignored: this processor plans without goals");
+            }
+        }
         // The session says which frame the free processor takes; the thread
         // only compares the start time with the deadline it was given.
         if let Some(FrameJob { frame, received_us, latency_s, stale_at_us }) = session.poll_job(now) {
@@ -148,6 +169,8 @@ pub(super) async fn run_connection(
         }
         while let Some(Skipped { sequence, why }) = session.poll_skipped() {
             shared.stats.frames_skipped.fetch_add(1, Ordering::Relaxed);
+            live.frame_skipped();
+            metrics::frame_skipped(&rover_id);
             let why = why.to_string();
             tracing::debug!(rover = %rover_id, seq = sequence, %why, "frame skipped");
             let _ = shared.events.send(ServerEvent::FrameSkipped { rover_id: rover_id.clone(), frame_sequence: sequence, why });
@@ -155,6 +178,7 @@ pub(super) async fn run_connection(
         if let Some(cmd) = session.poll_command(now) {
             send_station(&StationMessage::Steer(cmd));
             shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
+            live.command_sent();
         }
         if let Some(p) = session.poll_ping(now) {
             send_station(&StationMessage::Ping(p));
@@ -166,8 +190,28 @@ pub(super) async fn run_connection(
                 None => std::future::pending().await,
             }
         };
+        let operator_changed = async {
+            if live.operator.changed().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        };
         tokio::select! {
             _ = stop.changed() => break "station shutting down".to_string(),
+            _ = operator_changed => {
+                let op = *live.operator.borrow_and_update();
+                session.set_operator_stop(op.stop, clock.now_us());
+                if op.goal.is_some() {
+                    pending_goal = op.goal;
+                }
+            }
+            _ = status_line.tick() => {
+                if let Some(s) = live.status() {
+                    let l = &s.link;
+                    tracing::info!(rover = %rover_id, fps = format!("{:.1}", l.fps), p99_ms = ?l.latency_p99_ms.map(|v| (v * 10.0).round() / 10.0),
+                        loss_pct = ?l.loss_pct.map(|v| (v * 10.0).round() / 10.0), level = ?l.degradation_level, obstacles = last_obstacles,
+                        drive = ?l.drive_state, operator_stop = s.operator_stop, "rover status");
+                }
+            }
             e = conn.closed() => break e.to_string(),
             _ = tokio::time::sleep_until(tokio::time::Instant::from_std(clock.instant_at(wake))) => {}
             r = job_done => {
@@ -189,6 +233,7 @@ pub(super) async fn run_connection(
                     send_station(&StationMessage::FrameTiming(timing));
                     send_station(&StationMessage::Steer(cmd));
                     shared.stats.commands_sent.fetch_add(1, Ordering::Relaxed);
+                    live.command_sent();
                 }
                 match result {
                     None => {}
@@ -213,6 +258,9 @@ pub(super) async fn run_connection(
                         };
                         tracing::debug!(rover = %rover_id, seq = frame.sequence, processing_ms = rec.processing_ms,
                             capture_to_command_ms = ?rec.capture_to_command_ms, reason = ?d.reason, "frame processed");
+                        last_obstacles = d.obstacles;
+                        metrics::frame_processed(&rover_id, &rec, d.view.as_deref());
+                        live.frame_processed(&rec, d.view);
                         let _ = shared.events.send(ServerEvent::FrameProcessed(rec));
                     }
                     // The session answered it with a stop rather than repeat an old decision.
@@ -225,6 +273,8 @@ pub(super) async fn run_connection(
                 match m {
                     Inbound::Frame(frame, rx_us) => {
                         shared.stats.frames_received.fetch_add(1, Ordering::Relaxed);
+                        live.frame_received(frame.payload.len());
+                        metrics::frame_received(&rover_id, frame.payload.len());
                         if let Some(late) = session.offer_frame(frame, rx_us, now) {
                             send_station(&StationMessage::FrameTiming(late));
                         }
@@ -241,6 +291,11 @@ pub(super) async fn run_connection(
                                 capture_to_applied_ms = l.command_applied_us.saturating_sub(l.capture_us) as f64 / 1000.0,
                                 "rover latency");
                         }
+                        if live.telemetry(&t) {
+                            tracing::warn!(rover = %rover_id, "rover reports a watchdog stop");
+                            metrics::watchdog_stop(&rover_id);
+                        }
+                        metrics::telemetry(&rover_id, &t);
                         let _ = shared.events.send(ServerEvent::Telemetry { rover_id: rover_id.clone(), telemetry: t });
                     }
                     Inbound::Control(other) => {

@@ -42,6 +42,7 @@ use tokio::task::JoinHandle;
 
 use connection::{read_hello, run_connection};
 
+use crate::live::LiveRovers;
 use crate::processor::FrameProcessor;
 
 /// Errors starting or running the server.
@@ -121,6 +122,7 @@ pub struct Server {
     endpoint: quinn::Endpoint,
     events: broadcast::Sender<ServerEvent>,
     stats: Arc<ServerStats>,
+    live: LiveRovers,
     stop: watch::Sender<bool>,
     task: JoinHandle<()>,
 }
@@ -130,6 +132,7 @@ struct Shared {
     factory: ProcessorFactory,
     events: broadcast::Sender<ServerEvent>,
     stats: Arc<ServerStats>,
+    live: LiveRovers,
     clock: MonotonicClock,
     /// Rovers whose Hello was accepted (bounded by `max_rovers`).
     active: AtomicU64,
@@ -157,11 +160,13 @@ impl Server {
         let (events, _) = broadcast::channel(1024);
         let stats = Arc::new(ServerStats::default());
         let (stop, stop_rx) = watch::channel(false);
+        let live = LiveRovers::new(&config.station_id);
         let shared = Arc::new(Shared {
             config,
             factory,
             events: events.clone(),
             stats: stats.clone(),
+            live: live.clone(),
             clock: MonotonicClock::new(),
             active: AtomicU64::new(0),
             handshaking: AtomicU64::new(0),
@@ -169,7 +174,7 @@ impl Server {
         });
         tracing::info!(%local_addr, "station listening");
         let task = tokio::spawn(accept_loop(endpoint.clone(), shared, stop_rx));
-        Ok(Server { local_addr, endpoint, events, stats, stop, task })
+        Ok(Server { local_addr, endpoint, events, stats, live, stop, task })
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -183,6 +188,11 @@ impl Server {
 
     pub fn stats(&self) -> &ServerStats {
         &self.stats
+    }
+
+    /// What the server knows now of each rover, and the operator's controls.
+    pub fn live(&self) -> &LiveRovers {
+        &self.live
     }
 
     /// Closes every connection and stops accepting.
@@ -356,7 +366,8 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
     tracing::info!(%remote, rover = %rover_id, "rover connected");
     let _ = shared.events.send(ServerEvent::RoverConnected { rover_id: rover_id.clone(), remote });
-    let reason = run_connection(&conn, send, control, session, hello, shared, &mut stop).await;
+    let live = shared.live.connect(&rover_id, &hello.camera_model, remote);
+    let reason = run_connection(&conn, send, control, session, hello, shared, &mut stop, live).await;
     tracing::info!(rover = %rover_id, %reason, "rover disconnected");
     let _ = shared.events.send(ServerEvent::RoverDisconnected { rover_id, reason });
     Ok(())

@@ -6,6 +6,7 @@
 
 pub mod log;
 pub mod serial;
+pub mod tee;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod thread;

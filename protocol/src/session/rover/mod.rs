@@ -652,6 +652,7 @@ impl RoverSession {
             battery_v: None,
             link: self.stats(),
             last_latency: self.last_latency,
+            degradation_level: self.level.min(u8::MAX as usize) as u8,
         })
     }
 }

@@ -146,6 +146,8 @@ pub struct StationSession {
     established_us: u64,
     malformed_window: (u64, u32),
     jobs: jobs::Jobs,
+    /// The operator's stop, held until released: it overrides every decision.
+    operator_stop: bool,
 }
 
 impl StationSession {
@@ -163,6 +165,7 @@ impl StationSession {
             established_us: now_us,
             malformed_window: (now_us, 0),
             jobs: jobs::Jobs::default(),
+            operator_stop: false,
         })
     }
 
@@ -280,7 +283,25 @@ impl StationSession {
         Some(FrameTiming { frame_sequence, received_us: self.clock.to_peer(received_us)?, processed_us: 0, obstacles: 0 })
     }
 
+    /// Holds (or releases) an operator stop. While held, every command is an
+    /// `OperatorStop` stop, whatever the processor decides, and stops keep
+    /// going out while the connection lasts (frames or not): the rover stays
+    /// stopped even if frames stop and resume. Holding sends the first stop at
+    /// once; releasing lets the next fresh decision drive again.
+    pub fn set_operator_stop(&mut self, stop: bool, now_us: u64) {
+        if stop && !self.operator_stop {
+            self.next_command_us = now_us;
+        }
+        self.operator_stop = stop;
+    }
+
+    /// Whether an operator stop is held.
+    pub fn operator_stop(&self) -> bool {
+        self.operator_stop
+    }
+
     fn issue(&mut self, frame_sequence: u64, twist: Twist, reason: SteerReason, now_us: u64) -> Option<SteerCommand> {
+        let (twist, reason) = if self.operator_stop { (Twist::STOP, SteerReason::OperatorStop) } else { (twist, reason) };
         let expires_rover_us = self.clock.to_peer(now_us + self.cfg.command_ttl_ms * 1000)?;
         let cmd = SteerCommand { sequence: self.next_sequence, frame_sequence, issued_us: now_us, expires_rover_us, twist, reason };
         self.next_sequence += 1;
@@ -298,6 +319,8 @@ impl StationSession {
         let since = now_us.saturating_sub(last_rx);
         let fresh = self.cfg.frame_fresh_ms * 1000;
         let cmd = match self.decision {
+            // Held until released, with or without frames or decisions.
+            _ if self.operator_stop => self.issue(self.decision.map_or(0, |d| d.frame_sequence), Twist::STOP, SteerReason::OperatorStop, now_us),
             // Measured from the decided frame, not the newest one received: a hung
             // processor must not have its last decision repeated while frames arrive.
             Some(d) if now_us.saturating_sub(d.received_us) <= fresh => self.issue(d.frame_sequence, d.twist, d.reason, now_us),
@@ -509,6 +532,57 @@ mod tests {
         assert_eq!(s.poll_command(t + 2_560 * MS), None);
         // A decision for an older frame than the latest decided is ignored.
         assert!(s.on_decision(0, t, tw, SteerReason::Clear, 0, t + 2_600 * MS).is_none());
+    }
+
+    #[test]
+    fn an_operator_stop_overrides_every_decision_until_released() {
+        let t = 1_000 * MS;
+        let mut s = station_ready(t, 0);
+        let tw = Twist { linear_mps: 0.4, angular_radps: 0.1 };
+        assert_eq!(s.on_frame(&frame(1, t), t), FrameVerdict::Process);
+        let (_, c) = s.on_decision(1, t, tw, SteerReason::Clear, 0, t).unwrap();
+        assert_eq!(c.twist, tw);
+        // Held: a stop goes out at once, not at the next repeat.
+        s.set_operator_stop(true, t + 5 * MS);
+        assert!(s.operator_stop());
+        assert_eq!(s.next_wakeup_us(t + 5 * MS), t + 6 * MS, "the stop waits for the loop's next tick only");
+        let c = s.poll_command(t + 5 * MS).expect("the stop is sent at once");
+        assert_eq!((c.twist, c.reason), (Twist::STOP, SteerReason::OperatorStop));
+        // A fresh decision to drive is answered with a stop too.
+        assert_eq!(s.on_frame(&frame(2, t + 30 * MS), t + 30 * MS), FrameVerdict::Process);
+        let (timing, c) = s.on_decision(2, t + 30 * MS, tw, SteerReason::Clear, 0, t + 40 * MS).unwrap();
+        assert_eq!(timing.frame_sequence, 2);
+        assert_eq!((c.twist, c.reason, c.frame_sequence), (Twist::STOP, SteerReason::OperatorStop, 2));
+        // Long after frames stopped (past the stale stops' silence), stops still go out.
+        let mut last = None;
+        let mut now = t + 40 * MS;
+        while now <= t + 10_000 * MS {
+            if let Some(c) = s.poll_command(now) {
+                assert_eq!((c.twist, c.reason), (Twist::STOP, SteerReason::OperatorStop));
+                last = Some(now);
+            }
+            now += MS;
+        }
+        assert!(last.is_some_and(|l| l > t + 9_900 * MS), "stops stopped at {last:?}");
+        // Released: the next fresh decision drives again.
+        s.set_operator_stop(false, now);
+        assert_eq!(s.on_frame(&frame(3, now), now), FrameVerdict::Process);
+        let (_, c) = s.on_decision(3, now, tw, SteerReason::Clear, 0, now).unwrap();
+        assert_eq!((c.twist, c.reason), (tw, SteerReason::Clear));
+    }
+
+    #[test]
+    fn an_operator_stop_before_any_frame_is_sent_once_the_clock_is_known() {
+        let t = 1_000 * MS;
+        let mut s = StationSession::new(StationSessionConfig::default(), t).unwrap();
+        s.on_hello(hello(), t);
+        s.set_operator_stop(true, t);
+        // No clock offset: no command can carry a valid expiry on the rover's clock.
+        assert_eq!(s.poll_command(t), None);
+        let p = s.poll_ping(t).unwrap();
+        s.on_pong(answer_ping(p, t), t).unwrap();
+        let c = s.poll_command(t + 50 * MS).expect("stop once the clock is known");
+        assert_eq!((c.twist, c.reason, c.frame_sequence), (Twist::STOP, SteerReason::OperatorStop, 0));
     }
 
     #[test]
