@@ -38,7 +38,8 @@ fn station_toml(dir: &Path, name: &str, listen: &str, extra: &str) -> PathBuf {
     let path = dir.join(name);
     let p = dir.join("pairing");
     let text = format!(
-        "[link]\nlisten = \"{listen}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n{extra}",
+        // The dashboard on a free port: tests run side by side.
+        "[link]\nlisten = \"{listen}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n[dashboard]\nlisten = \"127.0.0.1:0\"\n{extra}",
         p.join("ca.pem"),
         p.join("station.pem"),
         p.join("station.key")

@@ -84,7 +84,7 @@ struct Args {
 }
 
 /// Where the live (not headless) demo serves its dashboard by default.
-const DEFAULT_DASHBOARD: &str = "127.0.0.1:8080";
+const DEFAULT_DASHBOARD: &str = "127.0.0.1:8433";
 
 fn run(args: Args) -> anyhow::Result<()> {
     if args.list_worlds {

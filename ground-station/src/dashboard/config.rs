@@ -23,7 +23,7 @@ pub struct DashboardConfig {
 
 impl Default for DashboardConfig {
     fn default() -> Self {
-        DashboardConfig { enabled: true, listen: SocketAddr::from(([127, 0, 0, 1], 8080)), token_file: None, update_hz: 10.0 }
+        DashboardConfig { enabled: true, listen: SocketAddr::from(([127, 0, 0, 1], 8433)), token_file: None, update_hz: 10.0 }
     }
 }
 
