@@ -12,6 +12,7 @@ use serde::Deserialize;
 
 use crate::dashboard::DashboardConfig;
 use crate::detect_and_plan::DetectAndPlanConfig;
+use crate::foxglove_bridge::FoxgloveConfig;
 use crate::link::ServerConfig;
 
 /// The whole `station.toml`.
@@ -23,6 +24,8 @@ pub struct StationConfig {
     pub processor: DetectAndPlanConfig,
     #[serde(default)]
     pub dashboard: DashboardConfig,
+    #[serde(default)]
+    pub foxglove: FoxgloveConfig,
 }
 
 impl StationConfig {
@@ -43,7 +46,8 @@ impl StationConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.link.validate().map_err(|e| e.within("link"))?;
         self.processor.validate().map_err(|e| e.within("processor"))?;
-        self.dashboard.validate().map_err(|e| e.within("dashboard"))
+        self.dashboard.validate().map_err(|e| e.within("dashboard"))?;
+        self.foxglove.validate().map_err(|e| e.within("foxglove"))
     }
 
     /// [`validate`](Self::validate), then loads the pairing identity and checks it.

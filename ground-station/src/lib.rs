@@ -3,6 +3,7 @@
 pub mod config;
 pub mod dashboard;
 pub mod detect_and_plan;
+pub mod foxglove_bridge;
 pub mod eval;
 pub mod link;
 pub mod live;

@@ -19,6 +19,12 @@ use tokio::sync::watch;
 use crate::link::FrameRecord;
 use crate::view::FrameView;
 
+/// Something that wants every processed frame's view as it comes (the
+/// Foxglove server, an MCAP recording). Called on the link's task: keep it short.
+pub trait ViewSink: Send + Sync {
+    fn frame(&self, rover_id: &str, view: &FrameView);
+}
+
 /// Bin edges of the capture → command latency histogram (ms); the last bin is
 /// everything from the last edge up.
 pub const LATENCY_EDGES_MS: [f64; 12] = [0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 75.0, 100.0, 150.0, 250.0];
@@ -180,14 +186,14 @@ impl Entry {
     }
 }
 
-#[derive(Debug)]
 struct Inner {
     station_id: String,
     rovers: BTreeMap<String, Entry>,
+    sinks: Vec<Arc<dyn ViewSink>>,
 }
 
 /// The registry; cheap to clone (one shared state).
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct LiveRovers {
     inner: Arc<Mutex<Inner>>,
     started: Instant,
@@ -204,7 +210,7 @@ pub enum OperatorError {
 
 impl LiveRovers {
     pub fn new(station_id: &str) -> Self {
-        LiveRovers { inner: Arc::new(Mutex::new(Inner { station_id: station_id.to_string(), rovers: BTreeMap::new() })), started: Instant::now() }
+        LiveRovers { inner: Arc::new(Mutex::new(Inner { station_id: station_id.to_string(), rovers: BTreeMap::new(), sinks: Vec::new() })), started: Instant::now() }
     }
 
     fn lock(&self) -> MutexGuard<'_, Inner> {
@@ -214,6 +220,11 @@ impl LiveRovers {
 
     fn now_us(&self) -> u64 {
         self.started.elapsed().as_micros() as u64
+    }
+
+    /// Adds a sink that gets every processed frame's view from now on.
+    pub fn add_sink(&self, sink: Arc<dyn ViewSink>) {
+        self.lock().sinks.push(sink);
     }
 
     /// A rover's connection was accepted; the returned handle reports for it
@@ -271,7 +282,6 @@ impl LiveRovers {
 }
 
 /// One connection's reporter (see [`LiveRovers::connect`]).
-#[derive(Debug)]
 pub struct RoverLive {
     rovers: LiveRovers,
     rover_id: String,
@@ -297,6 +307,13 @@ impl RoverLive {
 
     /// A frame was processed; its view replaces the last one.
     pub fn frame_processed(&self, rec: &FrameRecord, view: Option<Arc<FrameView>>) {
+        if let Some(v) = &view {
+            // Outside the lock: a sink must not hold up the dashboard's readers.
+            let sinks = self.rovers.lock().sinks.clone();
+            for s in sinks {
+                s.frame(&self.rover_id, v);
+            }
+        }
         self.rovers.with(&self.rover_id, |e, now| {
             e.panel.frames_processed += 1;
             e.processed.push_back(now);

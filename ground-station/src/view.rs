@@ -57,6 +57,9 @@ pub struct DepthThumb {
     pub max_m: f32,
     #[serde(serialize_with = "base64_bytes")]
     pub data: Vec<u8>,
+    /// The same pixels in mm (0 = no depth), for tools that want metres.
+    #[serde(skip)]
+    pub mm: Vec<u16>,
 }
 
 fn base64_bytes<S: serde::Serializer>(b: &[u8], s: S) -> Result<S::Ok, S::Error> {
@@ -73,15 +76,18 @@ impl DepthThumb {
         let step = depth.width.div_ceil(THUMB_MAX_WIDTH).max(1);
         let (width, height) = (depth.width / step, depth.height / step);
         let scale = 254.0 * depth.depth_unit_m / max_m.max(1e-3);
+        let to_mm = depth.depth_unit_m * 1000.0;
         let mut data = Vec::with_capacity((width * height) as usize);
+        let mut mm = Vec::with_capacity((width * height) as usize);
         for r in 0..height {
             let row = &depth.data[(r * step * depth.width) as usize..];
-            data.extend((0..width).map(|c| match row[(c * step) as usize] {
-                0 => 0,
-                d => 1 + (d as f32 * scale).min(254.0) as u8,
-            }));
+            for c in 0..width {
+                let d = row[(c * step) as usize];
+                data.push(if d == 0 { 0 } else { 1 + (d as f32 * scale).min(254.0) as u8 });
+                mm.push((d as f32 * to_mm).round().min(u16::MAX as f32) as u16);
+            }
         }
-        DepthThumb { width, height, max_m, data }
+        DepthThumb { width, height, max_m, data, mm }
     }
 }
 
@@ -249,6 +255,7 @@ mod tests {
         assert_eq!(t.data[0], 0, "no depth stays 0");
         assert_eq!(t.data[150], 1 + 127, "3 m of 6 m is the middle");
         assert_eq!(t.data[211], 255, "past max_m saturates");
+        assert_eq!((t.mm[0], t.mm[150], t.mm[211]), (0, 3000, 60_000), "mm keep the depth");
         // A truncated image gives an empty thumbnail, not a panic.
         let t = DepthThumb::of(&DepthImage { width: 10, height: 10, depth_unit_m: 0.001, data: vec![0; 5] }, 6.0);
         assert_eq!((t.width, t.data.len()), (0, 0));

@@ -38,8 +38,8 @@ fn station_toml(dir: &Path, name: &str, listen: &str, extra: &str) -> PathBuf {
     let path = dir.join(name);
     let p = dir.join("pairing");
     let text = format!(
-        // The dashboard on a free port: tests run side by side.
-        "[link]\nlisten = \"{listen}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n[dashboard]\nlisten = \"127.0.0.1:0\"\n{extra}",
+        // The dashboard and the Foxglove server on free ports: tests run side by side.
+        "[link]\nlisten = \"{listen}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n[dashboard]\nlisten = \"127.0.0.1:0\"\n[foxglove]\nlisten = \"127.0.0.1:0\"\n{extra}",
         p.join("ca.pem"),
         p.join("station.pem"),
         p.join("station.key")
@@ -181,4 +181,165 @@ fn logs_are_plain_on_a_pipe_or_json_lines() {
     }
     let out = Command::new(workspace_bin("ground-station")).args(["serve", "--log-format", "xml", "--config"]).arg(&config).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("human or json"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// What `serve` shows besides commands, from outside the process: the
+/// dashboard's snapshot and operator API, `/metrics`, a Foxglove client
+/// receiving the cloud, and the MCAP file read back after a clean exit.
+#[test]
+fn serve_shows_its_view_on_the_dashboard_foxglove_and_in_mcap() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::{client::IntoClientRequest, http::HeaderValue, Message};
+
+    let dir = tempfile::tempdir().unwrap();
+    pair(dir.path());
+    let config = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
+    let mcap_dir = dir.path().join("mcap");
+    let mut station = Command::new(workspace_bin("ground-station"))
+        .args(["serve", "--record-mcap"])
+        .arg(&mcap_dir)
+        .arg("--config")
+        .arg(&config)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(station.stdout.take().unwrap()).lines();
+    let (mut addr, mut dashboard, mut foxglove, mut recording) = (None, None, None, None);
+    while addr.is_none() || dashboard.is_none() || foxglove.is_none() || recording.is_none() {
+        let line = out.next().expect("station exited before listening").unwrap();
+        let mut words = line.splitn(2, ' ');
+        let (k, v) = (words.next().unwrap_or(""), words.next().unwrap_or("").trim().to_string());
+        match k {
+            "listening" => addr = Some(v.parse::<std::net::SocketAddr>().unwrap()),
+            "dashboard" => dashboard = Some(v),
+            "foxglove" => foxglove = Some(v),
+            "recording" => recording = Some(PathBuf::from(v)),
+            _ => {}
+        }
+    }
+    std::thread::spawn(move || for _ in out {});
+    let (addr, dashboard, foxglove, recording) = (addr.unwrap(), dashboard.unwrap(), foxglove.unwrap(), recording.unwrap());
+    assert!(recording.starts_with(&mcap_dir), "{}", recording.display());
+
+    let rover = dir.path().join("pairing/rovers/rover-1");
+    let tls = protocol::session::quic::TlsFiles { ca_cert: rover.join("ca.pem"), cert: rover.join("rover.pem"), key: rover.join("rover.key") };
+    let log = dir.path().join("drive.jsonl");
+    let source = SyntheticSource::new(SyntheticParams { width: 424, height: 240, fps: 30.0, frames: None, seed: 3, pacing: Pacing::RealTime }).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let agent = rt.spawn(run_agent(AgentConfig::new("rover-1", addr, tls), Box::new(source), Box::new(LogDrive::open(&log).unwrap()), async {
+        let _ = stop_rx.await;
+    }));
+
+    // The dashboard's snapshot: the rover, a frame with points, link numbers.
+    let snapshot = |limit: Duration| -> serde_json::Value {
+        let end = Instant::now() + limit;
+        loop {
+            let v: serde_json::Value = ureq::get(&format!("{dashboard}api/snapshot")).call().unwrap().into_json().unwrap();
+            let r = &v["rovers"][0];
+            if r["frame"]["points"]["x"].as_array().is_some_and(|a| !a.is_empty()) && r["link"]["frames_processed"].as_u64() > Some(5) {
+                return v;
+            }
+            assert!(Instant::now() < end, "no frames on the dashboard: {v}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    };
+    let v = snapshot(Duration::from_secs(20));
+    let r = &v["rovers"][0];
+    assert_eq!(r["id"], "rover-1");
+    assert_eq!(r["connected"], true);
+    assert!(r["link"]["fps"].as_f64().unwrap() > 0.0 && r["link"]["latency_p50_ms"].as_f64().is_some(), "{}", r["link"]);
+    assert!(r["frame"]["depth"]["data"].as_str().is_some_and(|d| !d.is_empty()), "no depth thumbnail");
+
+    // Operator requests: a stop reaches the rover; an unknown rover, a bad goal
+    // and another origin's page are refused.
+    let post = |path: &str, body: &str, origin: Option<&str>| {
+        let mut req = ureq::post(&format!("{dashboard}{path}")).set("Content-Type", "application/json");
+        if let Some(o) = origin {
+            req = req.set("Origin", o);
+        }
+        match req.send_string(body) {
+            Ok(r) => r.status(),
+            Err(ureq::Error::Status(code, _)) => code,
+            Err(e) => panic!("POST {path}: {e}"),
+        }
+    };
+    assert_eq!(post("api/rovers/rover-1/stop", "", Some("http://evil.example")), 403);
+    assert_eq!(post("api/rovers/rover-9/stop", "", None), 404);
+    assert_eq!(post("api/rovers/rover-1/goal", r#"{"x": 1.0}"#, None), 400);
+    assert_eq!(post("api/rovers/rover-1/goal", r#"{"x": 2.0, "y": 0.5}"#, None), 200);
+    assert_eq!(post("api/rovers/rover-1/stop", "", None), 200);
+    let end = Instant::now() + Duration::from_secs(10);
+    while !lines(&log).iter().any(|l| l.reason == Some(protocol::messages::SteerReason::OperatorStop)) {
+        assert!(Instant::now() < end, "the operator stop never reached the rover");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let v: serde_json::Value = ureq::get(&format!("{dashboard}api/snapshot")).call().unwrap().into_json().unwrap();
+    assert_eq!(v["rovers"][0]["operator_stop"], true);
+    assert_eq!(v["rovers"][0]["goal"], serde_json::json!([2.0, 0.5]));
+
+    // Prometheus text with this rover's counters and latency quantiles.
+    let metrics = ureq::get(&format!("{dashboard}metrics")).call().unwrap().into_string().unwrap();
+    for want in ["station_frames_processed_total{rover=\"rover-1\"}", "station_capture_to_command_seconds{rover=\"rover-1\",quantile=\"0.99\"}", "station_stage_seconds{"] {
+        assert!(metrics.contains(want), "no {want} in /metrics:\n{metrics}");
+    }
+
+    // A Foxglove client subscribes to the cloud and receives one.
+    let port = foxglove.rsplit(':').next().unwrap().to_string();
+    let cloud_bytes = rt.block_on(async {
+        let mut req = format!("ws://127.0.0.1:{port}").into_client_request().unwrap();
+        req.headers_mut().insert("sec-websocket-protocol", HeaderValue::from_static("foxglove.sdk.v1"));
+        let (mut ws, _) = tokio_tungstenite::connect_async(req).await.expect("foxglove server accepts the client");
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(15);
+        let mut subscribed = false;
+        loop {
+            let m = tokio::time::timeout_at(deadline, ws.next()).await.expect("a cloud within 15 s").unwrap().unwrap();
+            match m {
+                Message::Text(t) if !subscribed => {
+                    let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                    if v["op"] == "advertise" {
+                        if let Some(c) = v["channels"].as_array().unwrap().iter().find(|c| c["topic"] == "/rover-1/cloud") {
+                            assert_eq!(c["schemaName"], "foxglove.PointCloud");
+                            let sub = serde_json::json!({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": c["id"]}]});
+                            ws.send(Message::text(sub.to_string())).await.unwrap();
+                            subscribed = true;
+                        }
+                    }
+                }
+                // Message data: opcode 1, our subscription id, a time, the protobuf payload.
+                Message::Binary(b) if b.first() == Some(&1) && b.len() > 13 && u32::from_le_bytes(b[1..5].try_into().unwrap()) == 7 => {
+                    let _ = ws.close(None).await;
+                    break b[13..].to_vec();
+                }
+                _ => {}
+            }
+        }
+    });
+    assert!(cloud_bytes.len() > 100, "a cloud of {} bytes", cloud_bytes.len());
+    assert!(cloud_bytes.windows(5).any(|w| w == b"class"), "the cloud's fields are not in the payload");
+
+    // A clean exit closes the MCAP file: its summary lists every channel and schema.
+    integration_tests::send_signal(station.id(), "TERM");
+    assert!(station.wait().unwrap().success());
+    let _ = stop_tx.send(());
+    let _ = rt.block_on(agent);
+    let bytes = std::fs::read(&recording).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a closed MCAP file has a summary");
+    let counts = &summary.stats.as_ref().expect("statistics").channel_message_counts;
+    let mut seen = std::collections::BTreeMap::new();
+    for c in summary.channels.values() {
+        let s = c.schema.as_ref().expect("every channel has a schema");
+        assert_eq!((c.message_encoding.as_str(), s.encoding.as_str()), ("protobuf", "protobuf"), "{}", c.topic);
+        seen.insert(c.topic.clone(), (s.name.clone(), counts.get(&c.id).copied().unwrap_or(0)));
+    }
+    for (topic, schema) in [("/rover-1/cloud", "foxglove.PointCloud"), ("/rover-1/scene", "foxglove.SceneUpdate"), ("/rover-1/depth", "foxglove.RawImage")] {
+        let (name, n) = seen.get(topic).unwrap_or_else(|| panic!("no {topic} in the MCAP file: {seen:?}"));
+        assert_eq!(name, schema, "{topic}");
+        assert!(*n > 0, "{topic}: no messages");
+    }
+    // The synthetic camera has no odometry, so no odom → base_link transform is
+    // sent (`foxglove_bridge`'s own test checks one with odometry).
+    assert!(!seen.contains_key("/tf"), "a transform without odometry: {seen:?}");
 }

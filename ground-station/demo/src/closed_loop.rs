@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use ground_station::dashboard::{Dashboard, DashboardConfig};
 use ground_station::detect_and_plan::{DetectAndPlan, DetectAndPlanConfig};
+use ground_station::foxglove_bridge::FoxgloveBridge;
 use ground_station::link::pairing::pair;
 use ground_station::link::{ProcessorFactory, Server, ServerConfig, ServerEvent};
 use ground_station::planner::Plan;
@@ -69,6 +70,8 @@ pub struct DemoOptions {
     pub dashboard: Option<SocketAddr>,
     /// Also write every applied command to this log drive file (JSON lines).
     pub drive_log: Option<PathBuf>,
+    /// Serve the station's view to Foxglove here (loopback).
+    pub foxglove: Option<SocketAddr>,
 }
 
 impl DemoOptions {
@@ -88,6 +91,7 @@ impl DemoOptions {
             lockstep_wait_ms: SimTiming::default().lockstep_wait_ms,
             dashboard: None,
             drive_log: None,
+            foxglove: None,
         }
     }
 }
@@ -299,6 +303,15 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
             None => None,
         };
         let dashboard_addr = dashboard.as_ref().map(Dashboard::local_addr);
+        let foxglove = match opts.foxglove {
+            Some(listen) => {
+                let b = FoxgloveBridge::start(Some(listen), None).await.map_err(|e| setup("foxglove", e))?;
+                eprintln!("foxglove ws://{}:{}", listen.ip(), b.server_port().unwrap_or(0));
+                server.live().add_sink(b.clone());
+                Some(b)
+            }
+            None => None,
+        };
         let latencies = Arc::new(Mutex::new(Vec::<f64>::new()));
         let last_reason = Arc::new(Mutex::new(None::<SteerReason>));
         let (lat, lr) = (latencies.clone(), last_reason.clone());
@@ -388,6 +401,9 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         server.shutdown().await;
         if let Some(d) = dashboard {
             d.shutdown().await;
+        }
+        if let Some(b) = foxglove {
+            let _ = b.shutdown().await;
         }
         collector.abort();
         match agent_result {

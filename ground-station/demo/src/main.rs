@@ -78,6 +78,10 @@ struct Args {
     /// No dashboard.
     #[arg(long, conflicts_with = "dashboard")]
     pub no_dashboard: bool,
+    /// Serve the station's view to Foxglove (or ROS tooling) here, loopback only
+    /// (e.g. 127.0.0.1:8765; open it in Foxglove as a "Foxglove WebSocket" connection).
+    #[arg(long, value_name = "ADDR")]
+    pub foxglove: Option<std::net::SocketAddr>,
     /// Also write every command the rover applies to this file (the log drive's JSON lines).
     #[arg(long, value_name = "FILE")]
     pub drive_log: Option<std::path::PathBuf>,
@@ -119,6 +123,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             (None, false) => Some(DEFAULT_DASHBOARD.parse().expect("a valid address")),
         },
         drive_log: args.drive_log.clone(),
+        foxglove: args.foxglove,
         ..DemoOptions::new(World::bundled("indoor_three")?)
     };
     let report = if args.headless {

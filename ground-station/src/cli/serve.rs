@@ -9,6 +9,7 @@ use anyhow::Context;
 
 use ground_station::config::StationConfig;
 use ground_station::dashboard::Dashboard;
+use ground_station::foxglove_bridge::{FoxgloveBridge, FoxgloveConfig};
 use ground_station::detect_and_plan::DetectAndPlan;
 use ground_station::link::{ProcessorFactory, Server};
 use ground_station::processor::FrameProcessor;
@@ -33,6 +34,16 @@ pub struct Args {
     /// No dashboard (and no /metrics).
     #[arg(long, conflicts_with = "dashboard")]
     pub no_dashboard: bool,
+    /// Serve Foxglove's WebSocket protocol here instead of `foxglove.listen` (loopback only).
+    #[arg(long, value_name = "ADDR")]
+    pub foxglove: Option<SocketAddr>,
+    /// No Foxglove server.
+    #[arg(long, conflicts_with = "foxglove")]
+    pub no_foxglove: bool,
+    /// Record what the station saw and decided to a new MCAP file in DIR
+    /// (Foxglove schemas; flushed every second, closed on exit).
+    #[arg(long, value_name = "DIR")]
+    pub record_mcap: Option<PathBuf>,
 }
 
 /// Runs `ground-station serve`.
@@ -56,6 +67,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let token = checked.dashboard_token().map(str::to_string);
     let (file, identity) = checked.into_parts();
     let dashboard_cfg = file.dashboard.clone();
+    let foxglove_listen = match (args.foxglove, args.no_foxglove) {
+        (_, true) => None,
+        (Some(a), _) => {
+            FoxgloveConfig { enabled: true, listen: a }.validate().with_context(|| format!("--foxglove {a}"))?;
+            Some(a)
+        }
+        (None, false) => file.foxglove.enabled.then_some(file.foxglove.listen),
+    };
     let with_dashboard = dashboard_cfg.enabled && !args.no_dashboard;
     let pcfg = file.processor;
     let factory: ProcessorFactory = Arc::new(move |hello| {
@@ -64,8 +83,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     let rt = tokio::runtime::Runtime::new().context("tokio runtime")?;
     rt.block_on(async {
+        // SIGTERM (systemctl stop) and SIGINT both close every connection first:
+        // each rover then stops at once rather than at its watchdog. Installed
+        // before anything starts, so a signal at any point after `listening` is handled.
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate()).context("installing signal handlers")?;
+        let mut int = signal(SignalKind::interrupt()).context("installing signal handlers")?;
         let server = Server::start_with(file.link, identity, factory).await?;
         println!("listening {}", server.local_addr());
+        let foxglove = if foxglove_listen.is_some() || args.record_mcap.is_some() {
+            let b = FoxgloveBridge::start(foxglove_listen, args.record_mcap.as_deref()).await?;
+            if let Some(port) = b.server_port() {
+                println!("foxglove ws://{}:{port}", foxglove_listen.map_or_else(|| "127.0.0.1".to_string(), |a| a.ip().to_string()));
+            }
+            if let Some(p) = b.recording_path() {
+                println!("recording {}", p.display());
+            }
+            server.live().add_sink(b.clone());
+            Some(b)
+        } else {
+            None
+        };
         let dashboard = if with_dashboard {
             let d = Dashboard::start(&dashboard_cfg, token, server.live().clone()).await?;
             println!("dashboard http://{}/", d.local_addr());
@@ -73,17 +111,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         } else {
             None
         };
-        // SIGTERM (systemctl stop) and SIGINT both close every connection first:
-        // each rover then stops at once rather than at its watchdog.
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).context("installing signal handlers")?;
         tokio::select! {
-            r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
+            _ = int.recv() => {}
             _ = term.recv() => {}
         }
         tracing::info!("shutting down");
         server.shutdown().await;
         if let Some(d) = dashboard {
             d.shutdown().await;
+        }
+        if let Some(b) = foxglove {
+            b.shutdown().await?;
         }
         anyhow::Ok(())
     })
