@@ -6,8 +6,9 @@
 //!   the sans-IO half of quinn);
 //! - `ground-station` and `rover-agent` never depend on each other, in any
 //!   kind of dependency (normal, dev or build);
-//! - `link-io` (the tokio + quinn edge both ends share) and `rover-sim` (the
-//!   simulator) depend on `protocol` and nothing else of ours;
+//! - `link-io` (the tokio + quinn edge both ends share), `rover-sim` (the
+//!   simulator) and `rover-recording` (capture files, replayed by both ends)
+//!   depend on `protocol` and nothing else of ours;
 //! - only the demo (`rover-demo`) and this crate depend on both ends.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -44,13 +45,14 @@ fn workspace_edges() -> BTreeMap<String, BTreeSet<String>> {
 #[test]
 fn the_two_ends_meet_only_through_the_protocol() {
     let edges = workspace_edges();
-    for name in ["protocol", "link-io", "rover-sim", "rover-agent", "ground-station", "rover-demo", "integration-tests"] {
+    for name in ["protocol", "link-io", "rover-sim", "rover-recording", "rover-agent", "ground-station", "rover-demo", "integration-tests"] {
         assert!(edges.contains_key(name), "workspace has no package {name}: {:?}", edges.keys());
     }
     let deps = |n: &str| edges[n].iter().map(String::as_str).collect::<Vec<_>>();
     assert!(deps("protocol").is_empty(), "protocol depends on {:?}", deps("protocol"));
     assert_eq!(deps("link-io"), ["protocol"], "link-io");
     assert_eq!(deps("rover-sim"), ["protocol"], "rover-sim");
+    assert_eq!(deps("rover-recording"), ["protocol"], "rover-recording");
     assert!(!edges["ground-station"].contains("rover-agent"), "ground-station depends on rover-agent");
     assert!(!edges["rover-agent"].contains("ground-station"), "rover-agent depends on ground-station");
     let both: Vec<&str> = edges

@@ -2,33 +2,7 @@
 //! sequences and the simulator's virtual camera, all behind one trait, so the
 //! rest of the agent runs one code path whatever the input.
 
-use protocol::camera::{DepthImage, Extrinsics, Intrinsics};
-use protocol::messages::Pose2D;
-
-/// One depth frame as a source delivers it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Frame {
-    /// Per-source sequence number, from 0, without gaps unless frames were lost.
-    pub sequence: u64,
-    /// Capture time on the rover's clock (µs). Replays keep the recorded times.
-    pub capture_us: u64,
-    pub intrinsics: Intrinsics,
-    pub extrinsics: Extrinsics,
-    pub depth: DepthImage,
-    /// The rover's odometry pose at capture, where the source knows it (simulator, recordings of it).
-    pub odometry: Option<Pose2D>,
-}
-
-/// What a source says about itself (goes into Hello and recording headers).
-#[derive(Debug, Clone, PartialEq)]
-pub struct SourceInfo {
-    pub camera_model: String,
-    pub intrinsics: Intrinsics,
-    pub extrinsics: Extrinsics,
-    pub depth_unit_m: f32,
-    /// Nominal frame rate, if the source has one.
-    pub fps: Option<f32>,
-}
+pub use rover_recording::{Frame, SourceInfo};
 
 /// Errors a source reports.
 #[derive(Debug, thiserror::Error)]
