@@ -108,6 +108,7 @@ impl LatencyHistogram {
 pub struct RoverSnapshot {
     pub id: String,
     pub camera: String,
+    /// The rover's address (none for a replay).
     pub remote: Option<SocketAddr>,
     pub connected: bool,
     pub operator_stop: bool,
@@ -229,11 +230,11 @@ impl LiveRovers {
 
     /// A rover's connection was accepted; the returned handle reports for it
     /// and marks it disconnected when dropped.
-    pub fn connect(&self, rover_id: &str, camera: &str, remote: SocketAddr) -> RoverLive {
+    pub fn connect(&self, rover_id: &str, camera: &str, remote: Option<SocketAddr>) -> RoverLive {
         let mut g = self.lock();
         let e = g.rovers.entry(rover_id.to_string()).or_insert_with(Entry::new);
         e.camera = camera.to_string();
-        e.remote = Some(remote);
+        e.remote = remote;
         e.connections += 1;
         e.last_report = None;
         let operator = e.operator.subscribe();
@@ -425,7 +426,7 @@ mod tests {
     #[test]
     fn the_panel_counts_latency_loss_and_watchdog_stops() {
         let live = LiveRovers::new("st");
-        let r = live.connect("r", "cam", "127.0.0.1:1".parse().unwrap());
+        let r = live.connect("r", "cam", "127.0.0.1:1".parse().ok());
         for ms in [3.0, 12.0, 12.5, 400.0] {
             r.frame_received(1000);
             r.frame_processed(&record(ms), None);
@@ -458,13 +459,13 @@ mod tests {
     fn operator_wishes_outlive_a_reconnect_and_unknown_rovers_are_refused() {
         let live = LiveRovers::new("st");
         assert_eq!(live.set_stop("ghost", true), Err(OperatorError::UnknownRover("ghost".into())));
-        let r = live.connect("r", "cam", "127.0.0.1:1".parse().unwrap());
+        let r = live.connect("r", "cam", "127.0.0.1:1".parse().ok());
         live.set_stop("r", true).unwrap();
         assert!(r.operator.borrow().stop);
         assert!(matches!(live.set_goal("r", GoalRequest::At([f32::NAN, 0.0])), Err(OperatorError::BadGoal(_))));
         live.set_goal("r", GoalRequest::At([2.0, 1.0])).unwrap();
         drop(r);
-        let again = live.connect("r", "cam", "127.0.0.1:2".parse().unwrap());
+        let again = live.connect("r", "cam", "127.0.0.1:2".parse().ok());
         let op = *again.operator.borrow();
         assert!(op.stop, "the stop must hold over a reconnect");
         assert_eq!(op.goal, Some(GoalRequest::At([2.0, 1.0])));

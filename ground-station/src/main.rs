@@ -22,6 +22,8 @@ enum Command {
     Serve(cli::serve::Args),
     /// Create the station's CA and issue rover certificates.
     Pair(cli::pair::Args),
+    /// Run the pipeline, tracker and planner over a capture file: JSON lines, the dashboard, MCAP.
+    Replay(cli::replay::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -31,6 +33,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(a) => cli::eval::run(a),
         Command::Serve(a) => cli::serve::run(a),
         Command::Pair(a) => cli::pair::run(a),
+        Command::Replay(a) => cli::replay::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

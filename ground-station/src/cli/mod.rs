@@ -4,3 +4,4 @@ pub mod detect;
 pub mod eval;
 pub mod pair;
 pub mod serve;
+pub mod replay;

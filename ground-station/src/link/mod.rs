@@ -366,7 +366,7 @@ async fn handle_connection(incoming: quinn::Incoming, shared: &Arc<Shared>, mut 
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
     tracing::info!(%remote, rover = %rover_id, "rover connected");
     let _ = shared.events.send(ServerEvent::RoverConnected { rover_id: rover_id.clone(), remote });
-    let live = shared.live.connect(&rover_id, &hello.camera_model, remote);
+    let live = shared.live.connect(&rover_id, &hello.camera_model, Some(remote));
     let reason = run_connection(&conn, send, control, session, hello, shared, &mut stop, live).await;
     tracing::info!(rover = %rover_id, %reason, "rover disconnected");
     let _ = shared.events.send(ServerEvent::RoverDisconnected { rover_id, reason });
