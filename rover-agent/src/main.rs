@@ -21,6 +21,8 @@ enum Command {
     Info(cli::info::Args),
     /// Measure a depth codec on a PCD frame.
     Codec(cli::codec::Args),
+    /// Turn a capture file into 16-bit depth PNGs, PCD or PLY clouds.
+    Export(cli::export::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -30,6 +32,7 @@ fn main() -> std::process::ExitCode {
         Command::Record(a) => cli::record::run(a),
         Command::Info(a) => cli::info::run(a),
         Command::Codec(a) => cli::codec::run(a),
+        Command::Export(a) => cli::export::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! Subcommands of the `rover-agent` binary, one module each.
 
 pub mod codec;
+pub mod export;
 pub mod info;
 pub mod record;
 pub mod run;
