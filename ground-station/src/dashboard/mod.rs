@@ -184,11 +184,20 @@ async fn metrics(State(state): State<AppState>, headers: HeaderMap, Query(q): Qu
     }
 }
 
-async fn websocket(State(state): State<AppState>, headers: HeaderMap, Query(q): Query<TokenQuery>, ws: WebSocketUpgrade) -> Response {
+async fn websocket(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    Query(q): Query<TokenQuery>,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Response {
+    // The token first: nobody learns anything about the route without it.
     if let Err(r) = authorize(&state, &headers, &q) {
         return r;
     }
-    ws.on_upgrade(move |socket| stream_snapshots(socket, state))
+    match ws {
+        Ok(ws) => ws.on_upgrade(move |socket| stream_snapshots(socket, state)),
+        Err(e) => e.into_response(),
+    }
 }
 
 /// Sends the newest snapshot every period until the browser goes.
