@@ -13,7 +13,10 @@ fn deploy(name: &str) -> std::path::PathBuf {
 #[test]
 fn station_toml_shows_the_defaults() {
     let path = deploy("station.toml");
-    let c = ground_station::config::StationConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap().link;
+    let file = ground_station::config::StationConfig::parse(&std::fs::read_to_string(&path).unwrap(), &path).unwrap();
+    assert_eq!(file.dashboard, ground_station::dashboard::DashboardConfig::default());
+    assert_eq!(file.foxglove, ground_station::foxglove_bridge::FoxgloveConfig::default());
+    let c = file.link;
     assert_eq!(c.transport, TransportParams::default());
     assert_eq!(c.session, StationSessionConfig::default());
     let d = ground_station::link::ServerConfig::new(c.tls.clone());

@@ -120,7 +120,11 @@ fn run(args: Args) -> anyhow::Result<()> {
         dashboard: match (args.dashboard, args.no_dashboard || args.headless) {
             (Some(a), _) => Some(a),
             (None, true) => None,
-            (None, false) => Some(DEFAULT_DASHBOARD.parse().expect("a valid address")),
+            // The default port may be taken (another station, a second demo): then any free one.
+            (None, false) => {
+                let default: std::net::SocketAddr = DEFAULT_DASHBOARD.parse().expect("a valid address");
+                Some(if std::net::TcpListener::bind(default).is_ok() { default } else { std::net::SocketAddr::from(([127, 0, 0, 1], 0)) })
+            }
         },
         drive_log: args.drive_log.clone(),
         foxglove: args.foxglove,
