@@ -16,7 +16,6 @@ use protocol::messages::{DriveState, Telemetry};
 use serde::Serialize;
 use tokio::sync::watch;
 
-use crate::link::FrameRecord;
 use crate::view::FrameView;
 
 /// Something that wants every processed frame's view as it comes (the
@@ -306,8 +305,9 @@ impl RoverLive {
         });
     }
 
-    /// A frame was processed; its view replaces the last one.
-    pub fn frame_processed(&self, rec: &FrameRecord, view: Option<Arc<FrameView>>) {
+    /// A frame was processed, with its capture → received and capture →
+    /// command times (ms) where the clock offset is known; its view replaces the last one.
+    pub fn frame_processed(&self, capture_to_received_ms: Option<f64>, capture_to_command_ms: Option<f64>, view: Option<Arc<FrameView>>) {
         if let Some(v) = &view {
             // Outside the lock: a sink must not hold up the dashboard's readers.
             let sinks = self.rovers.lock().sinks.clone();
@@ -321,14 +321,14 @@ impl RoverLive {
             while e.processed.front().is_some_and(|t| now.saturating_sub(*t) > RATE_WINDOW_US) {
                 e.processed.pop_front();
             }
-            if let Some(ms) = rec.capture_to_command_ms {
+            if let Some(ms) = capture_to_command_ms {
                 e.panel.latency_hist.add(ms);
                 e.latencies.push_back(ms);
                 if e.latencies.len() > RECENT_LATENCIES {
                     e.latencies.pop_front();
                 }
             }
-            e.panel.frame_age_ms = rec.capture_to_received_ms;
+            e.panel.frame_age_ms = capture_to_received_ms;
             if view.is_some() {
                 e.frame = view;
             }
@@ -391,25 +391,7 @@ impl Drop for RoverLive {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use protocol::messages::{LinkStats, SteerReason, Twist};
-
-    fn record(ms: f64) -> FrameRecord {
-        FrameRecord {
-            rover_id: "r".into(),
-            frame_sequence: 1,
-            capture_to_sent_ms: 1.0,
-            capture_to_received_ms: Some(ms / 2.0),
-            capture_to_command_ms: Some(ms),
-            processing_ms: 1.0,
-            received_to_command_ms: 1.0,
-            twist: Twist::STOP,
-            reason: SteerReason::Clear,
-            obstacles: 0,
-            payload_bytes: 1000,
-            width: 1,
-            height: 1,
-        }
-    }
+    use protocol::messages::{LinkStats, Twist};
 
     fn telemetry(sent: u64, state: DriveState) -> Telemetry {
         Telemetry {
@@ -429,7 +411,7 @@ mod tests {
         let r = live.connect("r", "cam", "127.0.0.1:1".parse().ok());
         for ms in [3.0, 12.0, 12.5, 400.0] {
             r.frame_received(1000);
-            r.frame_processed(&record(ms), None);
+            r.frame_processed(Some(ms / 2.0), Some(ms), None);
         }
         assert!(!r.telemetry(&telemetry(10, DriveState::Driving)));
         // 10 more sent, 4 more received: 60 % lost.

@@ -53,6 +53,42 @@ fn pair(dir: &Path) {
     assert!(out.status.success(), "pair failed: {}", String::from_utf8_lossy(&out.stderr));
 }
 
+type Lines = std::io::Lines<std::io::BufReader<std::process::ChildStdout>>;
+
+/// `ground-station serve ARGS --config CONFIG`, its stdout lines to read.
+fn spawn_serve(config: &Path, args: &[&std::ffi::OsStr]) -> (std::process::Child, Lines) {
+    let mut station = Command::new(workspace_bin("ground-station"))
+        .arg("serve")
+        .args(args)
+        .arg("--config")
+        .arg(config)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let out = std::io::BufReader::new(station.stdout.take().unwrap()).lines();
+    (station, out)
+}
+
+/// The agent library as `rover-1` (synthetic 424×240 frames at 30 fps, log
+/// drive into `log`) connected to `addr`; send on the sender to stop it.
+fn start_rover(
+    dir: &Path,
+    addr: std::net::SocketAddr,
+    log: &Path,
+) -> (tokio::runtime::Runtime, tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<Result<rover_agent::link::RunSummary, rover_agent::link::AgentError>>) {
+    let rover = dir.join("pairing/rovers/rover-1");
+    let tls = protocol::session::quic::TlsFiles { ca_cert: rover.join("ca.pem"), cert: rover.join("rover.pem"), key: rover.join("rover.key") };
+    let source = SyntheticSource::new(SyntheticParams { width: 424, height: 240, fps: 30.0, frames: None, seed: 3, pacing: Pacing::RealTime }).unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let agent = rt.spawn(run_agent(AgentConfig::new("rover-1", addr, tls), Box::new(source), Box::new(LogDrive::open(log).unwrap()), async {
+        let _ = stop_rx.await;
+    }));
+    (rt, stop_tx, agent)
+}
+
 #[test]
 fn check_config_accepts_good_and_names_bad_configs() {
     let dir = tempfile::tempdir().unwrap();
@@ -81,15 +117,7 @@ fn served_rover_drives_then_stops_when_the_station_dies() {
     let dir = tempfile::tempdir().unwrap();
     pair(dir.path());
     let config = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
-    let mut station = Command::new(workspace_bin("ground-station"))
-        .args(["serve", "--config"])
-        .arg(&config)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut out = std::io::BufReader::new(station.stdout.take().unwrap()).lines();
+    let (mut station, mut out) = spawn_serve(&config, &[]);
     let addr: std::net::SocketAddr = loop {
         let line = out.next().expect("station exited before listening").unwrap();
         if let Some(a) = line.strip_prefix("listening ") {
@@ -97,25 +125,8 @@ fn served_rover_drives_then_stops_when_the_station_dies() {
         }
     };
     std::thread::spawn(move || for _ in out {});
-
-    let rover = dir.path().join("pairing/rovers/rover-1");
-    let tls = protocol::session::quic::TlsFiles {
-        ca_cert: rover.join("ca.pem"),
-        cert: rover.join("rover.pem"),
-        key: rover.join("rover.key"),
-    };
     let log = dir.path().join("drive.jsonl");
-    let source = SyntheticSource::new(SyntheticParams { width: 424, height: 240, fps: 30.0, frames: None, seed: 3, pacing: Pacing::RealTime }).unwrap();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let agent = rt.spawn(run_agent(
-        AgentConfig::new("rover-1", addr, tls),
-        Box::new(source),
-        Box::new(LogDrive::open(&log).unwrap()),
-        async {
-            let _ = stop_rx.await;
-        },
-    ));
+    let (rt, stop_tx, agent) = start_rover(dir.path(), addr, &log);
 
     // The station's pipeline and planner answer frames: commands arrive and are applied.
     let end = Instant::now() + Duration::from_secs(15);
@@ -195,17 +206,7 @@ fn serve_shows_its_view_on_the_dashboard_foxglove_and_in_mcap() {
     pair(dir.path());
     let config = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
     let mcap_dir = dir.path().join("mcap");
-    let mut station = Command::new(workspace_bin("ground-station"))
-        .args(["serve", "--record-mcap"])
-        .arg(&mcap_dir)
-        .arg("--config")
-        .arg(&config)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut out = std::io::BufReader::new(station.stdout.take().unwrap()).lines();
+    let (mut station, mut out) = spawn_serve(&config, &["--record-mcap".as_ref(), mcap_dir.as_os_str()]);
     let (mut addr, mut dashboard, mut foxglove, mut recording) = (None, None, None, None);
     while addr.is_none() || dashboard.is_none() || foxglove.is_none() || recording.is_none() {
         let line = out.next().expect("station exited before listening").unwrap();
@@ -223,15 +224,8 @@ fn serve_shows_its_view_on_the_dashboard_foxglove_and_in_mcap() {
     let (addr, dashboard, foxglove, recording) = (addr.unwrap(), dashboard.unwrap(), foxglove.unwrap(), recording.unwrap());
     assert!(recording.starts_with(&mcap_dir), "{}", recording.display());
 
-    let rover = dir.path().join("pairing/rovers/rover-1");
-    let tls = protocol::session::quic::TlsFiles { ca_cert: rover.join("ca.pem"), cert: rover.join("rover.pem"), key: rover.join("rover.key") };
     let log = dir.path().join("drive.jsonl");
-    let source = SyntheticSource::new(SyntheticParams { width: 424, height: 240, fps: 30.0, frames: None, seed: 3, pacing: Pacing::RealTime }).unwrap();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let agent = rt.spawn(run_agent(AgentConfig::new("rover-1", addr, tls), Box::new(source), Box::new(LogDrive::open(&log).unwrap()), async {
-        let _ = stop_rx.await;
-    }));
+    let (rt, stop_tx, agent) = start_rover(dir.path(), addr, &log);
 
     // The dashboard's snapshot: the rover, a frame with points, link numbers.
     let snapshot = |limit: Duration| -> serde_json::Value {

@@ -21,7 +21,6 @@ use ground_station::config::StationConfig;
 use ground_station::dashboard::{Dashboard, DashboardConfig};
 use ground_station::detect_and_plan::{DetectAndPlan, DetectAndPlanConfig};
 use ground_station::foxglove_bridge::FoxgloveBridge;
-use ground_station::link::FrameRecord as LinkRecord;
 use ground_station::live::LiveRovers;
 use ground_station::processor::{FrameContext, FrameProcessor};
 use protocol::messages::{CloudFrame, Hello, PROTOCOL_VERSION};
@@ -195,27 +194,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             b.publish(REPLAY_ROVER, &view, at);
         }
         rover.frame_received(frame.payload.len());
-        let ms = |us: u64| us as f64 / 1000.0;
-        rover.frame_processed(
-            &LinkRecord {
-                rover_id: REPLAY_ROVER.into(),
-                frame_sequence: frame.sequence,
-                capture_to_sent_ms: 0.0,
-                capture_to_received_ms: None,
-                capture_to_command_ms: None,
-                processing_ms: d.processing_ms as f64,
-                received_to_command_ms: d.processing_ms as f64,
-                twist: d.twist,
-                reason: d.reason,
-                obstacles: d.obstacles,
-                payload_bytes: frame.payload.len(),
-                width: frame.width,
-                height: frame.height,
-            },
-            Some(view),
-        );
+        // No link: no latencies to show.
+        rover.frame_processed(None, None, Some(view));
         bar.set_position(reader.offset());
-        bar.set_message(format!("{frames} frames, {:.1} fps", frames as f64 / ms(t0.elapsed().as_micros() as u64).max(1.0) * 1000.0));
+        bar.set_message(format!("{frames} frames, {:.1} fps", frames as f64 / t0.elapsed().as_secs_f64().max(1e-3)));
     }
     bar.finish_and_clear();
     if let Some(damage) = reader.damage() {

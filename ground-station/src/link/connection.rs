@@ -260,7 +260,7 @@ pub(super) async fn run_connection(
                             capture_to_command_ms = ?rec.capture_to_command_ms, reason = ?d.reason, "frame processed");
                         last_obstacles = d.obstacles;
                         metrics::frame_processed(&rover_id, &rec, d.view.as_deref());
-                        live.frame_processed(&rec, d.view);
+                        live.frame_processed(rec.capture_to_received_ms, rec.capture_to_command_ms, d.view);
                         let _ = shared.events.send(ServerEvent::FrameProcessed(rec));
                     }
                     // The session answered it with a stop rather than repeat an old decision.
