@@ -77,3 +77,38 @@ fn protocol_pulls_in_no_async_runtime_or_sockets() {
         assert!(!crates.contains(banned), "protocol pulls in {banned}");
     }
 }
+
+/// `rust-version` is true: every workspace package declares it, and no
+/// dependency the lock file resolves for Linux needs a newer Rust.
+#[test]
+fn rust_version_covers_every_locked_dependency() {
+    let out = cargo()
+        .args(["metadata", "--format-version", "1", "--filter-platform", "x86_64-unknown-linux-gnu", "--offline"])
+        .output()
+        .expect("cargo metadata runs");
+    assert!(out.status.success(), "cargo metadata: {}", String::from_utf8_lossy(&out.stderr));
+    let meta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let version = |v: &str| -> (u32, u32) {
+        let mut it = v.split('.').map(|p| p.parse::<u32>().unwrap_or(0));
+        (it.next().unwrap_or(0), it.next().unwrap_or(0))
+    };
+    let members: BTreeSet<&str> = meta["workspace_members"].as_array().unwrap().iter().filter_map(|m| m.as_str()).collect();
+    let resolved: BTreeSet<&str> = meta["resolve"]["nodes"].as_array().unwrap().iter().filter_map(|n| n["id"].as_str()).collect();
+    let mut ours = None;
+    let mut needed = ((0, 0), String::new());
+    for p in meta["packages"].as_array().unwrap() {
+        let id = p["id"].as_str().unwrap();
+        let rv = p["rust_version"].as_str();
+        if members.contains(id) {
+            let rv = rv.unwrap_or_else(|| panic!("{} has no rust-version (rust-version.workspace = true)", p["name"]));
+            assert!(ours.is_none_or(|o| o == rv), "{} says rust-version {rv}, others {ours:?}", p["name"]);
+            ours = Some(rv);
+        } else if let (Some(rv), true) = (rv, resolved.contains(id)) {
+            if version(rv) > needed.0 {
+                needed = (version(rv), format!("{} {}", p["name"], p["version"]));
+            }
+        }
+    }
+    let ours = version(ours.expect("workspace packages"));
+    assert!(ours >= needed.0, "rust-version {ours:?} is older than {:?}, which {} needs", needed.0, needed.1);
+}
