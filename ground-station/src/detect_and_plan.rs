@@ -18,7 +18,7 @@ use crate::pipeline::{Detection, GroundSurface, Pipeline, PipelineError, Pipelin
 use crate::planner::{height_above_ground, MovingObstacle, Plan, PlanInput, Planner, PlannerParamError, PlannerParams};
 use crate::processor::{Decision, FrameContext, FrameProcessor, ProcessError};
 use crate::tracker::{Measurement, Tracker, TrackerParams};
-use crate::view::{DepthThumb, FrameView, StageMs, ViewMover, ViewObstacle, ViewPlan, ViewPoints, ViewPose};
+use crate::view::{DepthThumb, FrameView, StageMs, ViewCamera, ViewMover, ViewObstacle, ViewPlan, ViewPoints, ViewPose};
 
 /// Clusters with a point within this of the image's left or right side are
 /// not measured by the tracker (rad, about 3°).
@@ -268,6 +268,7 @@ impl DetectAndPlan {
             height: frame.height,
             pose: frame.odometry.map(ViewPose::from),
             goal: self.planner.params().goal,
+            camera: Some(ViewCamera::from(&ctx.hello.extrinsics)),
             plane: det.plane,
             points: view_points,
             obstacles: self.report.obstacles.iter().map(ViewObstacle::from).collect(),

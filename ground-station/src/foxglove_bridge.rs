@@ -9,7 +9,8 @@
 //! - `/R/scene` `foxglove.SceneUpdate`: obstacle boxes (moving ones with a
 //!   1 s velocity arrow), tracked movers, the planned heading and the goal;
 //! - `/R/depth` `foxglove.RawImage`: the depth thumbnail, `16UC1` in mm;
-//! - `/tf` `foxglove.FrameTransform`: `odom` → `R/base_link` from odometry.
+//! - `/tf` `foxglove.FrameTransform`: `odom` → `R/base_link` from odometry,
+//!   and `R/base_link` → `R/camera` (the optical frame) from the mount.
 //!
 //! Encoding happens only while a sink listens (a connected client or an
 //! open MCAP file). The MCAP file is flushed at least every second, so a
@@ -25,7 +26,7 @@ use std::time::{Duration, Instant, SystemTime};
 
 use ::foxglove::messages::{
     packed_element_field::NumericType, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, FrameTransform, PackedElementField, PointCloud, Pose,
-    Quaternion, RawImage, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3,
+    Quaternion, RawImage, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3,
 };
 use ::foxglove::{Channel, Context, McapWriterHandle, WebSocketServer, WebSocketServerHandle};
 
@@ -189,6 +190,20 @@ impl FoxgloveBridge {
                 ns,
             );
         }
+        if let Some(c) = view.camera {
+            let [x, y, z, w] = c.rotation_xyzw.map(|v| v as f64);
+            let [tx, ty, tz] = c.translation.map(|v| v as f64);
+            self.tf.log_with_time(
+                &FrameTransform {
+                    timestamp: stamp,
+                    parent_frame_id: base.clone(),
+                    child_frame_id: format!("{rover}/camera"),
+                    translation: Some(Vector3 { x: tx, y: ty, z: tz }),
+                    rotation: Some(Quaternion { x, y, z, w }),
+                },
+                ns,
+            );
+        }
         ch.cloud.log_with_time(&cloud(view, &base, stamp), ns);
         ch.scene.log_with_time(&scene(view, &base, stamp), ns);
         if let Some(d) = &view.depth {
@@ -316,6 +331,15 @@ fn scene(view: &FrameView, frame_id: &str, timestamp: Option<Timestamp>) -> Scen
             head_diameter: 0.1,
             color: if p.linear_mps == 0.0 && p.angular_radps == 0.0 { colour(1.0, 0.2, 0.2, 0.9) } else { colour(0.3, 1.0, 0.3, 0.9) },
         });
+        // What was decided, in words, above the rover.
+        e.texts.push(TextPrimitive {
+            pose: pose(0.0, 0.0, 0.8, 0.0),
+            billboard: true,
+            font_size: 14.0,
+            scale_invariant: true,
+            color: colour(1.0, 1.0, 1.0, 1.0),
+            text: format!("{:?} v {:+.2} m/s w {:+.2} rad/s clear {:.2} m", p.reason, p.linear_mps, p.angular_radps, p.clearance_m),
+        });
         entities.push(e);
     }
     if let (Some(g), Some(pose_odom)) = (view.goal, view.pose) {
@@ -340,6 +364,7 @@ mod tests {
             sequence: 3,
             pose: Some(ViewPose { x: 1.0, y: 2.0, yaw: 0.5 }),
             goal: Some([4.0, 2.0]),
+            camera: Some(crate::view::ViewCamera::from(&protocol::camera::Extrinsics::default())),
             points: ViewPoints { x: vec![1.0, 2.0], y: vec![0.0, 0.5], z: vec![0.0, 0.3], class: vec![0, 1] },
             obstacles: vec![ViewObstacle { track_id: 2, center: [2.0, 0.5], half: [0.2, 0.2], z: [0.0, 0.5], distance_m: 1.8, velocity: [0.5, 0.0], moving: true, confirmed: true }],
             plan: Some(ViewPlan { reason: SteerReason::Obstacle, linear_mps: 0.3, angular_radps: 0.1, heading_rad: Some(0.2), aim_rad: 0.1, clearance_m: 1.0, goal_bearing_rad: 0.0, goal_distance_m: Some(3.0) }),
@@ -370,7 +395,8 @@ mod tests {
                 ("/r1/cloud".into(), "foxglove.PointCloud".into(), 3),
                 ("/r1/depth".into(), "foxglove.RawImage".into(), 3),
                 ("/r1/scene".into(), "foxglove.SceneUpdate".into(), 3),
-                ("/tf".into(), "foxglove.FrameTransform".into(), 3),
+                // odom → base_link and base_link → camera, each frame.
+                ("/tf".into(), "foxglove.FrameTransform".into(), 6),
             ]
         );
         // A second bridge on the same folder starts a new file, never overwriting.

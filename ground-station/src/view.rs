@@ -190,6 +190,24 @@ impl From<Pose2D> for ViewPose {
     }
 }
 
+/// Where the camera sits on the rover: its optical frame (x right, y down,
+/// z forward) in the rover frame, as a translation (m) and a unit
+/// quaternion `[x, y, z, w]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ViewCamera {
+    pub translation: [f32; 3],
+    pub rotation_xyzw: [f32; 4],
+}
+
+impl From<&protocol::camera::Extrinsics> for ViewCamera {
+    fn from(e: &protocol::camera::Extrinsics) -> Self {
+        let (r, t) = e.camera_to_rover();
+        let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+        let q = nalgebra::UnitQuaternion::from_matrix(&m);
+        ViewCamera { translation: t, rotation_xyzw: [q.i, q.j, q.k, q.w] }
+    }
+}
+
 /// One frame, as the station saw it and what it decided.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct FrameView {
@@ -201,6 +219,8 @@ pub struct FrameView {
     pub pose: Option<ViewPose>,
     /// The goal planned towards (odometry frame).
     pub goal: Option<[f32; 2]>,
+    /// The camera's mount (from the rover's Hello).
+    pub camera: Option<ViewCamera>,
     /// Ground plane `a x + b y + c z + d = 0` (rover frame), with the plane method.
     pub plane: Option<[f32; 4]>,
     pub points: ViewPoints,
@@ -259,6 +279,23 @@ mod tests {
         // A truncated image gives an empty thumbnail, not a panic.
         let t = DepthThumb::of(&DepthImage { width: 10, height: 10, depth_unit_m: 0.001, data: vec![0; 5] }, 6.0);
         assert_eq!((t.width, t.data.len()), (0, 0));
+    }
+
+    #[test]
+    fn the_camera_quaternion_turns_optical_axes_into_the_rover_frame() {
+        let e = protocol::camera::Extrinsics::default();
+        let c = ViewCamera::from(&e);
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(c.rotation_xyzw[3], c.rotation_xyzw[0], c.rotation_xyzw[1], c.rotation_xyzw[2]));
+        let (r, t) = e.camera_to_rover();
+        for axis in 0..3 {
+            let mut v = [0.0f32; 3];
+            v[axis] = 1.0;
+            let got = q * nalgebra::Vector3::from(v);
+            for i in 0..3 {
+                assert!((got[i] - r[i][axis]).abs() < 1e-5, "axis {axis}: {got:?} vs column {:?}", (0..3).map(|k| r[k][axis]).collect::<Vec<_>>());
+            }
+        }
+        assert_eq!(c.translation, t);
     }
 
     #[test]

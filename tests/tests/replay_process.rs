@@ -74,7 +74,7 @@ fn a_recording_replays_to_the_same_lines_every_run_and_to_mcap() {
     let again = replay(&[], &file);
     assert_eq!(without_times(json_lines(&again)), without_times(lines.clone()), "a replay is not deterministic");
 
-    // MCAP out: every topic, the odometry transform among them.
+    // MCAP out: every topic; /tf carries odom → base_link and base_link → camera per frame.
     let mcap_dir = dir.path().join("mcap");
     let out = replay(&["--quiet", "--frames", "10", "--record-mcap", mcap_dir.to_str().unwrap()], &file);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -85,7 +85,7 @@ fn a_recording_replays_to_the_same_lines_every_run_and_to_mcap() {
     let counts = &summary.stats.as_ref().unwrap().channel_message_counts;
     let mut topics: Vec<(String, u64)> = summary.channels.values().map(|c| (c.topic.clone(), counts.get(&c.id).copied().unwrap_or(0))).collect();
     topics.sort();
-    assert_eq!(topics, [("/replay/cloud".into(), 10), ("/replay/depth".into(), 10), ("/replay/scene".into(), 10), ("/tf".into(), 10)]);
+    assert_eq!(topics, [("/replay/cloud".into(), 10), ("/replay/depth".into(), 10), ("/replay/scene".into(), 10), ("/tf".into(), 20)]);
 }
 
 #[test]

@@ -328,12 +328,11 @@ fn serve_shows_its_view_on_the_dashboard_foxglove_and_in_mcap() {
         assert_eq!((c.message_encoding.as_str(), s.encoding.as_str()), ("protobuf", "protobuf"), "{}", c.topic);
         seen.insert(c.topic.clone(), (s.name.clone(), counts.get(&c.id).copied().unwrap_or(0)));
     }
-    for (topic, schema) in [("/rover-1/cloud", "foxglove.PointCloud"), ("/rover-1/scene", "foxglove.SceneUpdate"), ("/rover-1/depth", "foxglove.RawImage")] {
+    for (topic, schema) in [("/rover-1/cloud", "foxglove.PointCloud"), ("/rover-1/scene", "foxglove.SceneUpdate"), ("/rover-1/depth", "foxglove.RawImage"), ("/tf", "foxglove.FrameTransform")] {
         let (name, n) = seen.get(topic).unwrap_or_else(|| panic!("no {topic} in the MCAP file: {seen:?}"));
         assert_eq!(name, schema, "{topic}");
         assert!(*n > 0, "{topic}: no messages");
     }
-    // The synthetic camera has no odometry, so no odom → base_link transform is
-    // sent (`foxglove_bridge`'s own test checks one with odometry).
-    assert!(!seen.contains_key("/tf"), "a transform without odometry: {seen:?}");
+    // The synthetic camera has no odometry: /tf holds the camera mount only, one per frame.
+    assert_eq!(seen["/tf"].1, seen["/rover-1/cloud"].1, "{seen:?}");
 }
