@@ -251,6 +251,11 @@ impl LiveRovers {
         }
     }
 
+    /// Whether the operator holds `rover_id` stopped.
+    pub fn operator_stop(&self, rover_id: &str) -> bool {
+        self.lock().rovers.get(rover_id).is_some_and(|e| e.operator.borrow().stop)
+    }
+
     /// Holds or releases the operator's stop of `rover_id`.
     pub fn set_stop(&self, rover_id: &str, stop: bool) -> Result<(), OperatorError> {
         self.operate(rover_id, |s| s.stop = stop)

@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 #[derive(Parser, Debug)]
-#[command(name = "ground-station", version, about = "Obstacle detection and steering for rovers, over QUIC")]
+#[command(name = "ground-station", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("GIT_REV"), ")"), about = "Obstacle detection and steering for rovers, over QUIC")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -24,6 +24,10 @@ enum Command {
     Pair(cli::pair::Args),
     /// Run the pipeline, tracker and planner over a capture file: JSON lines, the dashboard, MCAP.
     Replay(cli::replay::Args),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    Completions { shell: clap_complete::Shell },
+    /// Print the man page (roff) of this program and its subcommands.
+    Man,
 }
 
 fn main() -> std::process::ExitCode {
@@ -34,6 +38,8 @@ fn main() -> std::process::ExitCode {
         Command::Serve(a) => cli::serve::run(a),
         Command::Pair(a) => cli::pair::run(a),
         Command::Replay(a) => cli::replay::run(a),
+        Command::Completions { shell } => link_io::cli_docs::completions::<Cli>(shell),
+        Command::Man => link_io::cli_docs::man::<Cli>(),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

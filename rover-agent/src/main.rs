@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 #[derive(Parser, Debug)]
-#[command(name = "rover-agent", version, about = "Depth capture, streaming and driving on the rover")]
+#[command(name = "rover-agent", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("GIT_REV"), ")"), about = "Depth capture, streaming and driving on the rover")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -23,6 +23,10 @@ enum Command {
     Codec(cli::codec::Args),
     /// Turn a capture file into 16-bit depth PNGs, PCD or PLY clouds.
     Export(cli::export::Args),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    Completions { shell: clap_complete::Shell },
+    /// Print the man page (roff) of this program and its subcommands.
+    Man,
 }
 
 fn main() -> std::process::ExitCode {
@@ -33,6 +37,8 @@ fn main() -> std::process::ExitCode {
         Command::Info(a) => cli::info::run(a),
         Command::Codec(a) => cli::codec::run(a),
         Command::Export(a) => cli::export::run(a),
+        Command::Completions { shell } => link_io::cli_docs::completions::<Cli>(shell),
+        Command::Man => link_io::cli_docs::man::<Cli>(),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

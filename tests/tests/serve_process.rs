@@ -336,3 +336,31 @@ fn serve_shows_its_view_on_the_dashboard_foxglove_and_in_mcap() {
     // The synthetic camera has no odometry: /tf holds the camera mount only, one per frame.
     assert_eq!(seen["/tf"].1, seen["/rover-1/cloud"].1, "{seen:?}");
 }
+
+/// `pair` writes a station.toml beside the pairing folder and a rover.toml in
+/// the rover's folder; each passes its binary's own `--check-config`, and a
+/// second `pair` keeps them.
+#[test]
+fn pair_writes_configs_that_both_binaries_accept() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| Command::new(workspace_bin("ground-station")).arg("pair").args(args).arg("--out").arg(dir.path().join("pairing")).output().unwrap();
+    let out = run(&["--rover-id", "rover-7", "--station-addr", "192.168.1.20:4433"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let station = dir.path().join("station.toml");
+    let rover = dir.path().join("pairing/rovers/rover-7/rover.toml");
+    assert!(text.contains(&format!("wrote {}", station.display())) && text.contains(&format!("wrote {}", rover.display())), "{text}");
+    assert!(text.contains(&format!("ground-station serve --config {}", station.display())), "{text}");
+    let check = Command::new(workspace_bin("ground-station")).args(["serve", "--check-config", "--config"]).arg(&station).output().unwrap();
+    assert!(check.status.success(), "{}", String::from_utf8_lossy(&check.stderr));
+    // The synthetic camera: the test's rover-agent may be built without RealSense support.
+    let check = Command::new(workspace_bin("rover-agent")).args(["run", "--check-config", "--camera", "synthetic", "--config"]).arg(&rover).output().unwrap();
+    assert!(check.status.success(), "rover.toml: {}{}", String::from_utf8_lossy(&check.stdout), String::from_utf8_lossy(&check.stderr));
+    let rover_text = std::fs::read_to_string(&rover).unwrap();
+    assert!(rover_text.contains("station = \"192.168.1.20:4433\"") && rover_text.contains("rover_id = \"rover-7\""), "{rover_text}");
+    // Again: the configs (maybe edited by now) are kept.
+    std::fs::write(&station, std::fs::read_to_string(&station).unwrap() + "# edited\n").unwrap();
+    let out = run(&["--rover-id", "rover-7"]);
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("kept"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(std::fs::read_to_string(&station).unwrap().ends_with("# edited\n"));
+}

@@ -28,6 +28,9 @@ use rover_sim::world::{Prim, World};
 use rover_sim::{EndReason, Episode, SharedSim, Sim, SimCameraConfig, SimConfig, SimError, SimStats, SimTiming};
 use serde::Serialize;
 
+/// The simulated rover's id (its certificate, Hello and dashboard entry).
+pub const SIM_ROVER: &str = "sim-rover";
+
 /// Why a demo run could not run (its outcome, good or bad, is a [`DemoReport`]).
 #[derive(Debug, thiserror::Error)]
 pub enum DemoError {
@@ -276,7 +279,7 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         None => Box::new(SimDrive::new(handle.clone())),
     };
     let dir = tempfile::tempdir().map_err(|e| setup("temp dir for pairing", e))?;
-    let paired = pair(dir.path(), "station", "sim-rover").map_err(|e| setup("pairing", e))?;
+    let paired = pair(dir.path(), "station", SIM_ROVER).map_err(|e| setup("pairing", e))?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(|e| setup("tokio runtime", e))?;
     let w = &opts.world;
     let start = [w.start.x, w.start.y, w.start.yaw_deg.to_radians()];
@@ -330,7 +333,7 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
                 }
             }
         });
-        let mut agent_cfg = AgentConfig::new("sim-rover", server.local_addr(), paired.rover.clone());
+        let mut agent_cfg = AgentConfig::new(SIM_ROVER, server.local_addr(), paired.rover.clone());
         if opts.lockstep {
             // One fixed level: degrading (decimation, lossy codec) would change
             // the frames with host load and break reproducibility.
@@ -350,6 +353,10 @@ pub fn run_demo(opts: &DemoOptions, mut view: Option<&mut dyn FnMut(&Snapshot)>)
         let mut last_draw = Instant::now() - Duration::from_secs(1);
         let end = loop {
             tokio::time::sleep(Duration::from_millis(20)).await;
+            // Held by the operator (the dashboard's STOP) is not stuck: the run goes on.
+            if server.live().operator_stop(SIM_ROVER) {
+                handle.lock().restart_still_timer();
+            }
             let st = *handle.lock().stats();
             let end = if let Some(e) = st.end {
                 Some(match e {

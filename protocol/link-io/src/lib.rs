@@ -10,11 +10,13 @@
 //!   the `[link]` table's TLS paths resolved against the file;
 //! - [`clock`]: the monotonic microsecond clock the sessions are driven by;
 //! - [`log_limit`]: rate limits for warnings a peer can trigger at will;
-//! - [`logging`]: where and how both programs log (`--log-format`).
+//! - [`logging`]: where and how both programs log (`--log-format`);
+//! - [`cli_docs`]: the `completions` and `man` subcommands of both programs.
 //!
 //! `rover-agent` and `ground-station` both depend on this crate and never on
 //! each other.
 
+pub mod cli_docs;
 pub mod clock;
 pub mod config_file;
 pub mod control;

@@ -283,6 +283,12 @@ impl Sim {
     pub fn world(&self) -> &World {
         &self.world
     }
+    /// Restarts the `episode.still_for_s` timer: the rover stands still on
+    /// purpose (an operator's stop), which must not end the run as stuck.
+    pub fn restart_still_timer(&mut self) {
+        self.stats.last_moving_s = self.stats.sim_time_s;
+    }
+
     pub fn config(&self) -> &SimConfig {
         &self.cfg
     }

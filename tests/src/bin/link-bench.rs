@@ -30,71 +30,88 @@ use rover_agent::drive::log::LogDrive;
 use protocol::session::quic::Congestion;
 use rover_agent::link::{run_agent, FrameTransport};
 
+/// Streams synthetic D435-like frames from the real agent to the real station
+/// over QUIC on loopback, directly and through the impairment relay, and
+/// prints per-frame latency per scenario.
+#[derive(clap::Parser, Debug)]
+#[command(name = "link-bench")]
 struct Opts {
+    /// Seconds per scenario (> 0).
+    #[arg(long, default_value_t = 10.0)]
     seconds: f64,
+    #[arg(long, default_value_t = 848)]
     width: u32,
+    #[arg(long, default_value_t = 480)]
     height: u32,
-    detect: bool,
-    transports: Vec<FrameTransport>,
-    congestions: Vec<Congestion>,
+    /// The station's processor: decode only, or the whole detection pipeline and planner.
+    #[arg(long, value_enum, default_value_t = ProcessorKind::Decode)]
+    processor: ProcessorKind,
+    /// How frames travel; `both` runs every scenario with each.
+    #[arg(long, value_enum, default_value_t = TransportChoice::Datagrams)]
+    transport: TransportChoice,
+    /// Congestion controller; `all` runs every scenario with each.
+    #[arg(long, value_enum, default_value_t = CongestionChoice::Bbr)]
+    congestion: CongestionChoice,
+    /// Run only the scenarios whose name contains this.
+    #[arg(long)]
     only: Option<String>,
+    /// The agent's `transport.loss_tolerance`.
+    #[arg(long)]
     loss_tolerance: Option<f64>,
+    /// UDP socket buffers of both ends (KiB).
+    #[arg(long)]
     udp_buffer_kib: Option<u64>,
+    /// Append every processed frame's record (JSON lines, tagged with the scenario).
+    #[arg(long)]
     dump: Option<std::path::PathBuf>,
 }
 
-fn parse() -> anyhow::Result<Opts> {
-    let mut o = Opts {
-        seconds: 10.0,
-        width: 848,
-        height: 480,
-        detect: false,
-        transports: vec![FrameTransport::Datagrams],
-        congestions: vec![Congestion::default()],
-        only: None,
-        loss_tolerance: None,
-        udp_buffer_kib: None,
-        dump: None,
-    };
-    let mut a = std::env::args().skip(1);
-    while let Some(k) = a.next() {
-        let mut v = || a.next().ok_or_else(|| anyhow::anyhow!("{k} needs a value"));
-        match k.as_str() {
-            "--seconds" => o.seconds = v()?.parse()?,
-            "--width" => o.width = v()?.parse()?,
-            "--height" => o.height = v()?.parse()?,
-            "--processor" => {
-                o.detect = match v()?.as_str() {
-                    "decode" => false,
-                    "detect" => true,
-                    p => anyhow::bail!("--processor {p}: expected decode or detect"),
-                }
-            }
-            "--transport" => {
-                o.transports = match v()?.as_str() {
-                    "datagrams" => vec![FrameTransport::Datagrams],
-                    "stream" => vec![FrameTransport::Stream],
-                    "both" => vec![FrameTransport::Datagrams, FrameTransport::Stream],
-                    t => anyhow::bail!("--transport {t}: expected datagrams, stream or both"),
-                }
-            }
-            "--congestion" => {
-                o.congestions = match v()?.as_str() {
-                    "all" => vec![Congestion::Bbr, Congestion::Cubic, Congestion::NewReno],
-                    "bbr" => vec![Congestion::Bbr],
-                    "cubic" => vec![Congestion::Cubic],
-                    "new_reno" => vec![Congestion::NewReno],
-                    c => anyhow::bail!("--congestion {c}: expected bbr, cubic, new_reno or all"),
-                }
-            }
-            "--only" => o.only = Some(v()?),
-            "--loss-tolerance" => o.loss_tolerance = Some(v()?.parse()?),
-            "--udp-buffer-kib" => o.udp_buffer_kib = Some(v()?.parse()?),
-            "--dump" => o.dump = Some(v()?.into()),
-            other => anyhow::bail!("unknown argument {other}"),
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum ProcessorKind {
+    Decode,
+    Detect,
+}
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum TransportChoice {
+    Datagrams,
+    Stream,
+    Both,
+}
+
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum CongestionChoice {
+    Bbr,
+    Cubic,
+    #[value(name = "new_reno")]
+    NewReno,
+    All,
+}
+
+impl Opts {
+    fn detect(&self) -> bool {
+        self.processor == ProcessorKind::Detect
+    }
+    fn transports(&self) -> Vec<FrameTransport> {
+        match self.transport {
+            TransportChoice::Datagrams => vec![FrameTransport::Datagrams],
+            TransportChoice::Stream => vec![FrameTransport::Stream],
+            TransportChoice::Both => vec![FrameTransport::Datagrams, FrameTransport::Stream],
         }
     }
-    anyhow::ensure!(o.seconds > 0.0, "--seconds must be > 0");
+    fn congestions(&self) -> Vec<Congestion> {
+        match self.congestion {
+            CongestionChoice::Bbr => vec![Congestion::Bbr],
+            CongestionChoice::Cubic => vec![Congestion::Cubic],
+            CongestionChoice::NewReno => vec![Congestion::NewReno],
+            CongestionChoice::All => vec![Congestion::Bbr, Congestion::Cubic, Congestion::NewReno],
+        }
+    }
+}
+
+fn parse() -> anyhow::Result<Opts> {
+    let o = <Opts as clap::Parser>::parse();
+    anyhow::ensure!(o.seconds.is_finite() && o.seconds > 0.0, "--seconds {}: must be > 0", o.seconds);
     Ok(o)
 }
 
@@ -132,7 +149,7 @@ async fn scenario(
 ) -> anyhow::Result<Row> {
     let dir = tempfile::tempdir()?;
     let paired = pair_in(dir.path(), "bench-rover");
-    let factory: ProcessorFactory = if o.detect {
+    let factory: ProcessorFactory = if o.detect() {
         Arc::new(|_h| {
             Box::new(
                 ground_station::detect_and_plan::DetectAndPlan::new(Default::default())
@@ -269,7 +286,7 @@ fn main() -> anyhow::Result<()> {
         o.width,
         o.height,
         o.seconds,
-        if o.detect {
+        if o.detect() {
             "detect-and-plan"
         } else {
             "decode only"
@@ -281,7 +298,8 @@ fn main() -> anyhow::Result<()> {
         if o.only.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
             continue;
         }
-        for (&t, &c) in o.transports.iter().flat_map(|t| o.congestions.iter().map(move |c| (t, c))) {
+        let (transports, congestions) = (o.transports(), o.congestions());
+        for (&t, &c) in transports.iter().flat_map(|t| congestions.iter().map(move |c| (t, c))) {
             let r = rt.block_on(scenario(name, &o, imp, degrade, t, c))?;
             let transport = match r.transport {
                 FrameTransport::Datagrams => "datagrams+FEC",
