@@ -13,6 +13,7 @@ use serde::Deserialize;
 
 use crate::drive::DriveConfig;
 use crate::link::AgentConfig;
+use crate::source::realsense_params::{Mount, RealsenseParams};
 use crate::source::Pacing;
 
 /// The whole `rover.toml`.
@@ -77,20 +78,45 @@ pub struct CameraConfig {
     pub pacing: Pacing,
     /// The world for `sim`: a bundled name or a world TOML file.
     pub world: String,
+    /// The D435's stream mode, sensor options and post-processing (`source = "realsense"`).
+    pub realsense: RealsenseParams,
+    /// Where the camera sits on the rover (the live camera's; recordings and
+    /// the simulator carry their own).
+    pub mount: Mount,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { source: CameraSource::Realsense, file: None, pacing: Pacing::RealTime, world: "indoor_three".into() }
+        CameraConfig {
+            source: CameraSource::Realsense,
+            file: None,
+            pacing: Pacing::RealTime,
+            world: "indoor_three".into(),
+            realsense: RealsenseParams::default(),
+            mount: Mount::default(),
+        }
     }
 }
 
 impl CameraConfig {
     /// Checks the table on its own (a replay needs its file).
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.realsense.validate().map_err(|e| e.within("realsense"))?;
+        self.mount.validate().map_err(|e| e.within("mount"))?;
         match self.source {
             CameraSource::Replay if self.file.is_none() => Err(ConfigError::new("file", "source \"replay\" needs a file")),
             _ => Ok(()),
+        }
+    }
+
+    /// The realsense source's parameters: `[camera.realsense]`, the mount, and
+    /// `file` / `pacing` for a librealsense recording.
+    pub fn realsense_params(&self) -> RealsenseParams {
+        RealsenseParams {
+            playback_file: self.file.clone(),
+            real_time: self.pacing == Pacing::RealTime,
+            extrinsics: self.mount.extrinsics(),
+            ..self.realsense.clone()
         }
     }
 
@@ -207,6 +233,10 @@ mod tests {
         assert!(e.starts_with("/etc/rover/rover.toml: camera.sourc: unknown field"), "{e}");
         let e = error("[link.session]\ncommand_timeout_ms = \"fast\"\n");
         assert!(e.starts_with("/etc/rover/rover.toml: link.session.command_timeout_ms: ") && e.contains("line 9"), "{e}");
+        assert_eq!(error("[camera.mount]\npitch_deg = 200.0\n"), "/etc/rover/rover.toml: camera.mount.pitch_deg: 200° is outside ±180°");
+        assert!(error("[camera.realsense]\nfps = 31\n").starts_with("/etc/rover/rover.toml: camera.realsense.fps: 31 is not a D435 depth rate"));
+        let e = error("[camera.realsense.post]\nsharpen = true\n");
+        assert!(e.starts_with("/etc/rover/rover.toml: camera.realsense.post.sharpen: unknown field"), "{e}");
         #[cfg(feature = "sim")]
         assert_eq!(error("[sim.rover]\nlength_m = -1.0\n"), "/etc/rover/rover.toml: sim.rover.length_m: must be > 0 (got -1)");
     }
@@ -219,5 +249,22 @@ mod tests {
         assert_eq!(c.camera.file.as_deref(), Some(Path::new("/etc/rover/cap.rvr")));
         assert_eq!(CameraSource::from_name("synthetic"), Some(CameraSource::Synthetic));
         assert_eq!(CameraSource::from_name("webcam"), None);
+    }
+
+    #[test]
+    fn the_camera_table_and_mount_become_the_realsense_parameters() {
+        let text = format!(
+            "{LINK}[camera]\nfile = \"walk.bag\"\npacing = \"as-fast-as-possible\"\n[camera.realsense]\nwidth = 424\nheight = 240\nfps = 15\nemitter = true\nlaser_power_mw = 150.0\n[camera.realsense.post]\nspatial = true\n[camera.mount]\nz_m = 0.42\npitch_deg = 22.5\nroll_deg = -1.5\n"
+        );
+        let c = RoverConfig::parse(&text, Path::new("/etc/rover/rover.toml")).unwrap();
+        c.validate().unwrap();
+        let p = c.camera.realsense_params();
+        assert_eq!((p.width, p.height, p.fps, p.emitter, p.laser_power_mw, p.post.spatial), (424, 240, 15, Some(true), Some(150.0), true));
+        assert_eq!(p.playback_file.as_deref(), Some(Path::new("/etc/rover/walk.bag")));
+        assert!(!p.real_time);
+        assert_eq!(p.extrinsics.height_m, 0.42);
+        assert!((p.extrinsics.pitch_rad - 22.5f32.to_radians()).abs() < 1e-6 && (p.extrinsics.roll_rad + 1.5f32.to_radians()).abs() < 1e-6);
+        // Unset mount keys keep the default mount's.
+        assert_eq!(p.extrinsics.x_m, protocol::camera::Extrinsics::default().x_m);
     }
 }

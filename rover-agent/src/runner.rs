@@ -125,13 +125,8 @@ pub fn prepare(opts: &RunOptions) -> Result<PreparedRun, RunError> {
                 CameraSource::Synthetic => Box::new(crate::source::synthetic::SyntheticSource::new(Default::default())?),
                 #[cfg(feature = "realsense")]
                 CameraSource::Realsense => {
-                    // A `.bag` file plays a librealsense recording instead of the live camera.
-                    let mut p = crate::source::realsense::RealsenseParams::default();
-                    if let Some(f) = &camera.file {
-                        p.playback_file = Some(f.clone());
-                        p.real_time = camera.pacing == Pacing::RealTime;
-                    }
-                    Box::new(crate::source::realsense::RealsenseSource::open(p)?)
+                    // `[camera.realsense]`, the mount; a `.bag` file plays a librealsense recording instead.
+                    Box::new(crate::source::realsense::RealsenseSource::open(camera.realsense_params())?)
                 }
                 _ => unreachable!("validated: this build supports the source"),
             };

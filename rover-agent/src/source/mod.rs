@@ -29,6 +29,7 @@ pub trait FrameSource: Send {
 pub mod pcd;
 #[cfg(feature = "realsense")]
 pub mod realsense;
+pub mod realsense_params;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod synthetic;

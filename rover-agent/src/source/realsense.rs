@@ -13,123 +13,20 @@
 //! caller keeps the rover stopped until frames flow again.
 
 use std::ffi::{CStr, CString};
-use std::path::PathBuf;
 use std::ptr::{self, NonNull};
 use std::time::Duration;
 
-use protocol::camera::{DepthImage, Distortion, Extrinsics, Intrinsics};
+use protocol::camera::{DepthImage, Distortion, Intrinsics};
 use realsense_rust::frame::{CompositeFrame, DepthFrame, FrameEx};
 use realsense_rust::processing_blocks::{
     decimation::Decimation, hole_filling::HoleFillingFilter, spatial_filter::SpatialFilter,
     temporal_filter::TemporalFilter,
 };
 use realsense_sys as sys;
-use serde::{Deserialize, Serialize};
 
 use super::{Frame, FrameSource, SourceError, SourceInfo};
 
-/// librealsense post-processing blocks to run on each depth frame (all off by default:
-/// they change depth values and cost CPU on the rover).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PostProcessing {
-    pub decimation: bool,
-    pub spatial: bool,
-    pub temporal: bool,
-    pub hole_filling: bool,
-}
-
-/// How to open the camera or a recording.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RealsenseParams {
-    /// Depth stream size: 848×480 (default), 424×240, 640×480, 1280×720, …
-    pub width: u32,
-    pub height: u32,
-    /// 30 (default), 6, 15, 60 or 90 fps (90 at 848×480 and below).
-    pub fps: u32,
-    /// IR emitter on (better depth on plain surfaces). `None` leaves the camera's setting.
-    pub emitter: Option<bool>,
-    /// librealsense visual preset number (e.g. 1 = default, 3 = high accuracy, 4 = high density).
-    pub visual_preset: Option<f32>,
-    /// Depth unit to ask the camera for (m); `None` keeps its own (0.001 on a D435).
-    pub depth_unit_m: Option<f32>,
-    pub post: PostProcessing,
-    /// Play this librealsense recording (.bag or .db3) instead of a live camera.
-    pub playback_file: Option<PathBuf>,
-    /// Playback at the recorded pace (true) or as fast as frames are taken (false).
-    pub real_time: bool,
-    /// Watchdog: no frame within this is a stall.
-    pub timeout_ms: u64,
-    /// Camera mount on the rover.
-    pub extrinsics: Extrinsics,
-}
-
-impl Default for RealsenseParams {
-    fn default() -> Self {
-        RealsenseParams {
-            width: 848,
-            height: 480,
-            fps: 30,
-            emitter: None,
-            visual_preset: None,
-            depth_unit_m: None,
-            post: PostProcessing::default(),
-            playback_file: None,
-            real_time: true,
-            timeout_ms: 1000,
-            extrinsics: Extrinsics::default(),
-        }
-    }
-}
-
-impl RealsenseParams {
-    pub fn validate(&self) -> Result<(), SourceError> {
-        let bad = |d: String| SourceError::Device(format!("realsense parameters: {d}"));
-        const MODES: [(u32, u32); 7] = [
-            (424, 240),
-            (480, 270),
-            (640, 360),
-            (640, 480),
-            (848, 480),
-            (1280, 720),
-            (256, 144),
-        ];
-        if !MODES.contains(&(self.width, self.height)) {
-            return Err(bad(format!(
-                "{}x{} is not a D435 depth mode ({MODES:?})",
-                self.width, self.height
-            )));
-        }
-        if ![6, 15, 30, 60, 90, 100, 300].contains(&self.fps) {
-            return Err(bad(format!(
-                "{} fps is not a D435 depth rate (6, 15, 30, 60, 90)",
-                self.fps
-            )));
-        }
-        if self.timeout_ms < 50 {
-            return Err(bad(format!(
-                "timeout_ms {} is too short (≥ 50)",
-                self.timeout_ms
-            )));
-        }
-        if let Some(u) = self.depth_unit_m {
-            if !(u > 0.0 && u <= 0.01) {
-                return Err(bad(format!("depth unit {u} m is outside (0, 0.01]")));
-            }
-        }
-        self.extrinsics.validate().map_err(|e| bad(format!("extrinsics: {e}")))?;
-        if let Some(f) = &self.playback_file {
-            if !f.is_file() {
-                return Err(SourceError::Input {
-                    path: f.display().to_string(),
-                    detail: "no such recording".into(),
-                });
-            }
-        }
-        Ok(())
-    }
-}
+pub use super::realsense_params::{PostProcessing, RealsenseParams};
 
 /// Turns a librealsense error out-parameter into a message (and frees it).
 fn take_error(err: *mut sys::rs2_error) -> Option<String> {
@@ -275,6 +172,13 @@ impl Pipeline {
                         sys::rs2_option_RS2_OPTION_VISUAL_PRESET,
                         v,
                         "visual preset",
+                    ));
+                }
+                if let Some(mw) = p.laser_power_mw {
+                    result = result.and(set(
+                        sys::rs2_option_RS2_OPTION_LASER_POWER,
+                        mw,
+                        "laser power",
                     ));
                 }
                 if let Some(u) = p.depth_unit_m {
@@ -447,7 +351,12 @@ pub struct RealsenseSource {
 impl RealsenseSource {
     /// Starts the camera (or opens the recording) and waits for its first frame's intrinsics.
     pub fn open(params: RealsenseParams) -> Result<Self, SourceError> {
-        params.validate()?;
+        params.validate().map_err(|e| SourceError::Device(format!("realsense parameters: {e}")))?;
+        if let Some(f) = &params.playback_file {
+            if !f.is_file() {
+                return Err(SourceError::Input { path: f.display().to_string(), detail: "no such recording".into() });
+            }
+        }
         let pipeline = Pipeline::start(&params)?;
         let camera_model = pipeline.name();
         let intrinsics = Intrinsics::d435_848x480();
