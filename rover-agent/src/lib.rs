@@ -7,6 +7,7 @@ pub mod config;
 pub mod depth_file;
 pub mod drive;
 pub mod link;
+pub mod mount_fit;
 pub mod recording;
 pub mod runner;
 pub mod source;

@@ -23,6 +23,8 @@ enum Command {
     Codec(cli::codec::Args),
     /// Turn a capture file into 16-bit depth PNGs, PCD or PLY clouds.
     Export(cli::export::Args),
+    /// Fit the camera's height, pitch and roll from frames of flat floor.
+    CalibrateMount(cli::calibrate_mount::Args),
     /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
     Completions { shell: clap_complete::Shell },
     /// Print the man page (roff) of this program and its subcommands.
@@ -37,6 +39,7 @@ fn main() -> std::process::ExitCode {
         Command::Info(a) => cli::info::run(a),
         Command::Codec(a) => cli::codec::run(a),
         Command::Export(a) => cli::export::run(a),
+        Command::CalibrateMount(a) => cli::calibrate_mount::run(a),
         Command::Completions { shell } => link_io::cli_docs::completions::<Cli>(shell),
         Command::Man => link_io::cli_docs::man::<Cli>(),
     };
