@@ -165,6 +165,20 @@ pub struct FrameReport {
     pub total_ms: f32,
 }
 
+/// What makes two frames the same input: everything the processor reads but
+/// the sequence number (a re-send's is new), the payload by its checksum.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct FrameKey {
+    source_us: u64,
+    odometry: Option<Pose2D>,
+    codec: CodecId,
+    size: (u32, u32),
+    intrinsics: Intrinsics,
+    mount: Extrinsics,
+    depth_unit_m: f32,
+    payload_crc: u32,
+}
+
 /// Decode → deproject → rover frame → pipeline → planner. One per rover;
 /// keeps its buffers and the planner's hysteresis between frames.
 pub struct DetectAndPlan {
@@ -180,7 +194,11 @@ pub struct DetectAndPlan {
     measurements: Vec<Measurement>,
     report: FrameReport,
     /// The last frame to show; [`FrameProcessor::process`] hands it out.
-    view: FrameView,
+    view: Arc<FrameView>,
+    /// The last frame planned: the same frame again (a lock-step re-send)
+    /// gets the same plan, without running the stateful stages (memory,
+    /// hysteresis) a second time on it.
+    last_frame: Option<FrameKey>,
 }
 
 impl DetectAndPlan {
@@ -197,7 +215,8 @@ impl DetectAndPlan {
             tracker: Tracker::new(cfg.tracker).map_err(|e| ConfigError::new(e.name, e.problem))?,
             measurements: Vec::new(),
             report: FrameReport::default(),
-            view: FrameView::default(),
+            view: Arc::new(FrameView::default()),
+            last_frame: None,
         })
     }
 
@@ -214,6 +233,21 @@ impl DetectAndPlan {
     /// Processes one frame into a plan (the [`FrameProcessor`] impl wraps this).
     pub fn plan_frame(&mut self, frame: &CloudFrame, ctx: &FrameContext) -> Result<Plan, ProcessError> {
         let t0 = Instant::now();
+        let this_frame = FrameKey {
+            source_us: frame.source_us,
+            odometry: frame.odometry,
+            codec: frame.codec,
+            size: (frame.width, frame.height),
+            intrinsics: frame.intrinsics,
+            mount: ctx.hello.extrinsics,
+            depth_unit_m: ctx.hello.depth_unit_m,
+            payload_crc: crc32fast::hash(&frame.payload),
+        };
+        if self.last_frame == Some(this_frame) {
+            if let Some(plan) = &self.report.plan {
+                return Ok(plan.clone());
+            }
+        }
         let bad = |detail: String| ProcessError::BadFrame { sequence: frame.sequence, detail };
         match frame.codec {
             // Unorganized points travel in the camera frame, like a deprojected image.
@@ -261,7 +295,8 @@ impl DetectAndPlan {
             total_ms: t0.elapsed().as_secs_f32() * 1e3,
         };
         let depth = (frame.codec != CodecId::QuantizedPoints).then(|| DepthThumb::of(&self.depth, self.cfg.range.max_m));
-        self.view = FrameView {
+        self.last_frame = Some(this_frame);
+        self.view = Arc::new(FrameView {
             sequence: frame.sequence,
             source_us: frame.source_us,
             width: frame.width,
@@ -276,7 +311,7 @@ impl DetectAndPlan {
             plan: Some(ViewPlan::from(&plan)),
             depth,
             stage_ms: StageMs { pipeline: det.timings.total, tracking: tracking_ms, total: t0.elapsed().as_secs_f64() * 1e3 },
-        };
+        });
         Ok(plan)
     }
 
@@ -360,12 +395,14 @@ impl FrameProcessor for DetectAndPlan {
             reason: plan.reason,
             obstacles: self.report.obstacles.len(),
             processing_ms: t0.elapsed().as_secs_f32() * 1e3,
-            view: Some(Arc::new(std::mem::take(&mut self.view))),
+            view: Some(self.view.clone()),
         })
     }
 
     fn set_goal(&mut self, goal: Option<[f32; 2]>) -> bool {
         self.planner.set_goal(goal);
+        // The next frame is planned afresh, even a re-send.
+        self.last_frame = None;
         true
     }
 }
@@ -438,6 +475,32 @@ mod tests {
 
     fn small() -> Intrinsics {
         Intrinsics::from_fov(212, 120, 87f32.to_radians(), 58f32.to_radians())
+    }
+
+    /// A re-sent frame (same instant, pose and payload, new sequence) leaves the
+    /// processor as it was: what follows is planned as if it had come once.
+    #[test]
+    fn the_same_frame_twice_changes_nothing() {
+        let intr = small();
+        let ctx = FrameContext { hello: hello(intr), latency_s: 0.1 };
+        let frames: Vec<CloudFrame> = [None, Some(2.5), Some(1.5), Some(1.2)]
+            .iter()
+            .enumerate()
+            .map(|(i, wall)| {
+                let mut f = frame(&scene(&intr, *wall), intr, CodecId::Raw16);
+                f.sequence = i as u64 + 1;
+                f.source_us = i as u64 * 66_000;
+                f.odometry = Some(Pose2D { x_m: i as f32 * 0.03, ..Pose2D::default() });
+                f
+            })
+            .collect();
+        let run = |order: &[usize]| {
+            let mut p = DetectAndPlan::new(DetectAndPlanConfig::default()).unwrap();
+            order.iter().map(|&i| p.process(&frames[i], &ctx).unwrap()).map(|d| (d.twist, d.reason)).collect::<Vec<_>>()
+        };
+        let once = run(&[0, 1, 2, 3]);
+        let twice = run(&[0, 1, 1, 1, 2, 2, 3]);
+        assert_eq!(twice, [once[0], once[1], once[1], once[1], once[2], once[2], once[3]]);
     }
 
     #[test]
