@@ -118,15 +118,26 @@ pub async fn serve(cfg: &DashboardConfig, token: Option<String>, live: LiveRover
 }
 
 fn router(state: AppState) -> Router {
-    Router::new()
-        .route("/", get(index))
+    // Every route but the page (which holds no data) passes the guard first.
+    let guarded = Router::new()
         .route("/ws", get(websocket))
         .route("/metrics", get(metrics))
         .route("/api/snapshot", get(snapshot))
         .route("/api/rovers/{id}/stop", post(stop))
         .route("/api/rovers/{id}/resume", post(resume))
         .route("/api/rovers/{id}/goal", post(goal))
-        .with_state(state)
+        .route_layer(axum::middleware::from_fn_with_state(state.clone(), guard));
+    Router::new().route("/", get(index)).merge(guarded).with_state(state)
+}
+
+/// The middleware in front of every data route: [`authorize`], before any
+/// extractor runs (so a websocket upgrade is refused before it is looked at).
+async fn guard(State(state): State<AppState>, req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let q = Query::<TokenQuery>::try_from_uri(req.uri()).map(|Query(q)| q).unwrap_or_default();
+    match authorize(&state, req.headers(), &q) {
+        Ok(()) => next.run(req).await,
+        Err(r) => r,
+    }
 }
 
 #[derive(Deserialize, Default)]
@@ -167,37 +178,19 @@ async fn index() -> impl IntoResponse {
     ([(header::CACHE_CONTROL, "no-store")], Html(INDEX_HTML))
 }
 
-async fn snapshot(State(state): State<AppState>, headers: HeaderMap, Query(q): Query<TokenQuery>) -> Response {
-    if let Err(r) = authorize(&state, &headers, &q) {
-        return r;
-    }
+async fn snapshot(State(state): State<AppState>) -> Response {
     Json(state.live.snapshot()).into_response()
 }
 
-async fn metrics(State(state): State<AppState>, headers: HeaderMap, Query(q): Query<TokenQuery>) -> Response {
-    if let Err(r) = authorize(&state, &headers, &q) {
-        return r;
-    }
+async fn metrics(State(state): State<AppState>) -> Response {
     match &state.metrics {
         Some(h) => ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], h.render()).into_response(),
         None => refuse(StatusCode::SERVICE_UNAVAILABLE, "metrics recorder not installed in this process"),
     }
 }
 
-async fn websocket(
-    State(state): State<AppState>,
-    headers: HeaderMap,
-    Query(q): Query<TokenQuery>,
-    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
-) -> Response {
-    // The token first: nobody learns anything about the route without it.
-    if let Err(r) = authorize(&state, &headers, &q) {
-        return r;
-    }
-    match ws {
-        Ok(ws) => ws.on_upgrade(move |socket| stream_snapshots(socket, state)),
-        Err(e) => e.into_response(),
-    }
+async fn websocket(State(state): State<AppState>, ws: WebSocketUpgrade) -> Response {
+    ws.on_upgrade(move |socket| stream_snapshots(socket, state))
 }
 
 /// Sends the newest snapshot every period until the browser goes.
@@ -235,17 +228,11 @@ fn operator_reply(r: Result<(), OperatorError>) -> Response {
     }
 }
 
-async fn stop(State(state): State<AppState>, Path(id): Path<String>, headers: HeaderMap, Query(q): Query<TokenQuery>) -> Response {
-    if let Err(r) = authorize(&state, &headers, &q) {
-        return r;
-    }
+async fn stop(State(state): State<AppState>, Path(id): Path<String>) -> Response {
     operator_reply(state.live.set_stop(&id, true))
 }
 
-async fn resume(State(state): State<AppState>, Path(id): Path<String>, headers: HeaderMap, Query(q): Query<TokenQuery>) -> Response {
-    if let Err(r) = authorize(&state, &headers, &q) {
-        return r;
-    }
+async fn resume(State(state): State<AppState>, Path(id): Path<String>) -> Response {
     operator_reply(state.live.set_stop(&id, false))
 }
 
@@ -259,10 +246,7 @@ struct GoalBody {
     clear: bool,
 }
 
-async fn goal(State(state): State<AppState>, Path(id): Path<String>, headers: HeaderMap, Query(q): Query<TokenQuery>, body: String) -> Response {
-    if let Err(r) = authorize(&state, &headers, &q) {
-        return r;
-    }
+async fn goal(State(state): State<AppState>, Path(id): Path<String>, body: String) -> Response {
     let b: GoalBody = match serde_json::from_str(&body) {
         Ok(b) => b,
         Err(e) => return refuse(StatusCode::BAD_REQUEST, format!("goal body: {e} (expected {{\"x\":…,\"y\":…}} or {{\"clear\":true}})")),
