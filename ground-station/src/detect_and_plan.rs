@@ -332,12 +332,8 @@ impl DetectAndPlan {
             }
             return (det.obstacles.iter().map(untracked).collect(), Vec::new());
         };
-        let (s, c) = pose.yaw_rad.sin_cos();
-        let to_rover = |p: [f32; 2]| {
-            let (dx, dy) = (p[0] - pose.x_m, p[1] - pose.y_m);
-            [c * dx + s * dy, -s * dx + c * dy]
-        };
-        let rotate_to_rover = |v: [f32; 2]| [c * v[0] + s * v[1], -s * v[0] + c * v[1]];
+        let to_rover = |p: [f32; 2]| pose.to_body(p);
+        let rotate_to_rover = |v: [f32; 2]| pose.rotate_to_body(v);
         let (oversized, clustered) = det.obstacles.split_at(det.oversized.len().min(det.obstacles.len()));
         let measured = cluster_measurements(det, pose, mount, &frame.intrinsics, &self.cfg.tracker, &self.cfg.planner);
         self.measurements.clear();

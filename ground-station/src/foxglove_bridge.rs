@@ -344,10 +344,9 @@ fn scene(view: &FrameView, frame_id: &str, timestamp: Option<Timestamp>) -> Scen
     }
     if let (Some(g), Some(pose_odom)) = (view.goal, view.pose) {
         // The goal is in odometry: put it in the rover's frame like everything else.
-        let (s, c) = pose_odom.yaw.sin_cos();
-        let (dx, dy) = (g[0] - pose_odom.x, g[1] - pose_odom.y);
+        let [gx, gy] = protocol::messages::Pose2D { x_m: pose_odom.x, y_m: pose_odom.y, yaw_rad: pose_odom.yaw }.to_body(g);
         let mut e = entity("goal".into());
-        e.spheres.push(SpherePrimitive { pose: pose(c * dx + s * dy, -s * dx + c * dy, 0.1, 0.0), size: Some(Vector3 { x: 0.2, y: 0.2, z: 0.2 }), color: colour(1.0, 0.3, 0.9, 0.9) });
+        e.spheres.push(SpherePrimitive { pose: pose(gx, gy, 0.1, 0.0), size: Some(Vector3 { x: 0.2, y: 0.2, z: 0.2 }), color: colour(1.0, 0.3, 0.9, 0.9) });
         entities.push(e);
     }
     SceneUpdate { deletions: vec![], entities }

@@ -124,6 +124,19 @@ pub struct Pose2D {
     pub yaw_rad: f32,
 }
 
+impl Pose2D {
+    /// A point of the odometry frame in the body frame at this pose (x forward, y left).
+    pub fn to_body(&self, p: [f32; 2]) -> [f32; 2] {
+        self.rotate_to_body([p[0] - self.x_m, p[1] - self.y_m])
+    }
+
+    /// A vector of the odometry frame (a velocity) in the body frame's axes.
+    pub fn rotate_to_body(&self, v: [f32; 2]) -> [f32; 2] {
+        let (s, c) = self.yaw_rad.sin_cos();
+        [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
+    }
+}
+
 /// Why the station issued a command; shown to the operator and logged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum SteerReason {
