@@ -18,6 +18,15 @@ use tokio::sync::watch;
 
 use crate::view::FrameView;
 
+/// The `q` quantile (nearest rank) of sorted values; NaN when empty.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
 /// Something that wants every processed frame's view as it comes (the
 /// Foxglove server, an MCAP recording). Called on the link's task: keep it short.
 pub trait ViewSink: Send + Sync {
@@ -166,7 +175,7 @@ impl Entry {
         link.bitrate_kbps = (!self.arrivals.is_empty()).then(|| bytes as f64 * 8.0 / 1000.0 / (RATE_WINDOW_US as f64 * 1e-6));
         let mut sorted: Vec<f64> = self.latencies.iter().copied().collect();
         sorted.sort_by(f64::total_cmp);
-        let q = |p: f64| (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * p).round() as usize]);
+        let q = |p: f64| (!sorted.is_empty()).then(|| percentile(&sorted, p));
         link.latency_p50_ms = q(0.5);
         link.latency_p99_ms = q(0.99);
         let op = *self.operator.borrow();

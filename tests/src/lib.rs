@@ -141,11 +141,8 @@ pub fn rt() -> tokio::runtime::Runtime {
 
 /// The `p` quantile (0..=1, nearest rank) of `v`, sorting it; NaN when empty.
 pub fn percentile(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
     v.sort_by(|a, b| a.total_cmp(b));
-    v[((v.len() - 1) as f64 * p).round() as usize]
+    ground_station::live::percentile(v, p)
 }
 
 /// Sends `kill -SIG` to process `pid`.

@@ -229,14 +229,7 @@ fn odom_to_world(start: [f32; 3], odom: Pose2D, p: [f32; 2]) -> [f32; 2] {
     [start[0] + c0 * o[0] - s0 * o[1], start[1] + s0 * o[0] + c0 * o[1]]
 }
 
-/// The `q` quantile (nearest rank) of sorted values; NaN when empty.
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
-}
+pub use ground_station::live::percentile;
 
 /// The station's processor settings for a simulated rover.
 pub fn station_config(sim: &Sim) -> DetectAndPlanConfig {
