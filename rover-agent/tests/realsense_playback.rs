@@ -4,40 +4,16 @@
 //! software_device + recorder); `scripts/setup-librealsense.sh` writes it and
 //! exports ROVER_REALSENSE_RECORDING (the .db3) and ROVER_REALSENSE_RECORDING_JSON
 //! (what it holds) in target/realsense/env.sh.
+//!
+//! This test has its process to itself: after another playback in the same
+//! process, librealsense (2.59) now and then loses a recording's last frame
+//! (seen 3 times in 14 runs of three tests in one process, never in 20 alone).
+//! The other playback tests are in `realsense_playback_pacing.rs`.
 #![cfg(feature = "realsense")]
 
-use std::path::PathBuf;
-use std::time::Instant;
+mod realsense_common;
 
-use rover_agent::source::realsense::{RealsenseParams, RealsenseSource};
-use rover_agent::source::{FrameSource, SourceError};
-
-fn recording() -> (PathBuf, serde_json::Value) {
-    let path = std::env::var("ROVER_REALSENSE_RECORDING")
-        .expect("ROVER_REALSENSE_RECORDING is not set: run scripts/setup-librealsense.sh and source target/realsense/env.sh");
-    let json = std::env::var("ROVER_REALSENSE_RECORDING_JSON")
-        .expect("ROVER_REALSENSE_RECORDING_JSON is not set");
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
-    (PathBuf::from(path), meta)
-}
-
-fn play(real_time: bool) -> (Vec<rover_agent::source::Frame>, f64) {
-    let (path, _) = recording();
-    let p = RealsenseParams {
-        playback_file: Some(path),
-        real_time,
-        timeout_ms: 500,
-        ..Default::default()
-    };
-    let mut src = RealsenseSource::open(p).unwrap();
-    let t = Instant::now();
-    let mut frames = Vec::new();
-    while let Some(f) = src.next_frame().unwrap() {
-        frames.push(f);
-    }
-    (frames, t.elapsed().as_secs_f64())
-}
+use realsense_common::{play, recording};
 
 #[test]
 fn recording_plays_every_frame_with_its_depth_intrinsics_and_timestamps() {
@@ -82,32 +58,3 @@ fn recording_plays_every_frame_with_its_depth_intrinsics_and_timestamps() {
     }
 }
 
-#[test]
-fn real_time_playback_takes_the_recorded_time() {
-    let (_, m) = recording();
-    let n = m["frames"].as_f64().unwrap();
-    let span = (n - 1.0) / m["fps"].as_f64().unwrap();
-    let (frames, secs) = play(true);
-    assert!(!frames.is_empty());
-    assert!(
-        secs >= span * 0.8,
-        "real-time playback took {secs:.3} s for a {span:.3} s recording"
-    );
-}
-
-#[test]
-fn a_missing_recording_or_camera_is_a_clear_error() {
-    let p = RealsenseParams {
-        playback_file: Some("/nonexistent/x.db3".into()),
-        ..Default::default()
-    };
-    match RealsenseSource::open(p) {
-        Err(SourceError::Input { path, .. }) => assert!(path.contains("x.db3")),
-        other => panic!("expected an input error, got {:?}", other.err()),
-    }
-    let bad = RealsenseParams {
-        width: 123,
-        ..Default::default()
-    };
-    assert!(RealsenseSource::open(bad).is_err());
-}
