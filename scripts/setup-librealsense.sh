@@ -84,6 +84,11 @@ PC
 mv -f "$OUT/test.tmp.db3" "$OUT/test.db3"
 sed "s#$OUT/test.tmp.db3#$OUT/test.db3#" "$OUT/test.json.tmp" > "$OUT/test.json"
 rm -f "$OUT/test.json.tmp"
+# Flat floor from a camera 0.42 m up, pitched down 18° (calibrate-mount's realsense test).
+"$PY" "$ROOT/scripts/make-realsense-recording.py" --floor 0.42 18 "$OUT/floor.tmp.db3" > "$OUT/floor.json.tmp"
+mv -f "$OUT/floor.tmp.db3" "$OUT/floor.db3"
+sed "s#$OUT/floor.tmp.db3#$OUT/floor.db3#" "$OUT/floor.json.tmp" > "$OUT/floor.json"
+rm -f "$OUT/floor.json.tmp"
 
 cat > "$OUT/env.sh" <<ENV
 # Written by scripts/setup-librealsense.sh; source it before building with --features realsense.
@@ -92,6 +97,8 @@ export LD_LIBRARY_PATH="$OUT/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
 export LD_PRELOAD="$LIBPY\${LD_PRELOAD:+ \$LD_PRELOAD}"
 export ROVER_REALSENSE_RECORDING="$OUT/test.db3"
 export ROVER_REALSENSE_RECORDING_JSON="$OUT/test.json"
+export ROVER_REALSENSE_FLOOR_RECORDING="$OUT/floor.db3"
+export ROVER_REALSENSE_FLOOR_RECORDING_JSON="$OUT/floor.json"
 ENV
 echo "setup-librealsense: librealsense from $SO"
 echo "setup-librealsense: wrote $OUT/env.sh; run: source $OUT/env.sh"

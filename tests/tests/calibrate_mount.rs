@@ -79,3 +79,48 @@ fn write_puts_the_mount_into_rover_toml_and_keeps_the_rest() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("notes.toml"));
     assert_eq!(std::fs::read_to_string(&bad).unwrap(), "[camera]\nsourc = 1\n");
 }
+
+/// The realsense source on a librealsense recording of flat floor (written by
+/// scripts/make-realsense-recording.py --floor, through pyrealsense2's recorder):
+/// the mount it was made with comes back. The rover.toml given with `--config`
+/// turns librealsense's post-processing off, as the recording is raw depth.
+#[test]
+fn fits_a_librealsense_floor_recording_through_the_realsense_source() {
+    let (Ok(file), Ok(json)) = (std::env::var("ROVER_REALSENSE_FLOOR_RECORDING"), std::env::var("ROVER_REALSENSE_FLOOR_RECORDING_JSON")) else {
+        assert!(std::env::var("CI").is_err(), "no floor recording on CI (scripts/test.sh sources target/realsense/env.sh)");
+        eprintln!("skipped: ROVER_REALSENSE_FLOOR_RECORDING unset (source target/realsense/env.sh)");
+        return;
+    };
+    let truth: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let toml = dir.path().join("rover.toml");
+    std::fs::write(
+        &toml,
+        "[link]\nrover_id = \"rover-1\"\nstation = \"10.0.0.2:4433\"\n[link.tls]\nca_cert = \"ca.pem\"\ncert = \"rover.pem\"\nkey = \"rover.key\"\n\n\
+         [camera.realsense.post]\ndecimation = false\nspatial = false\ntemporal = false\nhole_filling = false\n",
+    )
+    .unwrap();
+    let out = Command::new(workspace_bin("rover-agent"))
+        .args(["calibrate-mount", "--json", "--frames", "15", "--source"])
+        .arg(format!("realsense:{file}"))
+        .arg("--config")
+        .arg(&toml)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if stderr.contains("no realsense support") {
+        assert!(std::env::var("CI").is_err(), "rover-agent built without realsense on CI: {stderr}");
+        eprintln!("skipped: rover-agent built without the realsense feature");
+        return;
+    }
+    assert!(out.status.success(), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let e = &v["estimate"];
+    let got = |k: &str| e[k].as_f64().unwrap();
+    let want = |k: &str| truth[k].as_f64().unwrap();
+    eprintln!("recorded {truth}\nfitted {e}");
+    assert!(e["frames"].as_u64().unwrap() >= 10, "{v}");
+    assert!((got("height_m") - want("height_m")).abs() < 0.005, "height: {v}");
+    assert!((got("pitch_deg") - want("pitch_deg")).abs() < 0.3, "pitch: {v}");
+    assert!((got("roll_deg") - want("roll_deg")).abs() < 0.3, "roll: {v}");
+}

@@ -364,3 +364,89 @@ fn pair_writes_configs_that_both_binaries_accept() {
     assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("kept"), "{}", String::from_utf8_lossy(&out.stdout));
     assert!(std::fs::read_to_string(&station).unwrap().ends_with("# edited\n"));
 }
+
+/// Reads `sd_notify` datagrams from `sock` until `done` holds for what arrived, or `timeout`.
+fn notifications(sock: &std::os::unix::net::UnixDatagram, timeout: Duration, mut done: impl FnMut(&[String]) -> bool) -> Vec<String> {
+    let deadline = Instant::now() + timeout;
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !done(&got) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        assert!(!left.is_zero(), "timed out; notifications so far: {got:?}");
+        sock.set_read_timeout(Some(left)).unwrap();
+        if let Ok(n) = sock.recv(&mut buf) {
+            got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+    }
+    got
+}
+
+/// A child killed when the test ends, however it ends.
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn serve_and_the_agent_tell_systemd_ready_status_watchdog_and_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = tempfile::tempdir().unwrap();
+    pair(dir.path());
+    let station_sock = UnixDatagram::bind(dir.path().join("station.notify")).unwrap();
+    let rover_sock = UnixDatagram::bind(dir.path().join("rover.notify")).unwrap();
+    // WatchdogSec=0.6: a ping every 300 ms.
+    let watchdog = [("WATCHDOG_USEC", "600000")];
+    let config = station_toml(dir.path(), "station.toml", "127.0.0.1:0", "");
+    let mut station = KillOnDrop(Command::new(workspace_bin("ground-station"))
+        .args(["serve", "--no-dashboard", "--no-foxglove", "--config"])
+        .arg(&config)
+        .env("NOTIFY_SOCKET", dir.path().join("station.notify"))
+        .envs(watchdog)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap());
+    let mut out = std::io::BufReader::new(station.0.stdout.take().unwrap()).lines();
+    let addr = out.by_ref().map_while(Result::ok).find_map(|l| l.strip_prefix("listening ").map(str::to_string)).expect("listening line");
+    std::thread::spawn(move || out.for_each(drop));
+    let got = notifications(&station_sock, Duration::from_secs(10), |g| !g.is_empty());
+    assert_eq!(got[0], format!("READY=1\nSTATUS=listening {addr}\n"));
+
+    let rover_dir = dir.path().join("pairing/rovers/rover-1");
+    let rover_toml = dir.path().join("rover.toml");
+    std::fs::write(
+        &rover_toml,
+        format!("[link]\nrover_id = \"rover-1\"\nstation = \"{addr}\"\n[link.tls]\nca_cert = {:?}\ncert = {:?}\nkey = {:?}\n", rover_dir.join("ca.pem"), rover_dir.join("rover.pem"), rover_dir.join("rover.key")),
+    )
+    .unwrap();
+    let mut rover = KillOnDrop(Command::new(workspace_bin("rover-agent"))
+        .args(["run", "--camera", "synthetic", "--drive", "log"])
+        .arg(dir.path().join("drive.jsonl"))
+        .arg("--config")
+        .arg(&rover_toml)
+        .env("NOTIFY_SOCKET", dir.path().join("rover.notify"))
+        .envs(watchdog)
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap());
+    let count = |g: &[String], m: &str| g.iter().filter(|x| x.as_str() == m).count();
+    // The agent: ready while it dials, then connected, and pinging all along.
+    let connected = format!("STATUS=connected to {addr}\n");
+    let got = notifications(&rover_sock, Duration::from_secs(30), |g| count(g, &connected) == 1 && count(g, "WATCHDOG=1\n") >= 3);
+    assert_eq!(got[0], format!("READY=1\nSTATUS=dialing {addr}\n"), "{got:?}");
+    // The station: the rover named in its status, and pinging.
+    let got = notifications(&station_sock, Duration::from_secs(30), |g| g.iter().any(|m| m.contains("rovers connected: rover-1")) && count(g, "WATCHDOG=1\n") >= 3);
+    assert!(got.iter().all(|m| m == "WATCHDOG=1\n" || m.starts_with("STATUS=")), "{got:?}");
+
+    // SIGTERM: each says it is stopping, and exits cleanly.
+    integration_tests::send_signal(rover.0.id(), "TERM");
+    notifications(&rover_sock, Duration::from_secs(10), |g| count(g, "STOPPING=1\n") == 1);
+    assert!(rover.0.wait().unwrap().success());
+    integration_tests::send_signal(station.0.id(), "TERM");
+    notifications(&station_sock, Duration::from_secs(10), |g| count(g, "STOPPING=1\n") == 1);
+    assert!(station.0.wait().unwrap().success());
+}

@@ -91,7 +91,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!();
     println!("on the station:  ground-station serve --config {}", station_toml.display());
-    println!("copy {}/ to the rover (e.g. /etc/rover-agent/), then on the rover:", rover_dir.display());
+    println!("to the rover: scripts/deploy-rover.sh --target USER@BOARD --station-addr {} --pairing {} --rover-id {}", args.station_addr, args.out.display(), args.rover_id);
+    println!("or copy {}/ to the rover's /etc/rover-agent/, then on the rover:", rover_dir.display());
     println!("  rover-agent run --check-config --config /etc/rover-agent/rover.toml");
     println!("  rover-agent run --config /etc/rover-agent/rover.toml --camera realsense --drive serial /dev/ttyACM0");
     if args.station_addr.ip().is_loopback() {

@@ -4,6 +4,7 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context;
 
@@ -111,10 +112,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         } else {
             None
         };
-        tokio::select! {
-            _ = int.recv() => {}
-            _ = term.recv() => {}
+        // systemd (Type=notify): ready once everything listens; the watchdog is
+        // pinged from this task while the accept loop runs, and the status says who is connected.
+        let mut service = link_io::service::ServiceNotifier::from_env();
+        service.ready(&format!("listening {}", server.local_addr()));
+        let clock = link_io::MonotonicClock::new();
+        let mut tick = tokio::time::interval(service.ping_interval().unwrap_or(Duration::from_secs(1)).min(Duration::from_secs(1)));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = int.recv() => break,
+                _ = term.recv() => break,
+                _ = tick.tick() => {
+                    if server.is_accepting() {
+                        service.watchdog(clock.now_us());
+                    }
+                    let rovers: Vec<String> = server.live().snapshot().rovers.into_iter().filter(|r| r.connected).map(|r| r.id).collect();
+                    service.status(&format!("listening {}; rovers connected: {}", server.local_addr(), if rovers.is_empty() { "none".into() } else { rovers.join(", ") }));
+                }
+            }
         }
+        service.stopping();
         tracing::info!("shutting down");
         server.shutdown().await;
         if let Some(d) = dashboard {

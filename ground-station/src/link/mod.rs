@@ -181,6 +181,12 @@ impl Server {
         self.local_addr
     }
 
+    /// Whether the accept loop still runs (it ends only on shutdown or a bug):
+    /// the service's health for systemd's watchdog.
+    pub fn is_accepting(&self) -> bool {
+        !self.task.is_finished()
+    }
+
     /// A receiver of everything that happens from now on (lagging receivers lose the oldest).
     pub fn subscribe(&self) -> broadcast::Receiver<ServerEvent> {
         self.events.subscribe()

@@ -11,6 +11,7 @@
 //! - [`clock`]: the monotonic microsecond clock the sessions are driven by;
 //! - [`log_limit`]: rate limits for warnings a peer can trigger at will;
 //! - [`logging`]: where and how both programs log (`--log-format`);
+//! - [`service`]: systemd's readiness, status and watchdog notifications;
 //! - [`cli_docs`]: the `completions` and `man` subcommands of both programs.
 //!
 //! `rover-agent` and `ground-station` both depend on this crate and never on
@@ -24,6 +25,7 @@ pub mod endpoint;
 pub mod log_limit;
 pub mod logging;
 pub mod pem;
+pub mod service;
 
 pub use clock::MonotonicClock;
 pub use log_limit::LogLimiter;

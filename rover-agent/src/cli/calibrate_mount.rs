@@ -26,6 +26,10 @@ pub struct Args {
     /// Print the estimate as one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// rover.toml whose `[camera.realsense]` a realsense source uses (as `record --config`);
+    /// default: the `--write` file, if given.
+    #[arg(long, value_name = "ROVER_TOML")]
+    pub config: Option<PathBuf>,
 }
 
 /// Sets `[camera.mount]` z_m / pitch_deg / roll_deg in `path`, keeping everything else,
@@ -53,7 +57,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.frames == 0 {
         bail!("--frames must be > 0");
     }
-    let mut source = super::record::open_source(&args.source, 30.0, Pacing::AsFastAsPossible)?;
+    let camera = super::record::camera_config(args.config.as_deref().or(args.write.as_deref()))?;
+    let mut source = super::record::open_source(&args.source, 30.0, Pacing::AsFastAsPossible, &camera)?;
     let (mut seen, mut fits) = (0u64, Vec::new());
     while seen < args.frames {
         let Some(frame) = source.next_frame().with_context(|| format!("--source {}", args.source))? else { break };

@@ -1,6 +1,6 @@
 //! `rover-agent record`: frames from a source into a crash-safe capture file.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -34,10 +34,25 @@ pub struct Args {
     /// Force data to disk every N frames (a power cut loses at most N frames).
     #[arg(long, default_value_t = 1)]
     pub sync_every: u32,
+    /// rover.toml whose `[camera.realsense]` (profile, preset, emitter, post-processing)
+    /// and `[camera.mount]` a realsense source uses (default: librealsense's defaults
+    /// and the default mount). Only the `[camera]` table is read; no pairing is needed.
+    #[arg(long, value_name = "ROVER_TOML")]
+    pub config: Option<PathBuf>,
 }
 
-/// Opens the source named by `spec` (see [`Args::source`]).
-pub fn open_source(spec: &str, fps: f32, pacing: Pacing) -> anyhow::Result<Box<dyn FrameSource>> {
+/// The realsense settings of `config`'s `[camera]` table (checked), or the defaults.
+pub fn camera_config(config: Option<&Path>) -> anyhow::Result<rover_agent::config::CameraConfig> {
+    let Some(path) = config else { return Ok(Default::default()) };
+    let text = link_io::config_file::read_text(path)?;
+    let c = rover_agent::config::RoverConfig::parse(&text, path)?;
+    c.camera.validate().map_err(|e| e.within("camera").in_file(path.display()))?;
+    Ok(c.camera)
+}
+
+/// Opens the source named by `spec` (see [`Args::source`]); a realsense source
+/// takes its settings from `camera` (`[camera.realsense]`, `[camera.mount]`).
+pub fn open_source(spec: &str, fps: f32, pacing: Pacing, camera: &rover_agent::config::CameraConfig) -> anyhow::Result<Box<dyn FrameSource>> {
     let (kind, arg) = spec
         .split_once(':')
         .map_or((spec, None), |(k, a)| (k, Some(a)));
@@ -60,15 +75,16 @@ pub fn open_source(spec: &str, fps: f32, pacing: Pacing) -> anyhow::Result<Box<d
         }
         #[cfg(feature = "realsense")]
         "realsense" => {
-            let mut p = rover_agent::source::realsense::RealsenseParams::default();
-            if let Some(file) = arg {
-                p.playback_file = Some(file.into());
-                p.real_time = pacing == Pacing::RealTime;
-            }
+            let mut p = camera.realsense_params();
+            p.playback_file = arg.map(PathBuf::from);
+            p.real_time = pacing == Pacing::RealTime;
             Box::new(rover_agent::source::realsense::RealsenseSource::open(p)?)
         }
         #[cfg(not(feature = "realsense"))]
-        "realsense" => anyhow::bail!("source {spec:?}: this build has no realsense support (build with --features realsense)"),
+        "realsense" => {
+            let _ = camera;
+            anyhow::bail!("source {spec:?}: this build has no realsense support (build with --features realsense)")
+        }
         _ => anyhow::bail!("unknown source {spec:?} (synthetic[:WxH], pcd:PATH, replay:FILE, realsense[:FILE])"),
     })
 }
@@ -83,7 +99,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 args.codec
             )
         })?;
-    let mut src = open_source(&args.source, args.fps, args.pacing)?;
+    let camera = camera_config(args.config.as_deref())?;
+    let mut src = open_source(&args.source, args.fps, args.pacing, &camera)?;
     let info = src.info();
     let mut w = RecordingWriter::create(
         &args.out,

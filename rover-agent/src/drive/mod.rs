@@ -12,8 +12,9 @@ pub mod sim;
 pub mod thread;
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
-use protocol::messages::{DriveState, SteerReason, Twist};
+use protocol::messages::{DriveState, Pose2D, SteerReason, Twist};
 use serde::{Deserialize, Serialize};
 
 /// Errors from a drive backend.
@@ -36,6 +37,10 @@ pub struct ApplyInfo {
     pub valid_until_us: Option<u64>,
 }
 
+/// The drive's newest wheel odometry, if fresh: the agent attaches it to
+/// frames that carry none of their own (a real camera), for the station's tracker.
+pub type OdometryFeed = Arc<dyn Fn() -> Option<Pose2D> + Send + Sync>;
+
 /// Something that turns a Twist into wheel motion.
 pub trait DriveBackend: Send {
     /// Short name for logs ("sim", "log", "serial").
@@ -47,6 +52,10 @@ pub trait DriveBackend: Send {
     fn apply_with(&mut self, twist: Twist, now_us: u64, info: &ApplyInfo) -> Result<(), DriveError> {
         let _ = info;
         self.apply(twist, now_us)
+    }
+    /// Wheel odometry, for a backend whose motors report it (the serial drive). Default: none.
+    fn odometry_feed(&self) -> Option<OdometryFeed> {
+        None
     }
 }
 
@@ -67,9 +76,9 @@ pub enum DriveConfig {
     },
     /// The `V <linear_mps> <angular_radps> <ttl_ms>` line protocol on a serial port (see [`serial`]).
     Serial {
-        /// Serial device (e.g. /dev/ttyACM0) or any writable file.
+        /// Serial device (e.g. /dev/ttyACM0, /dev/ttyUSB0, or a pty).
         port: PathBuf,
-        /// Baud rate, set with `stty` when `port` is a terminal.
+        /// Baud rate (8N1, no flow control).
         #[serde(default = "serial::default_baud")]
         baud: u32,
     },

@@ -27,6 +27,10 @@ impl<A: DriveBackend, B: DriveBackend> DriveBackend for Tee<A, B> {
         let b = self.second.apply_with(twist, now_us, info);
         a.and(b)
     }
+
+    fn odometry_feed(&self) -> Option<super::OdometryFeed> {
+        self.first.odometry_feed().or_else(|| self.second.odometry_feed())
+    }
 }
 
 #[cfg(test)]

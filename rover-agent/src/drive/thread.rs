@@ -13,7 +13,7 @@
 //!   installed the panic hook (the `rover-agent` binary does); the loop sees
 //!   [`DriveThread::latched`] and ends the run with an error.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, Weak};
 use std::time::Duration;
 
@@ -55,6 +55,9 @@ struct Slot {
     /// Set by the panic hook: apply a stop, then nothing else. An atomic, so
     /// the hook never takes a lock a panicking thread may hold.
     latched: AtomicBool,
+    /// The loop's timestamp of the newest output the thread has taken: a
+    /// backend blocked in `apply` stops it advancing (see [`DriveThread::keeping_up`]).
+    taken_us: AtomicU64,
 }
 
 /// Every live slot, for the panic hook.
@@ -133,7 +136,7 @@ pub struct DriveThread {
 impl DriveThread {
     /// Starts the thread; `clock` stamps the stops it writes by itself.
     pub fn spawn(backend: Box<dyn DriveBackend>, clock: Clock) -> std::io::Result<Self> {
-        let slot = Arc::new(Slot { value: Mutex::new((None, false)), ready: Condvar::new(), latched: AtomicBool::new(false) });
+        let slot = Arc::new(Slot { value: Mutex::new((None, false)), ready: Condvar::new(), latched: AtomicBool::new(false), taken_us: AtomicU64::new(clock()) });
         if let Ok(mut live) = LIVE.lock() {
             live.retain(|w| w.strong_count() > 0);
             live.push(Arc::downgrade(&slot));
@@ -165,6 +168,7 @@ impl DriveThread {
                         drive.stop();
                     }
                 } else if let Some((out, now)) = item {
+                    s.taken_us.store(now, Ordering::SeqCst);
                     if let Err(e) = drive.apply(&out, now) {
                         tracing::error!(backend = drive.name(), error = %e, "drive failed");
                     }
@@ -186,6 +190,13 @@ impl DriveThread {
     /// or the drive thread itself died: the run must end.
     pub fn latched(&self) -> bool {
         self.slot.latched.load(Ordering::SeqCst) || self.thread.as_ref().is_none_or(|t| t.is_finished())
+    }
+
+    /// Whether the thread took an output put at most `limit_us` before `now_us`,
+    /// or has nothing waiting: false while the backend is stuck in `apply`.
+    pub fn keeping_up(&self, now_us: u64, limit_us: u64) -> bool {
+        let waiting = self.slot.value.lock().map(|v| v.0.is_some()).unwrap_or(true);
+        !waiting || now_us.saturating_sub(self.slot.taken_us.load(Ordering::SeqCst)) <= limit_us
     }
 
     pub fn backend_name(&self) -> &'static str {
@@ -311,5 +322,40 @@ mod tests {
         d.put(driving(0.7), 3);
         std::thread::sleep(Duration::from_millis(30));
         assert!(!seen.lock().unwrap().contains(&0.7), "applied a twist after the latch");
+    }
+
+    /// A backend whose `apply` blocks until released (a wedged serial write).
+    struct Blocking(Arc<(Mutex<bool>, Condvar)>);
+
+    impl DriveBackend for Blocking {
+        fn name(&self) -> &'static str {
+            "blocking"
+        }
+        fn apply(&mut self, _: Twist, _: u64) -> Result<(), DriveError> {
+            let (m, c) = &*self.0;
+            let mut released = m.lock().unwrap();
+            while !*released {
+                released = c.wait(released).unwrap();
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_backend_stuck_in_apply_is_reported_not_keeping_up() {
+        let gate = Arc::new((Mutex::new(false), Condvar::new()));
+        let d = DriveThread::spawn(Box::new(Blocking(gate.clone())), now()).unwrap();
+        // Nothing waiting yet: keeping up whatever the time.
+        assert!(d.keeping_up(u64::MAX, 1_000));
+        d.put(driving(0.5), 1_000);
+        // The thread takes it and blocks; the next output waits behind it.
+        wait_until(|| d.slot.taken_us.load(Ordering::SeqCst) == 1_000);
+        d.put(driving(0.6), 1_050);
+        assert!(d.keeping_up(1_900, 1_000), "within the limit of the last take");
+        assert!(!d.keeping_up(2_001, 1_000), "stuck past the limit");
+        // Released: it takes the waiting output and keeps up again.
+        *gate.0.lock().unwrap() = true;
+        gate.1.notify_all();
+        wait_until(|| d.keeping_up(10_000_000, 1_000));
     }
 }

@@ -50,6 +50,10 @@ use dial::{dial, DialError, DialFuture, Dialed};
 use frame_send::start_frame_send;
 
 use crate::drive::thread::DriveThread;
+
+/// A drive thread that has not taken a command for this long (µs) is stalled
+/// (a blocked serial write): the systemd watchdog is no longer pinged.
+const DRIVE_STALL_US: u64 = 1_000_000;
 use crate::drive::DriveBackend;
 use crate::source::{Frame, FrameSource, SourceError};
 
@@ -134,14 +138,19 @@ fn spawn_source(
     events: mpsc::UnboundedSender<SourceEvent>,
     stop: Arc<AtomicBool>,
     captured: Arc<AtomicU64>,
+    odometry: Option<crate::drive::OdometryFeed>,
 ) {
     std::thread::Builder::new()
         .name("source".into())
         .spawn(move || {
             while !stop.load(Ordering::Relaxed) {
                 match source.next_frame() {
-                    Ok(Some(frame)) => {
+                    Ok(Some(mut frame)) => {
                         let at_us = clock.now_us();
+                        // A camera knows no pose: the drive's wheel odometry, when it reports one.
+                        if frame.odometry.is_none() {
+                            frame.odometry = odometry.as_ref().and_then(|f| f());
+                        }
                         captured.fetch_add(1, Ordering::Relaxed);
                         if tx.send(Some(Arc::new(Captured { frame, at_us }))).is_err() {
                             return;
@@ -300,13 +309,14 @@ pub async fn run_agent_with(
 
     // From here on, however this function ends (return, error, panic, its
     // future dropped), dropping `drive_thread` stops the motors.
+    let odometry = drive.odometry_feed();
     let drive_thread = DriveThread::spawn(drive, Arc::new(move || clock.now_us()))
         .map_err(|e| AgentError::Endpoint(format!("spawn drive thread: {e}")))?;
     let (frame_tx, mut frame_rx) = watch::channel::<Option<Arc<Captured>>>(None);
     let (src_ev_tx, mut src_ev_rx) = mpsc::unbounded_channel();
     let stop_source = Arc::new(AtomicBool::new(false));
     let captured = Arc::new(AtomicU64::new(0));
-    spawn_source(source, clock, frame_tx, src_ev_tx, stop_source.clone(), captured.clone());
+    spawn_source(source, clock, frame_tx, src_ev_tx, stop_source.clone(), captured.clone(), odometry);
     // Unbounded but self-limiting: each task emits a handful of events per datagram/stream it reads.
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<(u64, LinkEvent)>();
 
@@ -323,6 +333,13 @@ pub async fn run_agent_with(
     // Why the rover does not drive, at warn, but not once per datagram.
     let mut reject_log = link_io::LogLimiter::new(2_000_000);
     let mut connect_log = link_io::LogLimiter::new(5_000_000);
+    // systemd (Type=notify): ready now; the watchdog is pinged from this loop
+    // only while the drive thread keeps up, so a wedged loop or motor port gets
+    // the agent killed and restarted (and the unit's ExecStopPost stops the motors).
+    let mut service = link_io::service::ServiceNotifier::from_env();
+    service.ready(&format!("dialing {}", config.station));
+    let mut status_linked = Some(false);
+    let mut drive_stall_log = link_io::LogLimiter::new(5_000_000);
     tokio::pin!(shutdown);
 
     loop {
@@ -380,9 +397,21 @@ pub async fn run_agent_with(
             result = Err(AgentError::Panicked(format!("drive thread ({}) stopped: a panic in the agent", drive_thread.backend_name())));
             break;
         }
+        let drive_keeping_up = drive_thread.keeping_up(now, DRIVE_STALL_US);
+        if drive_keeping_up {
+            service.watchdog(now);
+        } else if let Some(suppressed) = drive_stall_log.allow(now) {
+            tracing::error!(backend = drive_thread.backend_name(), suppressed, "drive stalled: not applying commands (systemd's watchdog, if any, will restart the agent)");
+        }
+        if status_linked != Some(live.is_some()) {
+            status_linked = Some(live.is_some());
+            service.status(&format!("{} {}", if live.is_some() { "connected to" } else { "dialing" }, config.station));
+        }
         // A timer at the session's next deadline (the watchdog and the command's
         // expiry exactly), or the drive's re-apply interval: no polling.
-        let wake = session.next_wakeup_us(now).min(last_apply_us + drive_interval_us);
+        // (No ping timer while the drive is stalled: the ping is withheld, not due.)
+        let ping_at = service.next_ping_us().filter(|_| drive_keeping_up).unwrap_or(u64::MAX);
+        let wake = session.next_wakeup_us(now).min(last_apply_us + drive_interval_us).min(ping_at);
         let dialing = async {
             match connecting.as_mut() {
                 Some(f) => f.await,
@@ -510,6 +539,7 @@ pub async fn run_agent_with(
 
     // Leave the rover stopped whatever ended the run: the stop is written
     // before anything else is torn down.
+    service.stopping();
     session.on_link_lost(clock.now_us());
     let _ = tokio::task::spawn_blocking(move || drive_thread.stop_and_join()).await;
     stop_source.store(true, Ordering::Relaxed);
