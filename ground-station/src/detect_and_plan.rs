@@ -34,7 +34,7 @@ const EDGE_BAND_RAD: f32 = 0.05;
 /// image (`mount` and `intr` say where that is): its centre slides as more
 /// comes into view.
 pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, intr: &Intrinsics, tracker: &TrackerParams, planner: &PlannerParams) -> Vec<Option<Measurement>> {
-    let (s, c) = pose.yaw_rad.sin_cos();
+    let body = pose.frame();
     let (left, right) = ((intr.ppx / intr.fx).atan() - EDGE_BAND_RAD, -((intr.width as f32 - intr.ppx) / intr.fx).atan() + EDGE_BAND_RAD);
     let mut dist = Vec::new();
     det.clusters
@@ -62,7 +62,7 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
             dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
             let k = ((dist.len() - 1) as f32 * 0.9) as usize;
             let radius_m = *dist.select_nth_unstable_by(k, f32::total_cmp).1;
-            (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: [pose.x_m + c * centre[0] - s * centre[1], pose.y_m + s * centre[0] + c * centre[1]], radius_m })
+            (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: body.to_odom(centre), radius_m })
         })
         .collect()
 }

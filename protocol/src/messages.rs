@@ -125,15 +125,60 @@ pub struct Pose2D {
 }
 
 impl Pose2D {
+    /// The body frame at this pose as a transform, its sine and cosine worked
+    /// out once: for moving many points between the frames.
+    pub fn frame(&self) -> BodyFrame {
+        let (sin, cos) = self.yaw_rad.sin_cos();
+        BodyFrame { origin: [self.x_m, self.y_m], sin, cos }
+    }
+
     /// A point of the odometry frame in the body frame at this pose (x forward, y left).
     pub fn to_body(&self, p: [f32; 2]) -> [f32; 2] {
-        self.rotate_to_body([p[0] - self.x_m, p[1] - self.y_m])
+        self.frame().to_body(p)
     }
 
     /// A vector of the odometry frame (a velocity) in the body frame's axes.
     pub fn rotate_to_body(&self, v: [f32; 2]) -> [f32; 2] {
-        let (s, c) = self.yaw_rad.sin_cos();
+        self.frame().rotate_to_body(v)
+    }
+
+    /// A point of the body frame at this pose in the odometry frame.
+    pub fn to_odom(&self, p: [f32; 2]) -> [f32; 2] {
+        self.frame().to_odom(p)
+    }
+}
+
+/// The rigid transform between the odometry frame and the body frame at one
+/// pose ([`Pose2D::frame`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyFrame {
+    origin: [f32; 2],
+    sin: f32,
+    cos: f32,
+}
+
+impl BodyFrame {
+    /// A point of the odometry frame in the body frame.
+    pub fn to_body(&self, p: [f32; 2]) -> [f32; 2] {
+        self.rotate_to_body([p[0] - self.origin[0], p[1] - self.origin[1]])
+    }
+
+    /// A vector of the odometry frame in the body frame's axes.
+    pub fn rotate_to_body(&self, v: [f32; 2]) -> [f32; 2] {
+        let (s, c) = (self.sin, self.cos);
         [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
+    }
+
+    /// A point of the body frame in the odometry frame.
+    pub fn to_odom(&self, p: [f32; 2]) -> [f32; 2] {
+        let [x, y] = self.rotate_to_odom(p);
+        [self.origin[0] + x, self.origin[1] + y]
+    }
+
+    /// A vector of the body frame in the odometry frame's axes.
+    pub fn rotate_to_odom(&self, v: [f32; 2]) -> [f32; 2] {
+        let (s, c) = (self.sin, self.cos);
+        [c * v[0] - s * v[1], s * v[0] + c * v[1]]
     }
 }
 
@@ -325,5 +370,27 @@ impl StationMessage {
     /// worse than a lost one.
     pub fn prefers_datagram(&self) -> bool {
         !matches!(self, StationMessage::HelloReply(_))
+    }
+}
+
+#[cfg(test)]
+mod pose_tests {
+    use super::*;
+
+    #[test]
+    fn body_and_odometry_frames_are_inverse_and_match_the_heading() {
+        let pose = Pose2D { x_m: 2.0, y_m: -1.0, yaw_rad: std::f32::consts::FRAC_PI_2 };
+        // Facing +y: 1 m ahead of the rover is (2, 0) in odometry; 1 m to its left is (1, -1).
+        let near = |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).abs() < 1e-5 && (a[1] - b[1]).abs() < 1e-5;
+        assert!(near(pose.to_odom([1.0, 0.0]), [2.0, 0.0]), "{:?}", pose.to_odom([1.0, 0.0]));
+        assert!(near(pose.to_odom([0.0, 1.0]), [1.0, -1.0]));
+        assert!(near(pose.to_body([2.0, 0.0]), [1.0, 0.0]));
+        // A velocity only turns.
+        assert!(near(pose.rotate_to_body([0.0, 3.0]), [3.0, 0.0]));
+        assert!(near(pose.frame().rotate_to_odom([3.0, 0.0]), [0.0, 3.0]));
+        let f = Pose2D { x_m: -0.3, y_m: 4.2, yaw_rad: 2.5 }.frame();
+        for p in [[0.0, 0.0], [1.5, -2.0], [-7.0, 0.25]] {
+            assert!(near(f.to_body(f.to_odom(p)), p) && near(f.to_odom(f.to_body(p)), p), "{p:?}");
+        }
     }
 }

@@ -113,7 +113,13 @@ struct Dir {
     last_departure: Option<Instant>,
     /// Gilbert–Elliott state: in the bad state.
     bad: bool,
+    /// The delay this relay added to each delivered packet (µs), the first
+    /// `MAX_DELAY_SAMPLES`: the impairment's own share of any latency.
+    delays_us: Vec<u32>,
 }
+
+/// Delay samples kept per direction (a 30 fps 848×480 stream sends ~4000 packets/s).
+const MAX_DELAY_SAMPLES: usize = 1 << 20;
 
 struct Shared {
     up: Mutex<Dir>,
@@ -149,7 +155,7 @@ impl PartialOrd for Scheduled {
 
 impl Dir {
     fn new(imp: Impairment, seed: u64) -> Self {
-        Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None, last_departure: None, bad: false }
+        Dir { imp, stats: Default::default(), rng: ChaCha8Rng::seed_from_u64(seed), link_free_at: None, last_departure: None, bad: false, delays_us: Vec::new() }
     }
 
     /// Departure times for a packet (empty = dropped; two = duplicated).
@@ -203,6 +209,11 @@ impl Dir {
             out.push(one(rng) + imp.duplicate_delay);
         }
         self.stats.delivered += out.len() as u64;
+        for at in &out {
+            if self.delays_us.len() < MAX_DELAY_SAMPLES {
+                self.delays_us.push(at.saturating_duration_since(now).as_micros().min(u32::MAX as u128) as u32);
+            }
+        }
         out
     }
 }
@@ -282,6 +293,18 @@ impl Relay {
         self.shared.down.lock().unwrap().imp.blackout = on;
     }
 
+    /// The `q` quantile (nearest rank, 0..=1) of the delay the relay added to
+    /// delivered packets, ms, (client → server, server → client): the floor under
+    /// any latency measured through it. 0 for a direction that delivered nothing.
+    pub fn added_delay_ms(&self, q: f64) -> (f64, f64) {
+        let quantile = |d: &Mutex<Dir>| {
+            let mut v: Vec<f64> = d.lock().unwrap().delays_us.iter().map(|&u| u as f64 / 1000.0).collect();
+            v.sort_by(f64::total_cmp);
+            if v.is_empty() { 0.0 } else { ground_station::live::percentile(&v, q) }
+        };
+        (quantile(&self.shared.up), quantile(&self.shared.down))
+    }
+
     /// (client → server, server → client) counters.
     pub fn stats(&self) -> (DirectionStats, DirectionStats) {
         (self.shared.up.lock().unwrap().stats, self.shared.down.lock().unwrap().stats)
@@ -319,6 +342,22 @@ async fn deliver(sock: Arc<UdpSocket>, mut rx: tokio::sync::mpsc::UnboundedRecei
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_added_delay_of_every_delivered_packet_is_kept() {
+        let mut d = Dir::new(Impairment::lossy_wifi(), 3);
+        let t0 = Instant::now();
+        for i in 0..2000 {
+            d.schedule(1200, t0 + Duration::from_millis(i));
+        }
+        assert_eq!(d.delays_us.len() as u64, d.stats.delivered);
+        // 20 ± 10 ms, and held in order: never more than the largest jitter, 1 ms apart.
+        assert!(d.delays_us.iter().all(|&u| (10_000..=30_000).contains(&u)), "{:?}", d.delays_us.iter().max());
+        let mut v: Vec<f64> = d.delays_us.iter().map(|&u| u as f64).collect();
+        v.sort_by(f64::total_cmp);
+        let p99 = ground_station::live::percentile(&v, 0.99);
+        assert!(p99 > 28_000.0, "p99 {p99} µs of 20 ± 10 ms");
+    }
 
     #[test]
     fn schedule_is_seeded_and_applies_loss_and_cap() {

@@ -21,7 +21,7 @@ fn units_verify_and_are_hardened() {
     }
     let dir = tempfile::tempdir().unwrap();
     for (unit, bin) in [("rover-agent.service", "rover-agent"), ("ground-station.service", "ground-station")] {
-        let text = deploy(unit).replace(&format!("/usr/local/bin/{bin}"), &workspace_bin(bin).display().to_string());
+        let text = deploy(unit).replace(&format!("/usr/bin/{bin} "), &format!("{} ", workspace_bin(bin).display()));
         let path = dir.path().join(unit);
         std::fs::write(&path, text).unwrap();
         let out = Command::new("systemd-analyze").args(["verify", "--man=no"]).arg(&path).output().unwrap();
@@ -38,8 +38,8 @@ fn the_agent_unit_stops_the_motors_and_the_camera_starts_it() {
     let unit = deploy("rover-agent.service");
     assert!(unit.contains("ExecStopPost=/bin/sh -c 'printf \"V 0.000 0.000 0\\n\" > /dev/ttyACM0"), "no motor stop after the agent ends");
     assert!(unit.contains("KillSignal=SIGTERM") && unit.contains("Restart=always"));
-    for key in ["DevicePolicy=closed", "ProtectSystem=strict", "NoNewPrivileges=yes", "User=rover"] {
-        assert!(unit.contains(key), "rover-agent.service lacks {key}");
+    for key in ["DevicePolicy=closed", "ProtectSystem=strict", "NoNewPrivileges=yes", "User=rover-agent", "Type=notify", "WatchdogSec=2"] {
+        assert!(unit.lines().any(|l| l == key), "rover-agent.service lacks {key}");
     }
     let rules = deploy("99-rover.rules");
     let camera = rules.lines().find(|l| l.starts_with("SUBSYSTEM==\"usb\"")).expect("a USB camera rule");

@@ -223,10 +223,8 @@ impl FrameProcessor for ViewedProcessor {
 
 /// A rover-frame point seen at odometry pose `odom` in world coordinates (start = [x, y, yaw]).
 fn odom_to_world(start: [f32; 3], odom: Pose2D, p: [f32; 2]) -> [f32; 2] {
-    let (s, c) = odom.yaw_rad.sin_cos();
-    let o = [odom.x_m + c * p[0] - s * p[1], odom.y_m + s * p[0] + c * p[1]];
-    let (s0, c0) = start[2].sin_cos();
-    [start[0] + c0 * o[0] - s0 * o[1], start[1] + s0 * o[0] + c0 * o[1]]
+    // The odometry frame is the body frame at the start pose.
+    Pose2D { x_m: start[0], y_m: start[1], yaw_rad: start[2] }.to_odom(odom.to_odom(p))
 }
 
 pub use ground_station::live::percentile;

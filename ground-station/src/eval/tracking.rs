@@ -101,13 +101,13 @@ impl TrackingEval {
         self.times.push(t0.elapsed().as_secs_f64() * 1e3);
         self.first_s.get_or_insert(time_s);
         self.last_s = time_s;
-        let (s0, c0) = start[2].sin_cos();
-        let to_world = |p: [f32; 2]| [start[0] + c0 * p[0] - s0 * p[1], start[1] + s0 * p[0] + c0 * p[1]];
-        let rover = to_world([odom.x_m, odom.y_m]);
+        // The odometry frame is the body frame at the start pose.
+        let odom_in_world = Pose2D { x_m: start[0], y_m: start[1], yaw_rad: start[2] }.frame();
+        let rover = odom_in_world.to_odom([odom.x_m, odom.y_m]);
         // Each obstacle's nearest confirmed track, for id switches.
         let mut owner: HashMap<usize, (f32, u64)> = HashMap::new();
         for t in self.tracker.tracks().iter().filter(|t| t.confirmed) {
-            let p = to_world(t.position());
+            let p = odom_in_world.to_odom(t.position());
             let nearest = prims
                 .iter()
                 .enumerate()
@@ -122,8 +122,7 @@ impl TrackingEval {
                 owner.insert(k, (d, t.id));
             }
             let truth_v = world.obstacles[k].path.as_ref().map_or([0.0; 2], |path| path.velocity(time_s as f32));
-            let v = t.velocity();
-            let v = [c0 * v[0] - s0 * v[1], s0 * v[0] + c0 * v[1]];
+            let v = odom_in_world.rotate_to_odom(t.velocity());
             if (p[0] - rover[0]).hypot(p[1] - rover[1]) <= NEAR_M {
                 self.errors.push(((v[0] - truth_v[0]).hypot(v[1] - truth_v[1])) as f64);
             }

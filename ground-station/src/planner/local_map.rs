@@ -85,6 +85,11 @@ fn cell_of(x: f32, y: f32) -> (i32, i32) {
     ((x / CELL_M).floor() as i32, (y / CELL_M).floor() as i32)
 }
 
+/// The centre of a cell (odometry frame).
+fn cell_centre(k: (i32, i32)) -> [f32; 2] {
+    [(k.0 as f32 + 0.5) * CELL_M, (k.1 as f32 + 0.5) * CELL_M]
+}
+
 impl LocalMap {
     pub fn clear(&mut self) {
         self.cells.clear();
@@ -100,10 +105,10 @@ impl LocalMap {
     /// cells where `saw_ground` (rover frame x, y) says the frame saw ground;
     /// cells not seen since the rover drove `forget_m` are forgotten.
     pub fn update(&mut self, pose: Pose2D, travelled: f32, points: &[([f32; 2], Kind)], view: &View, forget_m: f32, saw_ground: impl Fn(f32, f32) -> bool) {
-        let (s, c) = pose.yaw_rad.sin_cos();
+        let body = pose.frame();
         let mut now: HashMap<(i32, i32), Kind> = HashMap::with_capacity(points.len() / 4);
         for (q, kind) in points {
-            let (ox, oy) = (pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]);
+            let [ox, oy] = body.to_odom(*q);
             let e = now.entry(cell_of(ox, oy)).or_insert(*kind);
             *e = (*e).max(*kind); // an obstacle outranks a hazard, which outranks unseen ground
         }
@@ -114,8 +119,8 @@ impl LocalMap {
             if now.contains_key(k) {
                 return true;
             }
-            let (ox, oy) = ((k.0 as f32 + 0.5) * CELL_M - pose.x_m, (k.1 as f32 + 0.5) * CELL_M - pose.y_m);
-            let (x, y) = (c * ox + s * oy - view.camera[0], -s * ox + c * oy - view.camera[1]);
+            let [bx, by] = body.to_body(cell_centre(*k));
+            let (x, y) = (bx - view.camera[0], by - view.camera[1]);
             let (r, bearing) = (x.hypot(y), y.atan2(x));
             if cell.kind != Kind::Obstacle && saw_ground(x + view.camera[0], y + view.camera[1]) {
                 return false;
@@ -136,20 +141,19 @@ impl LocalMap {
 
     /// Forgets the obstacle cells whose centre (odometry frame) `inside` holds.
     pub fn forget_obstacles_where(&mut self, inside: impl Fn([f32; 2]) -> bool) {
-        self.cells.retain(|k, cell| cell.kind != Kind::Obstacle || !inside([(k.0 as f32 + 0.5) * CELL_M, (k.1 as f32 + 0.5) * CELL_M]));
+        self.cells.retain(|k, cell| cell.kind != Kind::Obstacle || !inside(cell_centre(*k)));
     }
 
     /// Distance behind the rover's centre (m) to the nearest obstacle or
     /// hazard cell within `half_width` of its axis (`WINDOW_M` if none).
     pub fn room_behind(&self, pose: Pose2D, half_width: f32) -> f32 {
-        let (s, c) = pose.yaw_rad.sin_cos();
+        let body = pose.frame();
         let reach = half_width + CELL_M / 2.0;
         self.cells
             .iter()
             .filter(|(_, cell)| cell.kind != Kind::Unseen)
             .filter_map(|(k, _)| {
-                let (ox, oy) = ((k.0 as f32 + 0.5) * CELL_M - pose.x_m, (k.1 as f32 + 0.5) * CELL_M - pose.y_m);
-                let (x, y) = (c * ox + s * oy, -s * ox + c * oy);
+                let [x, y] = body.to_body(cell_centre(*k));
                 (x < 0.0 && y.abs() <= reach).then_some(-x - CELL_M / 2.0)
             })
             .fold(WINDOW_M, f32::min)
@@ -248,9 +252,8 @@ impl LocalMap {
             .map(|&u| centre(u))
             .find(|q| (q[0] - pose.x_m).hypot(q[1] - pose.y_m) >= AIM_M)
             .unwrap_or_else(|| if gd < WINDOW_M { goal } else { centre(target) });
-        let (dx, dy) = (aim[0] - pose.x_m, aim[1] - pose.y_m);
-        let (s, c) = pose.yaw_rad.sin_cos();
-        Some((-s * dx + c * dy).atan2(c * dx + s * dy))
+        let [x, y] = pose.to_body(aim);
+        Some(y.atan2(x))
     }
 }
 

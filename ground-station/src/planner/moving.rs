@@ -104,14 +104,13 @@ impl Planner {
         if moving.is_empty() {
             return;
         }
-        let (s, c) = pose.yaw_rad.sin_cos();
+        let body = pose.frame();
         let step = self.params.prediction_step_s;
         let steps = (TRAIL_S / step).ceil() as usize;
         let mut discs = Vec::with_capacity(moving.len() * (steps + 1));
         for m in moving {
             for k in 0..=steps {
-                let q = m.at(-(k as f32) * step);
-                discs.push(([pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]], m.radius_m + TRAIL_MARGIN_M));
+                discs.push((body.to_odom(m.at(-(k as f32) * step)), m.radius_m + TRAIL_MARGIN_M));
             }
         }
         let inside = |xy: [f32; 2]| discs.iter().any(|(o, r)| (xy[0] - o[0]).hypot(xy[1] - o[1]) <= *r);

@@ -80,7 +80,7 @@ impl Planner {
         self.last_digest = digest;
         let now = self.frame_age;
         let current = self.merged.len();
-        let (s, c) = pose.yaw_rad.sin_cos();
+        let body = pose.frame();
         let cam = p.ground.camera_xy_m;
         let fov = p.ground.fov_half_deg.to_radians();
         let travelled = self.travelled;
@@ -90,8 +90,7 @@ impl Planner {
             if (m.hazard && age_m > p.hazard_memory_m) || (!m.hazard && (age_m > p.memory_m || now - m.frame > p.memory_frames as u64)) {
                 return false;
             }
-            let (dx, dy) = (m.xy[0] - pose.x_m, m.xy[1] - pose.y_m);
-            let (x, y) = (c * dx + s * dy, -s * dx + c * dy);
+            let [x, y] = body.to_body(m.xy);
             if x.hypot(y) > p.lookahead_m {
                 return false;
             }
@@ -114,10 +113,10 @@ impl Planner {
     /// Adds points seen in this frame (rover frame; `true` for hazards) to the
     /// memory, one per 5 cm cell, capped in size (oldest go first).
     pub(super) fn remember(&mut self, pose: Pose2D, points: impl IntoIterator<Item = ([f32; 2], bool)>) {
-        let (s, c) = pose.yaw_rad.sin_cos();
+        let body = pose.frame();
         self.cells.clear();
         for (q, hazard) in points {
-            let (ox, oy) = (pose.x_m + c * q[0] - s * q[1], pose.y_m + s * q[0] + c * q[1]);
+            let [ox, oy] = body.to_odom(q);
             if self.cells.insert(((ox / 0.05).floor() as i32, (oy / 0.05).floor() as i32, hazard)) {
                 self.memory.push(Remembered { xy: [ox, oy], travelled: self.travelled, frame: self.frame_age, hazard });
             }

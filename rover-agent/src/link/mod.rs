@@ -50,12 +50,12 @@ use dial::{dial, DialError, DialFuture, Dialed};
 use frame_send::start_frame_send;
 
 use crate::drive::thread::DriveThread;
+use crate::drive::DriveBackend;
+use crate::source::{Frame, FrameSource, SourceError};
 
 /// A drive thread that has not taken a command for this long (µs) is stalled
 /// (a blocked serial write): the systemd watchdog is no longer pinged.
 const DRIVE_STALL_US: u64 = 1_000_000;
-use crate::drive::DriveBackend;
-use crate::source::{Frame, FrameSource, SourceError};
 
 /// Errors that end [`run_agent`] (link failures never do: it reconnects).
 #[derive(Debug, thiserror::Error)]

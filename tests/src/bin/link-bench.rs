@@ -15,9 +15,14 @@
 //! `--transport both` and `--congestion all` run every scenario with each
 //! choice in turn, so they are compared on the same machine in the same run.
 //!
-//! Scenarios: clean loopback; 5 % loss + 20 ± 10 ms each way; the same capped
-//! at 20 Mbit/s; and the 20 Mbit/s cap with degradation disabled (one level),
+//! Scenarios: clean loopback; 5 % loss + 20 ± 10 ms each way; 5 % bursty loss
+//! (Gilbert–Elliott, bursts of ~5 packets) + 20 ± 10 ms; the independent-loss
+//! link capped at 20 Mbit/s; and that cap with degradation disabled (one level),
 //! to show what the degradation buys.
+//!
+//! The floor: through the relay, the p99 of the delay it added to each packet,
+//! one way each (frames up, commands down). A capture→command p99 can come no
+//! closer than their sum; the table gives that sum and the distance to it.
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -137,6 +142,8 @@ struct Row {
     max_age_at_start: f64,
     mean_kib: f64,
     level: (usize, usize),
+    /// The relay's added one-way delay p99 (up, down), ms; None on loopback.
+    floor: Option<(f64, f64)>,
 }
 
 async fn scenario(
@@ -218,6 +225,7 @@ async fn scenario(
         std::future::pending(),
     )
     .await?;
+    let floor = relay.as_ref().map(|r| r.added_delay_ms(0.99));
     server.shutdown().await;
     collector.abort();
     let (recs, mut applied, skipped) = std::mem::take(&mut *records.lock().unwrap());
@@ -262,6 +270,7 @@ async fn scenario(
         max_age_at_start,
         mean_kib,
         level: (summary.final_level, summary.max_level),
+        floor,
     })
 }
 
@@ -275,9 +284,10 @@ fn main() -> anyhow::Result<()> {
         queue_ms: 50,
         ..Impairment::lossy_wifi()
     };
-    let runs: [(&'static str, Option<Impairment>, bool); 4] = [
+    let runs: [(&'static str, Option<Impairment>, bool); 5] = [
         ("loopback", None, true),
         ("5% loss, 20±10 ms", Some(Impairment::lossy_wifi()), true),
+        ("5% bursty loss, 20±10 ms", Some(Impairment::bursty_wifi()), true),
         ("+ 20 Mbit/s cap", Some(capped), true),
         ("20 Mbit/s, no degrade", Some(capped), false),
     ];
@@ -292,8 +302,8 @@ fn main() -> anyhow::Result<()> {
             "decode only"
         }
     );
-    println!("| scenario | frames as | congestion | captured | processed | skipped at station | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | capture→applied p50 / p99 ms | max age at processing start / at command ms | mean KiB/frame | level end/max |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scenario | frames as | congestion | captured | processed | skipped at station | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | floor: relay one-way p99 up + down ms | cmd p99 above the floor ms | capture→applied p50 / p99 ms | max age at processing start / at command ms | mean KiB/frame | level end/max |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, imp, degrade) in runs {
         if o.only.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
             continue;
@@ -305,9 +315,12 @@ fn main() -> anyhow::Result<()> {
                 FrameTransport::Datagrams => "datagrams+FEC",
                 FrameTransport::Stream => "streams",
             };
+            // Loopback's floor is the machine's own (no relay): 0 added.
+            let (up, down) = r.floor.unwrap_or((0.0, 0.0));
             println!(
-            "| {} | {} | {:?} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.0} | {}/{} |",
-            r.name, transport, r.congestion, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.sent_p50, r.sent_p99, r.rx_p50, r.rx_p99, r.cmd_p50, r.cmd_p99, r.applied_p50, r.applied_p99,
+            "| {} | {} | {:?} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} + {:.1} = {:.1} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.0} | {}/{} |",
+            r.name, transport, r.congestion, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.sent_p50, r.sent_p99, r.rx_p50, r.rx_p99, r.cmd_p50, r.cmd_p99,
+            up, down, up + down, r.cmd_p99 - (up + down), r.applied_p50, r.applied_p99,
             r.max_age_at_start, r.max_age, r.mean_kib, r.level.0, r.level.1
         );
         }
