@@ -171,8 +171,10 @@ impl BodyFrame {
 
     /// A point of the body frame in the odometry frame.
     pub fn to_odom(&self, p: [f32; 2]) -> [f32; 2] {
-        let [x, y] = self.rotate_to_odom(p);
-        [self.origin[0] + x, self.origin[1] + y]
+        // Summed left to right from the origin, as the planner and tracker
+        // always did: their closed-loop runs stay bit for bit what they were.
+        let (s, c) = (self.sin, self.cos);
+        [self.origin[0] + c * p[0] - s * p[1], self.origin[1] + s * p[0] + c * p[1]]
     }
 
     /// A vector of the body frame in the odometry frame's axes.
