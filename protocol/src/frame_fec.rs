@@ -111,31 +111,65 @@ fn binomial_tail(n: usize, p: f64, r: usize) -> f64 {
     (1.0 - cdf).max(0.0)
 }
 
-/// Recovery shards for a frame of `originals` shards at loss rate `loss`: the
-/// fewest that keep the frame's failure chance under the target, within
-/// `min_recovery ..= max_recovery_fraction · originals` (and the code's limits).
-pub fn recovery_count(originals: usize, loss: f64, params: &FecParams) -> usize {
+/// P(X > r) for X ~ BetaBinomial(n, α, β) with mean `p` and intra-frame
+/// correlation `rho` (α = p(1/ρ − 1), β = (1 − p)(1/ρ − 1)): losses that come
+/// in bursts, whose count over n packets varies more than a binomial's,
+/// `n p (1 − p) (1 + (n − 1) ρ)`. `rho` = 0 is the binomial.
+fn beta_binomial_tail(n: usize, p: f64, rho: f64, r: usize) -> f64 {
+    if rho < 1e-9 {
+        return binomial_tail(n, p, r);
+    }
+    if r >= n || p <= 0.0 {
+        return 0.0;
+    }
+    if p >= 1.0 {
+        return 1.0;
+    }
+    let m = 1.0 / rho.min(0.999) - 1.0;
+    let (a, b) = (p * m, (1.0 - p) * m);
+    // pmf(0) = Π (b + i) / (a + b + i); pmf(x + 1) = pmf(x) · (n − x)/(x + 1) · (a + x)/(b + n − x − 1).
+    let mut log_pmf: f64 = (0..n).map(|i| ((b + i as f64) / (a + b + i as f64)).ln()).sum();
+    let mut cdf = log_pmf.exp();
+    for x in 0..r {
+        let (x, nf) = (x as f64, n as f64);
+        log_pmf += ((nf - x) / (x + 1.0)).ln() + ((a + x) / (b + nf - x - 1.0)).ln();
+        cdf += log_pmf.exp();
+    }
+    (1.0 - cdf).max(0.0)
+}
+
+/// Recovery shards for a frame of `originals` shards at loss rate `loss` with
+/// intra-frame loss correlation `burst` (0: independent losses; see
+/// [`LossEstimate::correlation`]): the fewest that keep the frame's failure
+/// chance under the target, within `min_recovery ..= max_recovery_fraction ·
+/// originals` (and the code's limits).
+pub fn recovery_count(originals: usize, loss: f64, burst: f64, params: &FecParams) -> usize {
     let loss = if loss.is_finite() { loss.max(params.loss_floor).min(0.5) } else { 0.5 };
+    let burst = if burst.is_finite() { burst.clamp(0.0, MAX_CORRELATION) } else { MAX_CORRELATION };
+    let fails = |r: usize| beta_binomial_tail(originals + r, loss, burst, r) > params.target_frame_loss;
     let cap = ((originals as f64 * params.max_recovery_fraction as f64).ceil() as usize).min(MAX_SHARDS.saturating_sub(originals));
     let lo = (params.min_recovery as usize).min(cap);
-    if binomial_tail(originals + lo, loss, lo) <= params.target_frame_loss {
+    if !fails(lo) {
         return lo;
     }
     // The tail falls as r grows (for loss < 1/2): bisect for the first r that meets the target.
     let (mut bad, mut good) = (lo, cap);
-    if binomial_tail(originals + cap, loss, cap) > params.target_frame_loss {
+    if fails(cap) {
         return cap;
     }
     while good - bad > 1 {
         let mid = (bad + good) / 2;
-        if binomial_tail(originals + mid, loss, mid) <= params.target_frame_loss {
-            good = mid;
-        } else {
+        if fails(mid) {
             bad = mid;
+        } else {
+            good = mid;
         }
     }
     good
 }
+
+/// The most intra-frame loss correlation [`recovery_count`] plans for.
+const MAX_CORRELATION: f64 = 0.5;
 
 /// The shard size that fits a datagram of `max_datagram` bytes (None if too small to bother).
 pub fn shard_bytes_for(max_datagram: usize) -> Option<usize> {
@@ -215,15 +249,28 @@ pub fn shard_frame(frame_sequence: u64, frame: &[u8], shard_bytes: usize, recove
 /// sent/lost packet counters (quinn's path stats), weighted by packets so a
 /// few hundred recent packets dominate. It starts from 0 rather than from its
 /// first sample, so a handful of handshake packets cannot set it.
+///
+/// Fed once a frame, each update's packets are about one frame's worth of
+/// consecutive packets, so how much the losses per update vary beyond a
+/// binomial's variance measures how bursty they are: the intra-window
+/// correlation ρ of a beta-binomial, `Var = n p (1 − p) (1 + (n − 1) ρ)`
+/// (method of moments, averaged over updates). Radio losses come in bursts
+/// (a fade, a neighbour's transmission); sized for independent losses, the
+/// recovery shards then fail a frame in a burst far more often than planned.
 #[derive(Debug, Clone, Default)]
 pub struct LossEstimate {
     rate: Option<f64>,
     last: Option<(u64, u64)>,
+    correlation: f64,
 }
 
 impl LossEstimate {
     /// Packets of memory: a sample of this many packets moves the estimate halfway.
     const MEMORY_PACKETS: f64 = 300.0;
+    /// Weight of one update in the correlation's average (about 2 s of frames).
+    const CORRELATION_WEIGHT: f64 = 1.0 / 64.0;
+    /// Fewer packets in an update say too little of their spread.
+    const MIN_WINDOW: u64 = 16;
 
     /// Feeds the counters' current totals; returns the estimate (None before any packets).
     pub fn update(&mut self, sent_total: u64, lost_total: u64) -> Option<f64> {
@@ -233,8 +280,15 @@ impl LossEstimate {
         self.last = Some((sent_total, lost_total));
         if sent > 0 {
             let sample = (lost as f64 / sent as f64).min(1.0);
-            let w = sent as f64 / (sent as f64 + Self::MEMORY_PACKETS);
             let r = self.rate.unwrap_or(0.0);
+            // The spread against the rate known before this window (judged by itself, a window always looks average).
+            if sent >= Self::MIN_WINDOW && r > 0.0 && r < 1.0 {
+                let n = sent as f64;
+                let binomial = n * r * (1.0 - r);
+                let excess = ((lost as f64 - n * r).powi(2) - binomial) / (binomial * (n - 1.0));
+                self.correlation += Self::CORRELATION_WEIGHT * (excess.clamp(-1.0, 1.0) - self.correlation);
+            }
+            let w = sent as f64 / (sent as f64 + Self::MEMORY_PACKETS);
             self.rate = Some(r + w * (sample - r));
         }
         self.rate
@@ -242,6 +296,12 @@ impl LossEstimate {
 
     pub fn rate(&self) -> Option<f64> {
         self.rate
+    }
+
+    /// How bursty the losses are: the estimated correlation ρ of losses
+    /// within a window of packets, 0 for independent losses (never below).
+    pub fn correlation(&self) -> f64 {
+        self.correlation.max(0.0)
     }
 }
 
@@ -452,10 +512,91 @@ mod tests {
     }
 
     #[test]
+    fn beta_binomial_tail_matches_closed_forms_and_the_binomial() {
+        // Two packets, mean p, correlation ρ: P(both lost) = E[π²] = p² + ρ p (1 − p).
+        let (p, rho) = (0.1, 0.3);
+        assert!((beta_binomial_tail(2, p, rho, 1) - (p * p + rho * p * (1.0 - p))).abs() < 1e-12);
+        // One packet is lost with p whatever the correlation.
+        assert!((beta_binomial_tail(1, p, rho, 0) - p).abs() < 1e-12);
+        // No correlation is the binomial; a little is close to it; more widens the tail.
+        assert_eq!(beta_binomial_tail(130, 0.05, 0.0, 15), binomial_tail(130, 0.05, 15));
+        let (b, near, wide) = (binomial_tail(130, 0.05, 15), beta_binomial_tail(130, 0.05, 1e-6, 15), beta_binomial_tail(130, 0.05, 0.02, 15));
+        assert!((near - b).abs() < 1e-3 * b + 1e-9, "{near} vs {b}");
+        assert!(wide > 10.0 * b, "{wide} vs {b}");
+        assert_eq!(beta_binomial_tail(5, 0.3, 0.2, 5), 0.0);
+    }
+
+    /// Gilbert–Elliott losses (bursts of ~5 packets, 5 % on average) over
+    /// windows of 130 consecutive packets, as frames see them.
+    fn bursty_windows(seed: u64, windows: usize) -> Vec<u64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        // In the bad state a share 0.05 / 0.6 of the time, left after 5 packets on average.
+        let (to_good, loss_bad) = (1.0 / 5.0, 0.6);
+        let pi_bad: f64 = 0.05 / loss_bad;
+        let to_bad = pi_bad * to_good / (1.0 - pi_bad);
+        let mut bad = false;
+        (0..windows)
+            .map(|_| {
+                (0..130)
+                    .filter(|_| {
+                        bad = if bad { !rng.gen_bool(to_good) } else { rng.gen_bool(to_bad) };
+                        bad && rng.gen_bool(loss_bad)
+                    })
+                    .count() as u64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn loss_estimate_sees_bursts_and_not_independent_losses() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let feed = |losses: &[u64]| {
+            let mut e = LossEstimate::default();
+            let (mut sent, mut lost) = (0, 0);
+            for &l in losses {
+                sent += 130;
+                lost += l;
+                e.update(sent, lost);
+            }
+            e
+        };
+        let independent: Vec<u64> = (0..3000).map(|_| (0..130).filter(|_| rng.gen_bool(0.05)).count() as u64).collect();
+        let e = feed(&independent);
+        assert!((e.rate().unwrap() - 0.05).abs() < 0.02, "{:?}", e.rate());
+        assert!(e.correlation() < 0.005, "independent losses read as bursty: {}", e.correlation());
+        let bursty = bursty_windows(4, 3000);
+        let mean = bursty.iter().sum::<u64>() as f64 / (130.0 * bursty.len() as f64);
+        assert!((0.03..0.07).contains(&mean), "{mean}");
+        let e = feed(&bursty);
+        assert!(e.correlation() > 0.01, "bursts not seen: {}", e.correlation());
+    }
+
+    #[test]
+    fn recovery_sized_for_bursts_keeps_bursty_frames_whole() {
+        let p = FecParams::default();
+        let k = 113;
+        let windows = bursty_windows(5, 20_000);
+        let rate = windows.iter().sum::<u64>() as f64 / (130.0 * windows.len() as f64);
+        let mut e = LossEstimate::default();
+        let (mut sent, mut lost) = (0, 0);
+        for &l in &windows[..3000] {
+            sent += 130;
+            lost += l;
+            e.update(sent, lost);
+        }
+        let (independent, bursty) = (recovery_count(k, rate, 0.0, &p), recovery_count(k, rate, e.correlation(), &p));
+        assert!(bursty > independent, "{bursty} vs {independent}");
+        // How often a frame of k + r consecutive packets loses more than r (windows of 130 stand in for k + r).
+        let failed = |r: usize| windows[3000..].iter().filter(|&&l| l as usize > r).count() as f64 / (windows.len() - 3000) as f64;
+        assert!(failed(independent) > 0.01, "independent sizing already holds: {}", failed(independent));
+        assert!(failed(bursty) < 0.01 && failed(bursty) < failed(independent) / 5.0, "{} vs {}", failed(bursty), failed(independent));
+    }
+
+    #[test]
     fn recovery_count_meets_the_target_with_the_fewest_shards() {
         let p = FecParams::default();
         for (k, loss) in [(113usize, 0.05), (113, 0.01), (30, 0.05), (500, 0.1), (1, 0.05)] {
-            let r = recovery_count(k, loss, &p);
+            let r = recovery_count(k, loss, 0.0, &p);
             assert!(r >= p.min_recovery as usize || r == (k as f64 * 0.5).ceil() as usize, "k={k} r={r}");
             assert!(binomial_tail(k + r, loss, r) <= p.target_frame_loss || r == (k as f64 * 0.5).ceil() as usize, "k={k} loss={loss} r={r}");
             if r > p.min_recovery as usize {
@@ -463,13 +604,13 @@ mod tests {
             }
         }
         // 113 shards at 5 % loss need a dozen or more; the floor keeps a clean link cheap.
-        let r5 = recovery_count(113, 0.05, &p);
+        let r5 = recovery_count(113, 0.05, 0.0, &p);
         assert!((12..=20).contains(&r5), "{r5}");
-        assert!(recovery_count(113, 0.0, &p) <= 6);
+        assert!(recovery_count(113, 0.0, 0.0, &p) <= 6);
         // Capped at max_recovery_fraction, and hostile loss values are clamped.
-        assert_eq!(recovery_count(100, 0.45, &p), 50);
-        assert_eq!(recovery_count(100, f64::NAN, &p), 50);
-        assert_eq!(recovery_count(100, 0.05, &FecParams { max_recovery_fraction: 0.0, ..p.clone() }), 0);
+        assert_eq!(recovery_count(100, 0.45, 0.0, &p), 50);
+        assert_eq!(recovery_count(100, f64::NAN, 0.0, &p), 50);
+        assert_eq!(recovery_count(100, 0.05, 0.0, &FecParams { max_recovery_fraction: 0.0, ..p.clone() }), 0);
     }
 
     #[test]

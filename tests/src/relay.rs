@@ -218,6 +218,9 @@ impl Dir {
     }
 }
 
+/// Kernel receive buffer of each relay socket (the endpoints' default `udp_buffer_kib`).
+const RELAY_BUFFER_BYTES: usize = 4 << 20;
+
 impl Relay {
     /// Starts a relay in front of `upstream` with the same impairment both ways.
     pub async fn start(upstream: SocketAddr, imp: Impairment, seed: u64) -> std::io::Result<Relay> {
@@ -226,8 +229,15 @@ impl Relay {
 
     /// `up` applies client → server, `down` server → client.
     pub async fn start_asymmetric(upstream: SocketAddr, up: Impairment, down: Impairment, seed: u64) -> std::io::Result<Relay> {
-        let front = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
-        let back = Arc::new(UdpSocket::bind("127.0.0.1:0").await?);
+        // As large as the endpoints' own buffers: the relay emulates a radio
+        // link, and the kernel dropping bursts while its task waits for a
+        // core is no part of that link (it showed as 0.8 % extra loss).
+        let bind = || -> std::io::Result<Arc<UdpSocket>> {
+            let s = link_io::endpoint::bind_udp("127.0.0.1:0".parse().expect("loopback"), RELAY_BUFFER_BYTES)?;
+            s.set_nonblocking(true)?;
+            Ok(Arc::new(UdpSocket::from_std(s)?))
+        };
+        let (front, back) = (bind()?, bind()?);
         let local_addr = front.local_addr()?;
         let shared = Arc::new(Shared {
             up: Mutex::new(Dir::new(up, seed)),

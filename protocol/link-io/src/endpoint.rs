@@ -12,6 +12,15 @@ pub fn bind_endpoint(
     endpoint: Option<quinn::EndpointConfig>,
     buffer_bytes: usize,
 ) -> std::io::Result<quinn::Endpoint> {
+    let socket = bind_udp(addr, buffer_bytes)?;
+    quinn::Endpoint::new(endpoint.unwrap_or_default(), server, socket, std::sync::Arc::new(quinn::TokioRuntime))
+}
+
+/// Binds a UDP socket whose kernel receive buffer is raised to `buffer_bytes`,
+/// best effort (the kernel caps it at `net.core.rmem_max`, which is logged):
+/// a frame is a burst of a hundred datagrams, and the 208 KiB default drops
+/// the end of one whenever the reader is a few milliseconds late.
+pub fn bind_udp(addr: SocketAddr, buffer_bytes: usize) -> std::io::Result<std::net::UdpSocket> {
     let socket = std::net::UdpSocket::bind(addr)?;
     let sock = socket2::SockRef::from(&socket);
     let _ = sock.set_recv_buffer_size(buffer_bytes);
@@ -21,5 +30,5 @@ pub fn bind_endpoint(
         tracing::warn!(%addr, asked_kib = buffer_bytes / 1024, got_kib = got / 1024,
             "UDP receive buffer capped by the kernel (raise net.core.rmem_max): frame bursts may be dropped");
     }
-    quinn::Endpoint::new(endpoint.unwrap_or_default(), server, socket, std::sync::Arc::new(quinn::TokioRuntime))
+    Ok(socket)
 }

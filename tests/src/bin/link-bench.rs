@@ -21,8 +21,10 @@
 //! to show what the degradation buys.
 //!
 //! The floor: through the relay, the p99 of the delay it added to each packet,
-//! one way each (frames up, commands down). A capture→command p99 can come no
-//! closer than their sum; the table gives that sum and the distance to it.
+//! one way each (frames up, commands down). Capture→command crosses the link
+//! once (up: a frame is complete only when its last needed packet is through,
+//! so every frame pays about the relay's worst delay), capture→applied twice;
+//! the table gives each p99's distance to its floor (up, and up + down).
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -127,6 +129,11 @@ struct Row {
     captured: u64,
     processed: usize,
     skipped: usize,
+    /// Datagram frames the station never completed, and those FEC recovered.
+    incomplete: u64,
+    recovered: u64,
+    /// Datagrams this host's kernel dropped for a full receive buffer during the scenario.
+    kernel_drops: Option<u64>,
     fps: f64,
     dropped: u64,
     reset: u64,
@@ -216,6 +223,7 @@ async fn scenario(
             }
         }
     });
+    let drops_before = udp_receive_buffer_errors();
     let frames = (o.seconds * 30.0) as u64;
     let drive = Box::new(LogDrive::open(&dir.path().join("drive.jsonl"))?);
     let summary = run_agent(
@@ -226,6 +234,12 @@ async fn scenario(
     )
     .await?;
     let floor = relay.as_ref().map(|r| r.added_delay_ms(0.99));
+    let kernel_drops = udp_receive_buffer_errors().zip(drops_before).map(|(a, b)| a.saturating_sub(b));
+    let (incomplete, recovered) = {
+        use std::sync::atomic::Ordering::Relaxed;
+        let st = server.stats();
+        (st.frames_incomplete.load(Relaxed), st.frames_recovered.load(Relaxed))
+    };
     server.shutdown().await;
     collector.abort();
     let (recs, mut applied, skipped) = std::mem::take(&mut *records.lock().unwrap());
@@ -255,6 +269,9 @@ async fn scenario(
         captured: summary.frames_captured,
         processed: recs.len(),
         skipped,
+        incomplete,
+        recovered,
+        kernel_drops,
         fps: recs.len() as f64 / o.seconds,
         dropped: summary.frames_dropped,
         reset: summary.frames_reset,
@@ -272,6 +289,18 @@ async fn scenario(
         level: (summary.final_level, summary.max_level),
         floor,
     })
+}
+
+/// This host's count of UDP datagrams dropped for a full socket receive
+/// buffer (`RcvbufErrors` in Linux's /proc/net/snmp; None elsewhere). The
+/// relay, the agent and the station all run here, so any drop is the bench's
+/// own, not the emulated link's: it should stay 0.
+fn udp_receive_buffer_errors() -> Option<u64> {
+    let snmp = std::fs::read_to_string("/proc/net/snmp").ok()?;
+    let mut lines = snmp.lines().filter(|l| l.starts_with("Udp:"));
+    let (names, values) = (lines.next()?, lines.next()?);
+    let at = names.split_whitespace().position(|n| n == "RcvbufErrors")?;
+    values.split_whitespace().nth(at)?.parse().ok()
 }
 
 fn main() -> anyhow::Result<()> {
@@ -302,8 +331,8 @@ fn main() -> anyhow::Result<()> {
             "decode only"
         }
     );
-    println!("| scenario | frames as | congestion | captured | processed | skipped at station | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | floor: relay one-way p99 up + down ms | cmd p99 above the floor ms | capture→applied p50 / p99 ms | max age at processing start / at command ms | mean KiB/frame | level end/max |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scenario | frames as | congestion | captured | processed | skipped at station | incomplete / FEC-recovered at station | kernel UDP drops | fps | dropped | reset | capture→sent p50 / p99 ms | capture→received p50 / p99 ms | capture→cmd p50 / p99 ms | floor: relay one-way p99 up / down ms | cmd p99 above up | capture→applied p50 / p99 ms | applied p99 above up + down | max age at processing start / at command ms | mean KiB/frame | level end/max |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (name, imp, degrade) in runs {
         if o.only.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
             continue;
@@ -318,9 +347,9 @@ fn main() -> anyhow::Result<()> {
             // Loopback's floor is the machine's own (no relay): 0 added.
             let (up, down) = r.floor.unwrap_or((0.0, 0.0));
             println!(
-            "| {} | {} | {:?} | {} | {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} + {:.1} = {:.1} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.0} | {}/{} |",
-            r.name, transport, r.congestion, r.captured, r.processed, r.skipped, r.fps, r.dropped, r.reset, r.sent_p50, r.sent_p99, r.rx_p50, r.rx_p99, r.cmd_p50, r.cmd_p99,
-            up, down, up + down, r.cmd_p99 - (up + down), r.applied_p50, r.applied_p99,
+            "| {} | {} | {:?} | {} | {} | {} | {} / {} | {} | {:.1} | {} | {} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {:.1} | {:.1} / {:.1} | {:.1} | {:.1} / {:.1} | {:.0} | {}/{} |",
+            r.name, transport, r.congestion, r.captured, r.processed, r.skipped, r.incomplete, r.recovered, r.kernel_drops.map_or("–".to_string(), |d| d.to_string()), r.fps, r.dropped, r.reset, r.sent_p50, r.sent_p99, r.rx_p50, r.rx_p99, r.cmd_p50, r.cmd_p99,
+            up, down, r.cmd_p99 - up, r.applied_p50, r.applied_p99, r.applied_p99 - (up + down),
             r.max_age_at_start, r.max_age, r.mean_kib, r.level.0, r.level.1
         );
         }

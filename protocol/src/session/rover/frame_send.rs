@@ -62,8 +62,9 @@ pub struct FrameSend {
 pub enum FrameCarrier {
     /// One uni stream, reset when not acknowledged by the deadline.
     Stream,
-    /// Shards of `shard_bytes`, plus recovery shards for packet loss `loss`.
-    Datagrams { shard_bytes: usize, loss: f64, fec: FecParams },
+    /// Shards of `shard_bytes`, plus recovery shards for packet loss `loss`
+    /// of burstiness `burst` ([`LossEstimate::correlation`]).
+    Datagrams { shard_bytes: usize, loss: f64, burst: f64, fec: FecParams },
 }
 
 impl FrameCarrier {
@@ -71,20 +72,20 @@ impl FrameCarrier {
     pub fn recovery_shards(&self, frame_bytes: usize) -> usize {
         match self {
             FrameCarrier::Stream => 0,
-            FrameCarrier::Datagrams { shard_bytes, loss, fec } => frame_fec::recovery_count(frame_bytes.div_ceil(*shard_bytes), *loss, fec),
+            FrameCarrier::Datagrams { shard_bytes, loss, burst, fec } => frame_fec::recovery_count(frame_bytes.div_ceil(*shard_bytes), *loss, *burst, fec),
         }
     }
 }
 
 impl FrameCarriage {
     /// The carrier for the next frame on `path`, updating the loss estimate.
-    pub(super) fn choose(&self, path: PathInfo, loss: &mut LossEstimate) -> FrameCarrier {
+    pub(super) fn choose(&self, path: PathInfo, estimate: &mut LossEstimate) -> FrameCarrier {
         let shard_bytes = path.max_datagram_size.and_then(frame_fec::shard_bytes_for);
         match (self.transport, self.datagrams_enabled, shard_bytes) {
             (FrameTransport::Datagrams, true, Some(shard_bytes)) => {
                 // Before any measurement, the floor recovery_count applies anyway.
-                let loss = loss.update(path.sent_packets, path.lost_packets).unwrap_or(self.fec.loss_floor);
-                FrameCarrier::Datagrams { shard_bytes, loss, fec: self.fec.clone() }
+                let loss = estimate.update(path.sent_packets, path.lost_packets).unwrap_or(self.fec.loss_floor);
+                FrameCarrier::Datagrams { shard_bytes, loss, burst: estimate.correlation(), fec: self.fec.clone() }
             }
             _ => FrameCarrier::Stream,
         }
