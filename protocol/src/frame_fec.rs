@@ -67,11 +67,15 @@ pub struct FecParams {
     pub target_frame_loss: f64,
     /// Loss rate assumed before measurements and never assumed lower than.
     pub loss_floor: f64,
+    /// Size the recovery shards for how bursty the measured losses are
+    /// ([`LossEstimate::correlation`]); false assumes independent losses,
+    /// which under bursts fails far more frames than `target_frame_loss`.
+    pub plan_for_bursts: bool,
 }
 
 impl Default for FecParams {
     fn default() -> Self {
-        FecParams { min_recovery: 2, max_recovery_fraction: 0.5, target_frame_loss: 1e-3, loss_floor: 0.01 }
+        FecParams { min_recovery: 2, max_recovery_fraction: 0.5, target_frame_loss: 1e-3, loss_floor: 0.01, plan_for_bursts: true }
     }
 }
 
@@ -145,7 +149,11 @@ fn beta_binomial_tail(n: usize, p: f64, rho: f64, r: usize) -> f64 {
 /// originals` (and the code's limits).
 pub fn recovery_count(originals: usize, loss: f64, burst: f64, params: &FecParams) -> usize {
     let loss = if loss.is_finite() { loss.max(params.loss_floor).min(0.5) } else { 0.5 };
-    let burst = if burst.is_finite() { burst.clamp(0.0, MAX_CORRELATION) } else { MAX_CORRELATION };
+    let burst = match (params.plan_for_bursts, burst.is_finite()) {
+        (false, _) => 0.0,
+        (true, true) => burst.clamp(0.0, MAX_CORRELATION),
+        (true, false) => MAX_CORRELATION,
+    };
     let fails = |r: usize| beta_binomial_tail(originals + r, loss, burst, r) > params.target_frame_loss;
     let cap = ((originals as f64 * params.max_recovery_fraction as f64).ceil() as usize).min(MAX_SHARDS.saturating_sub(originals));
     let lo = (params.min_recovery as usize).min(cap);
@@ -586,6 +594,8 @@ mod tests {
         }
         let (independent, bursty) = (recovery_count(k, rate, 0.0, &p), recovery_count(k, rate, e.correlation(), &p));
         assert!(bursty > independent, "{bursty} vs {independent}");
+        let no_plan = FecParams { plan_for_bursts: false, ..p.clone() };
+        assert_eq!(recovery_count(k, rate, e.correlation(), &no_plan), independent);
         // How often a frame of k + r consecutive packets loses more than r (windows of 130 stand in for k + r).
         let failed = |r: usize| windows[3000..].iter().filter(|&&l| l as usize > r).count() as f64 / (windows.len() - 3000) as f64;
         assert!(failed(independent) > 0.01, "independent sizing already holds: {}", failed(independent));

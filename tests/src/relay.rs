@@ -229,11 +229,21 @@ impl Relay {
 
     /// `up` applies client → server, `down` server → client.
     pub async fn start_asymmetric(upstream: SocketAddr, up: Impairment, down: Impairment, seed: u64) -> std::io::Result<Relay> {
+        Self::start_with_socket_buffers(upstream, up, down, seed, Some(RELAY_BUFFER_BYTES)).await
+    }
+
+    /// [`Relay::start_asymmetric`] with the relay's own socket receive buffers
+    /// of `buffer_bytes` (None: the kernel's default, for showing what that costs).
+    pub async fn start_with_socket_buffers(upstream: SocketAddr, up: Impairment, down: Impairment, seed: u64, buffer_bytes: Option<usize>) -> std::io::Result<Relay> {
         // As large as the endpoints' own buffers: the relay emulates a radio
         // link, and the kernel dropping bursts while its task waits for a
         // core is no part of that link (it showed as 0.8 % extra loss).
         let bind = || -> std::io::Result<Arc<UdpSocket>> {
-            let s = link_io::endpoint::bind_udp("127.0.0.1:0".parse().expect("loopback"), RELAY_BUFFER_BYTES)?;
+            let addr = "127.0.0.1:0".parse().expect("loopback");
+            let s = match buffer_bytes {
+                Some(b) => link_io::endpoint::bind_udp(addr, b)?,
+                None => std::net::UdpSocket::bind(addr)?,
+            };
             s.set_nonblocking(true)?;
             Ok(Arc::new(UdpSocket::from_std(s)?))
         };

@@ -71,6 +71,12 @@ struct Opts {
     /// Append every processed frame's record (JSON lines, tagged with the scenario).
     #[arg(long)]
     dump: Option<std::path::PathBuf>,
+    /// Recovery shards sized for independent losses (the agent's `fec.plan_for_bursts = false`).
+    #[arg(long)]
+    fec_independent: bool,
+    /// The relay's own UDP receive buffers (KiB); 0 leaves the kernel's default.
+    #[arg(long, default_value_t = 4096)]
+    relay_buffer_kib: usize,
 }
 
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -187,7 +193,10 @@ async fn scenario(
     tune(&mut station.transport);
     let server = Server::start(station, factory).await?;
     let relay = match imp {
-        Some(i) => Some(Relay::start(server.local_addr(), i, 1).await?),
+        Some(i) => {
+            let buffer = (o.relay_buffer_kib > 0).then_some(o.relay_buffer_kib * 1024);
+            Some(Relay::start_with_socket_buffers(server.local_addr(), i, i, 1, buffer).await?)
+        }
         None => None,
     };
     let target = relay
@@ -195,6 +204,7 @@ async fn scenario(
         .map_or(server.local_addr(), |r| r.local_addr());
     let mut cfg = agent_config(&paired, "bench-rover", target);
     cfg.frame_transport = transport;
+    cfg.fec.plan_for_bursts = !o.fec_independent;
     tune(&mut cfg.transport);
     if !degrade {
         cfg.session.degrade.levels.truncate(1);
