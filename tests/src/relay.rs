@@ -237,7 +237,7 @@ impl Relay {
     pub async fn start_with_socket_buffers(upstream: SocketAddr, up: Impairment, down: Impairment, seed: u64, buffer_bytes: Option<usize>) -> std::io::Result<Relay> {
         // As large as the endpoints' own buffers: the relay emulates a radio
         // link, and the kernel dropping bursts while its task waits for a
-        // core is no part of that link (it showed as 0.8 % extra loss).
+        // core is no part of that link (up to 6 % extra loss in a 20 s bench run).
         let bind = || -> std::io::Result<Arc<UdpSocket>> {
             let addr = "127.0.0.1:0".parse().expect("loopback");
             let s = match buffer_bytes {
