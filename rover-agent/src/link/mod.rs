@@ -338,7 +338,8 @@ pub async fn run_agent_with(
     // the agent killed and restarted (and the unit's ExecStopPost stops the motors).
     let mut service = link_io::service::ServiceNotifier::from_env();
     service.ready(&format!("dialing {}", config.station));
-    let mut status_linked = Some(false);
+    // What the last STATUS said: connected or dialing (READY said dialing).
+    let mut status_linked = false;
     let mut drive_stall_log = link_io::LogLimiter::new(5_000_000);
     tokio::pin!(shutdown);
 
@@ -403,8 +404,8 @@ pub async fn run_agent_with(
         } else if let Some(suppressed) = drive_stall_log.allow(now) {
             tracing::error!(backend = drive_thread.backend_name(), suppressed, "drive stalled: not applying commands (systemd's watchdog, if any, will restart the agent)");
         }
-        if status_linked != Some(live.is_some()) {
-            status_linked = Some(live.is_some());
+        if status_linked != live.is_some() {
+            status_linked = live.is_some();
             service.status(&format!("{} {}", if live.is_some() { "connected to" } else { "dialing" }, config.station));
         }
         // A timer at the session's next deadline (the watchdog and the command's
