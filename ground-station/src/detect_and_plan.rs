@@ -24,19 +24,64 @@ use crate::view::{DepthThumb, FrameView, StageMs, ViewCamera, ViewMover, ViewObs
 /// not measured by the tracker (rad, about 3°).
 const EDGE_BAND_RAD: f32 = 0.05;
 
+/// A cluster with a nearer obstacle (by this much, m) beside it or in front
+/// of it, in bearing, is partly hidden, and is not measured.
+const OCCLUDER_MARGIN_M: f32 = 0.15;
+
+/// The nearest obstacle point's range (from the camera, m) in each bearing
+/// bin: what hides what behind it.
+struct NearestByBearing {
+    /// Bearing of bin 0's lower edge (rad, body frame).
+    start_rad: f32,
+    nearest_m: Vec<f32>,
+}
+
+impl NearestByBearing {
+    const BIN_RAD: f32 = 0.01;
+    /// Bins either side of a cluster that count as beside it.
+    const BESIDE_BINS: usize = 3;
+
+    fn new(points: &[[f32; 3]], mount: &Extrinsics) -> NearestByBearing {
+        let start_rad = mount.yaw_rad - std::f32::consts::PI;
+        let mut sight = NearestByBearing { start_rad, nearest_m: vec![f32::INFINITY; (2.0 * std::f32::consts::PI / Self::BIN_RAD) as usize + 1] };
+        for q in points {
+            let (dx, dy) = (q[0] - mount.x_m, q[1] - mount.y_m);
+            let i = sight.bin(dy.atan2(dx));
+            sight.nearest_m[i] = sight.nearest_m[i].min(dx.hypot(dy));
+        }
+        sight
+    }
+
+    fn bin(&self, bearing_rad: f32) -> usize {
+        let b = (bearing_rad - self.start_rad).rem_euclid(2.0 * std::f32::consts::PI);
+        ((b / Self::BIN_RAD) as usize).min(self.nearest_m.len().saturating_sub(1))
+    }
+
+    /// Whether anything nearer than `range_m` lies in bearings `lo..=hi`
+    /// (relative to the camera's axis) or just beside them.
+    fn hidden(&self, lo: f32, hi: f32, range_m: f32) -> bool {
+        let yaw = self.start_rad + std::f32::consts::PI;
+        let (a, b) = (self.bin(lo + yaw).saturating_sub(Self::BESIDE_BINS), self.bin(hi + yaw) + Self::BESIDE_BINS);
+        self.nearest_m[a.min(self.nearest_m.len())..(b + 1).min(self.nearest_m.len())].iter().any(|&r| r < range_m)
+    }
+}
+
 /// What the tracker measures of each of a detection's clusters (`det.clusters`
-/// order), in the odometry frame at `pose`: the mean of its points (robust to
-/// the flying pixels a cluster's box stretches to) and the radius round it
-/// that holds 90 % of them. None for a cluster the planner would not act on
-/// (fewer than `planner.hit_points` points in its height band above the
-/// ground), one outside the tracker's `min_radius_m..=max_radius_m` (a pole,
-/// a face seen edge-on, a wall seen in part), or one cut by the side of the
-/// image (`mount` and `intr` say where that is): its centre slides as more
-/// comes into view.
+/// order), in the odometry frame at `pose`: the body's centre (see the
+/// comment in the body; not the mean of the seen points, which moves with the
+/// view) and the radius round it that holds 90 % of them. None for a cluster
+/// the planner would not act on (fewer than `planner.hit_points` points in
+/// its height band above the ground), one outside the tracker's
+/// `min_radius_m..=max_radius_m` (a pole, a wall seen in part), one spread
+/// along the line of sight (`max_depth_spread_ratio`: flying pixels, a face
+/// seen edge-on), one cut by the side of the image (`mount` and `intr` say
+/// where that is), or one with a nearer obstacle in front of it or just beside
+/// it in bearing: what is seen of those is not where the body is.
 pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, intr: &Intrinsics, tracker: &TrackerParams, planner: &PlannerParams) -> Vec<Option<Measurement>> {
     let body = pose.frame();
     let (left, right) = ((intr.ppx / intr.fx).atan() - EDGE_BAND_RAD, -((intr.width as f32 - intr.ppx) / intr.fx).atan() + EDGE_BAND_RAD);
     let mut dist = Vec::new();
+    let sight = NearestByBearing::new(&det.obstacle_cloud, mount);
     det.clusters
         .iter()
         .map(|cluster| {
@@ -50,18 +95,63 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
             if cluster.is_empty() || in_band < planner.hit_points {
                 return None;
             }
-            if points().any(|q| {
+            let (mut b_lo, mut b_hi, mut nearest_m) = (f32::MAX, f32::MIN, f32::MAX);
+            for q in points() {
                 let b = (q[1] - mount.y_m).atan2(q[0] - mount.x_m) - mount.yaw_rad;
-                b > left || b < right
-            }) {
+                (b_lo, b_hi) = (b_lo.min(b), b_hi.max(b));
+                nearest_m = nearest_m.min((q[1] - mount.y_m).hypot(q[0] - mount.x_m));
+            }
+            if b_hi > left || b_lo < right || sight.hidden(b_lo, b_hi, nearest_m - OCCLUDER_MARGIN_M) {
                 return None;
             }
             let n = cluster.len() as f32;
             let centre = points().fold([0.0f32; 2], |a, q| [a[0] + q[0] / n, a[1] + q[1] / n]);
+            // Spread along the line of sight (u) and across it (w), round the centre.
+            let ray = [centre[0] - mount.x_m, centre[1] - mount.y_m];
+            let len = ray[0].hypot(ray[1]).max(1e-6);
+            let (du, dw) = ([ray[0] / len, ray[1] / len], [-ray[1] / len, ray[0] / len]);
+            let (mut su, mut sw) = (0.0f32, 0.0f32);
+            for q in points() {
+                let e = [q[0] - centre[0], q[1] - centre[1]];
+                su += (e[0] * du[0] + e[1] * du[1]).powi(2);
+                sw += (e[0] * dw[0] + e[1] * dw[1]).powi(2);
+            }
+            if su > tracker.max_depth_spread_ratio.powi(2) * sw {
+                return None;
+            }
+            // The centre: across the line of sight, halfway between the
+            // sides; along it, half the width behind the nearest point. Exact
+            // for a round body and for a square one at any angle, so it stays
+            // put as the view turns and the side seen changes (the mean of
+            // the points sits on the seen side and moves with it). Quantiles,
+            // not extremes, so a stray pixel does not move it.
+            let quantile = |buf: &mut Vec<f32>, q: f32| {
+                let k = ((buf.len() - 1) as f32 * q).round() as usize;
+                *buf.select_nth_unstable_by(k, f32::total_cmp).1
+            };
+            dist.clear();
+            dist.extend(points().map(|q| (q[0] - mount.x_m) * dw[0] + (q[1] - mount.y_m) * dw[1]));
+            let (w_lo, w_hi) = (quantile(&mut dist, 0.02), quantile(&mut dist, 0.98));
+            // The nearest point: the mean depth of the middle third across
+            // (averaging the depth noise out, where a round or a corner-on
+            // body comes nearest).
+            let (half_width, w_mid) = (0.5 * (w_hi - w_lo), 0.5 * (w_lo + w_hi));
+            let (mut near_sum, mut near_n) = (0.0f32, 0usize);
+            for q in points() {
+                let (qx, qy) = (q[0] - mount.x_m, q[1] - mount.y_m);
+                if (qx * dw[0] + qy * dw[1] - w_mid).abs() <= half_width / 3.0 {
+                    near_sum += qx * du[0] + qy * du[1];
+                    near_n += 1;
+                }
+            }
+            if near_n == 0 {
+                return None;
+            }
+            let (u, w) = (near_sum / near_n as f32 + half_width, w_mid);
+            let centre = [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
             dist.clear();
             dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
-            let k = ((dist.len() - 1) as f32 * 0.9) as usize;
-            let radius_m = *dist.select_nth_unstable_by(k, f32::total_cmp).1;
+            let radius_m = quantile(&mut dist, 0.9);
             (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: body.to_odom(centre), radius_m })
         })
         .collect()
@@ -582,5 +672,112 @@ mod tests {
         let mut c = DetectAndPlanConfig::default();
         c.planner.decel_mps2 = -1.0;
         assert!(DetectAndPlan::new(c).err().unwrap().key.starts_with("planner."));
+    }
+
+    /// What a depth camera at the default mount sees of 2-D outlines (circles
+    /// as `(centre, radius)`, and closed polygons), one ray every 5 mrad, at
+    /// heights 0.1–0.5 m: the nearest hit per ray, as a detection with one
+    /// cluster per outline (empty where it was not hit).
+    fn seen(circles: &[([f32; 2], f32)], polygons: &[Vec<[f32; 2]>]) -> Detection {
+        let cam = [Extrinsics::default().x_m, Extrinsics::default().y_m];
+        let mut det = Detection::default();
+        let mut clusters: Vec<Vec<u32>> = vec![Vec::new(); circles.len() + polygons.len()];
+        for k in -300..=300 {
+            let b = k as f32 * 0.005;
+            let d = [b.cos(), b.sin()];
+            let mut best: Option<(f32, usize)> = None;
+            for (i, (c, r)) in circles.iter().enumerate() {
+                let o = [cam[0] - c[0], cam[1] - c[1]];
+                let pb = o[0] * d[0] + o[1] * d[1];
+                let disc = pb * pb - (o[0] * o[0] + o[1] * o[1] - r * r);
+                let t = -pb - disc.max(0.0).sqrt();
+                if disc >= 0.0 && t > 0.0 && best.is_none_or(|(bt, _)| t < bt) {
+                    best = Some((t, i));
+                }
+            }
+            for (j, poly) in polygons.iter().enumerate() {
+                for e in 0..poly.len() {
+                    let (a, c) = (poly[e], poly[(e + 1) % poly.len()]);
+                    let (ex, ey) = (c[0] - a[0], c[1] - a[1]);
+                    let den = d[0] * ey - d[1] * ex;
+                    if den.abs() < 1e-9 {
+                        continue;
+                    }
+                    let (wx, wy) = (a[0] - cam[0], a[1] - cam[1]);
+                    let (t, s) = ((wx * ey - wy * ex) / den, (wx * d[1] - wy * d[0]) / den);
+                    if t > 0.0 && (0.0..=1.0).contains(&s) && best.is_none_or(|(bt, _)| t < bt) {
+                        best = Some((t, circles.len() + j));
+                    }
+                }
+            }
+            if let Some((t, i)) = best {
+                for h in 0..5 {
+                    clusters[i].push(det.obstacle_cloud.len() as u32);
+                    det.obstacle_cloud.push([cam[0] + t * d[0], cam[1] + t * d[1], 0.1 + 0.1 * h as f32]);
+                }
+            }
+        }
+        det.clusters = clusters;
+        det
+    }
+
+    fn measure(det: &Detection) -> Vec<Option<Measurement>> {
+        measure_with(det, &TrackerParams::default())
+    }
+
+    fn measure_with(det: &Detection, tracker: &TrackerParams) -> Vec<Option<Measurement>> {
+        let pose = Pose2D { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 };
+        cluster_measurements(det, pose, &Extrinsics::default(), &Intrinsics::d435_848x480(), tracker, &PlannerParams::default())
+    }
+
+    fn square(c: [f32; 2], half: f32, yaw_deg: f32) -> Vec<[f32; 2]> {
+        let (s, k) = yaw_deg.to_radians().sin_cos();
+        [[-half, -half], [half, -half], [half, half], [-half, half]].iter().map(|p| [c[0] + k * p[0] - s * p[1], c[1] + s * p[0] + k * p[1]]).collect()
+    }
+
+    #[test]
+    fn a_round_or_square_body_is_measured_at_its_centre_whichever_side_is_seen() {
+        // The mean of the seen points lies on the seen side, 0.2 m in front
+        // of a person-sized cylinder's centre; the measured centre does not.
+        for c in [[2.0, 0.0], [1.5, 0.8], [3.0, -1.2]] {
+            let m = measure(&seen(&[(c, 0.25)], &[]))[0].expect("measured");
+            assert!((m.xy[0] - c[0]).hypot(m.xy[1] - c[1]) < 0.03, "cylinder at {c:?}: {m:?}");
+            assert!((m.radius_m - 0.25).abs() < 0.03, "{m:?}");
+        }
+        for (c, yaw) in [([2.0, 0.0], 0.0), ([2.0, 0.0], 45.0), ([1.8, 0.6], 20.0), ([2.5, -0.8], 70.0)] {
+            let m = measure(&seen(&[], &[square(c, 0.25, yaw)]))[0].expect("measured");
+            assert!((m.xy[0] - c[0]).hypot(m.xy[1] - c[1]) < 0.06, "0.5 m square at {c:?}, {yaw}°: {m:?}");
+        }
+    }
+
+    #[test]
+    fn a_streak_along_the_line_of_sight_is_not_measured() {
+        // Mixed pixels at a depth edge: a thin sheet along the ray, 1–1.6 m out.
+        let mut det = Detection::default();
+        let b: f32 = 0.3;
+        for i in 0..30 {
+            let r = 1.0 + 0.02 * i as f32;
+            det.obstacle_cloud.push([0.1 + r * b.cos(), r * b.sin() + 0.002 * (i % 3) as f32, 0.1 + 0.01 * (i % 5) as f32]);
+        }
+        det.clusters = vec![(0..30).collect()];
+        let lenient = TrackerParams { max_depth_spread_ratio: 1e6, ..TrackerParams::default() };
+        assert_eq!(measure(&det), vec![None]);
+        assert!(measure_with(&det, &lenient)[0].is_some(), "it is the spread that rules it out");
+        // A face seen nearly edge-on, whose seen part slides along it.
+        let det = seen(&[], &[vec![[2.0, 0.43], [2.8, 0.69], [2.8, 0.72], [2.0, 0.46]]]);
+        assert_eq!(measure(&det), vec![None]);
+        assert!(measure_with(&det, &lenient)[0].is_some(), "it is the spread that rules it out");
+    }
+
+    #[test]
+    fn a_body_partly_hidden_behind_a_nearer_one_is_not_measured() {
+        // A person at 3 m half behind a box at 1 m: only the box is measured.
+        let det = seen(&[([3.0, 0.6], 0.25)], &[square([1.0, 0.0], 0.15, 0.0)]);
+        let m = measure(&det);
+        assert_eq!(det.clusters.iter().filter(|c| !c.is_empty()).count(), 2, "both seen");
+        assert!(m[0].is_none() && m[1].is_some(), "{m:?}");
+        // Beside it, with a clear gap in bearing, both are.
+        let det = seen(&[([3.0, 1.3], 0.25)], &[square([1.0, 0.0], 0.15, 0.0)]);
+        assert!(measure(&det).iter().all(Option::is_some));
     }
 }

@@ -24,10 +24,14 @@ pub struct TrackerParams {
     pub confirm_window: u32,
     /// A confirmed track unseen this long is dropped (s); a tentative one at its first miss.
     pub max_unseen_s: f32,
-    /// Speeds above this, and above `moving_sigmas` times their own
-    /// uncertainty, label a track moving (m/s).
+    /// A track is labelled moving when the straight-line fit to its last
+    /// `label_window_s` of measured positions is faster than this (m/s) and
+    /// its motion is significant at `moving_confidence` against standing
+    /// still (an F-test whose noise is the fit's own scatter, so it needs no
+    /// assumed noise level); it stays moving until that speed falls below half this.
     pub moving_speed_mps: f32,
-    pub moving_sigmas: f32,
+    pub moving_confidence: f32,
+    pub label_window_s: f32,
     /// A still track that moved within this long (s) is planned as if it may
     /// set off again the way it went.
     pub resume_within_s: f32,
@@ -37,6 +41,11 @@ pub struct TrackerParams {
     /// Nor thinner than this (m): a pole does not walk, and a face seen edge-on
     /// (a sliver whose visible part slides along the face) is no pedestrian.
     pub min_radius_m: f32,
+    /// Nor one spread along the camera's line of sight more than this times
+    /// across it: no solid body shows such a surface, but the mixed ("flying")
+    /// pixels at a depth edge do, and so does a face seen at a grazing angle,
+    /// whose visible part slides along it as the camera moves.
+    pub max_depth_spread_ratio: f32,
 }
 
 impl Default for TrackerParams {
@@ -49,10 +58,12 @@ impl Default for TrackerParams {
             confirm_window: 5,
             max_unseen_s: 2.0,
             moving_speed_mps: 0.15,
-            moving_sigmas: 2.0,
+            moving_confidence: 0.99,
+            label_window_s: 0.4,
             max_radius_m: 0.8,
             min_radius_m: 0.05,
             resume_within_s: 5.0,
+            max_depth_spread_ratio: 1.0,
         }
     }
 }
@@ -67,13 +78,17 @@ impl TrackerParams {
             ("tracker.gate_chi2", self.gate_chi2),
             ("tracker.max_unseen_s", self.max_unseen_s),
             ("tracker.moving_speed_mps", self.moving_speed_mps),
-            ("tracker.moving_sigmas", self.moving_sigmas),
+            ("tracker.label_window_s", self.label_window_s),
             ("tracker.max_radius_m", self.max_radius_m),
             ("tracker.resume_within_s", self.resume_within_s),
+            ("tracker.max_depth_spread_ratio", self.max_depth_spread_ratio),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return err(name, format!("must be > 0 and finite, got {v}"));
             }
+        }
+        if !(self.moving_confidence > 0.0 && self.moving_confidence < 1.0) {
+            return err("tracker.moving_confidence", format!("must be between 0 and 1 (exclusive), got {}", self.moving_confidence));
         }
         if !(self.min_radius_m >= 0.0 && self.min_radius_m < self.max_radius_m) {
             return err("tracker.min_radius_m", format!("must be >= 0 and below max_radius_m ({}), got {}", self.max_radius_m, self.min_radius_m));
@@ -117,6 +132,9 @@ pub struct Track {
     /// The velocity it last moved with (the fastest of its last stretch of moving), and when it stopped (see [`Track::may_resume`]).
     last_moving_velocity: Option<[f32; 2]>,
     stopped_at_s: f64,
+    /// The measured positions of the last `label_window_s` (at most
+    /// [`LABEL_WINDOW_MAX`]), oldest first: time (s) and position.
+    recent: Vec<(f64, [f32; 2])>,
     /// State `[x, y, vx, vy]` (odometry frame, m and m/s) and its covariance.
     x: Vector4<f32>,
     p: Matrix4<f32>,
@@ -138,9 +156,10 @@ impl Track {
     pub fn speed_sigma(&self) -> f32 {
         (0.5 * (self.p[(2, 2)] + self.p[(3, 3)])).max(0.0).sqrt()
     }
-    /// Moving: it became so when its speed exceeded `moving_speed_mps` and
-    /// `moving_sigmas` times its own uncertainty, and stays so until the speed drops below half that
-    /// (hysteresis, so a walker slowing down does not flicker).
+    /// Moving: see [`TrackerParams::moving_speed_mps`]. The label follows
+    /// what was measured, not the filter's velocity, whose uncertainty is
+    /// mostly the motion model's allowance for turning and stopping; an
+    /// unseen track keeps the label it had.
     pub fn is_moving(&self) -> bool {
         self.moving
     }
@@ -158,13 +177,17 @@ impl Track {
     }
 
     fn update_label(&mut self, params: &TrackerParams, time_s: f64) {
-        let v = self.x[2].hypot(self.x[3]);
         let was = self.moving;
-        self.moving = if self.moving {
-            v > 0.5 * params.moving_speed_mps
-        } else {
-            v > params.moving_speed_mps && v > params.moving_sigmas * self.speed_sigma()
-        };
+        if self.hits & 1 == 1 {
+            if let Some((speed, f)) = line_fit_motion(&self.recent) {
+                self.moving = if was {
+                    speed > 0.5 * params.moving_speed_mps
+                } else {
+                    speed > params.moving_speed_mps && f > f_critical_2(self.recent.len() * 2 - 4, params.moving_confidence)
+                };
+            }
+        }
+        let v = self.x[2].hypot(self.x[3]);
         if self.moving && self.confirmed {
             // The fastest of this stretch of moving: the filter lags a stop, so its last estimates are too slow.
             let fastest = self.last_moving_velocity.filter(|l| was && l[0].hypot(l[1]) > v);
@@ -173,6 +196,43 @@ impl Track {
             self.stopped_at_s = time_s;
         }
     }
+}
+
+/// The most measured positions a track keeps for its label.
+pub const LABEL_WINDOW_MAX: usize = 32;
+
+/// The least-squares line through timed 2-D positions: its speed (m/s) and
+/// the F statistic of its motion against standing still, F(2, 2n − 4)
+/// (what the slope explains, per degree of freedom, over the scatter round
+/// the line). None with fewer than three positions or no time between them.
+fn line_fit_motion(recent: &[(f64, [f32; 2])]) -> Option<(f32, f32)> {
+    let n = recent.len();
+    if n < 3 {
+        return None;
+    }
+    let t0 = recent[0].0;
+    let nf = n as f64;
+    let tm = recent.iter().map(|(t, _)| t - t0).sum::<f64>() / nf;
+    let pm = [0, 1].map(|a| recent.iter().map(|(_, p)| p[a] as f64).sum::<f64>() / nf);
+    let stt: f64 = recent.iter().map(|(t, _)| (t - t0 - tm).powi(2)).sum();
+    if stt <= 1e-12 {
+        return None;
+    }
+    let v = [0, 1].map(|a| recent.iter().map(|(t, p)| (t - t0 - tm) * (p[a] as f64 - pm[a])).sum::<f64>() / stt);
+    let rss: f64 = recent.iter().map(|(t, p)| (0..2).map(|a| (p[a] as f64 - pm[a] - v[a] * (t - t0 - tm)).powi(2)).sum::<f64>()).sum();
+    let explained = (v[0] * v[0] + v[1] * v[1]) * stt;
+    // A floor of 1 mm² per coordinate under the scatter: positions that sit exactly on a line
+    // (a simulator without noise) must not make a crawl significant.
+    let scatter = (rss / (2.0 * nf - 4.0)).max(1e-6);
+    Some((v[0].hypot(v[1]) as f32, ((explained / 2.0) / scatter) as f32))
+}
+
+/// The F(2, d) value exceeded with probability 1 − `confidence` (for two
+/// numerator degrees of freedom the tail is (1 + 2f/d)^(−d/2), so this is exact).
+fn f_critical_2(d: usize, confidence: f32) -> f32 {
+    let d = d.max(1) as f64;
+    let alpha = (1.0 - confidence as f64).clamp(1e-9, 1.0);
+    (d / 2.0 * (alpha.powf(-2.0 / d) - 1.0)) as f32
 }
 
 /// The tracks and the filter that keeps them.
@@ -287,6 +347,11 @@ impl Tracker {
             t.p = (Matrix4::identity() - k * h) * t.p;
             t.hits |= 1;
             t.last_seen_s = time_s;
+            t.recent.retain(|(ts, _)| time_s - ts < pr.label_window_s as f64);
+            if t.recent.len() == LABEL_WINDOW_MAX {
+                t.recent.remove(0);
+            }
+            t.recent.push((time_s, detections[di].xy));
             let window = if pr.confirm_window >= 32 { u32::MAX } else { (1u32 << pr.confirm_window) - 1 };
             if (t.hits & window).count_ones() >= pr.confirm_hits {
                 t.confirmed = true;
@@ -313,6 +378,7 @@ impl Tracker {
                 moving: false,
                 last_moving_velocity: None,
                 stopped_at_s: time_s,
+                recent: vec![(time_s, d.xy)],
                 x: Vector4::new(d.xy[0], d.xy[1], 0.0, 0.0),
                 p,
                 hits: 1,
@@ -451,9 +517,46 @@ mod tests {
     }
 
     #[test]
+    fn the_f_quantile_is_the_tabulated_one() {
+        // F(2, d) upper quantiles from the tables: (d, confidence, value).
+        for (d, c, f) in [(4, 0.95, 6.944), (10, 0.99, 7.559), (6, 0.99, 10.925), (20, 0.95, 3.493)] {
+            assert!((f_critical_2(d, c) - f).abs() < 2e-3, "F(2, {d}) at {c}: {}", f_critical_2(d, c));
+        }
+    }
+
+    #[test]
+    fn a_slow_walker_is_labelled_moving_within_five_frames_and_a_jittering_box_never() {
+        // 0.3 m/s: below what a filter whose velocity is 0.19 m/s uncertain
+        // (the motion model's allowance) could call moving at twice that.
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        let mut first_moving = None;
+        for i in 0..30 {
+            let t = i as f64 / 15.0;
+            let walker = [2.0, -0.5 + 0.3 * t as f32];
+            let m = Measurement::at([walker[0] + rng.gen_range(-0.005..0.005), walker[1] + rng.gen_range(-0.005..0.005)]);
+            tr.update(t, &[m]);
+            if tr.tracks()[0].is_moving() && first_moving.is_none() {
+                first_moving = Some(tr.tracks()[0].frames);
+            }
+        }
+        assert!(first_moving.is_some_and(|f| f <= 5), "labelled moving at frame {first_moving:?}");
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        for i in 0..150 {
+            // ±2 cm of jitter each frame, and a slow 1 cm/s creep (a centre settling as more is seen).
+            let t = i as f64 / 15.0;
+            tr.update(t, &[Measurement::at([3.0 + 0.01 * t as f32 + rng.gen_range(-0.02..0.02), 1.0 + rng.gen_range(-0.02..0.02)])]);
+            assert!(!tr.tracks()[0].is_moving(), "frame {i}: {:?}", tr.tracks()[0]);
+        }
+    }
+
+    #[test]
     fn bad_parameters_are_named() {
-        let cases: [(fn(&mut TrackerParams), &str); 3] = [
+        let cases: [(fn(&mut TrackerParams), &str); 6] = [
             (|p| p.gate_chi2 = 0.0, "tracker.gate_chi2"),
+            (|p| p.moving_confidence = 1.0, "tracker.moving_confidence"),
+            (|p| p.label_window_s = 0.0, "tracker.label_window_s"),
+            (|p| p.max_depth_spread_ratio = -1.0, "tracker.max_depth_spread_ratio"),
             (|p| p.confirm_hits = 6, "tracker.confirm_hits"),
             (|p| p.measurement_sigma_m = f32::NAN, "tracker.measurement_sigma_m"),
         ];

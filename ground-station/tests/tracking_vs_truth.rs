@@ -1,9 +1,9 @@
 //! Obstacle tracking against the simulator's truth (`ground-station eval`'s
 //! library, zone-wise ground, at 424×240 to keep CI light). The frames are
 //! deterministic (seeded noise, scripted drive), so each score is the same on
-//! every run. The bounds hold what was measured, as regression guards; the
-//! moving-obstacle issue's own targets (labels ≥ 95 %, velocity p95 ≤ 0.15 m/s)
-//! are not all met yet (README, Moving obstacles).
+//! every run. The bounds are the moving-obstacle issue's targets (labels
+//! ≥ 95 % right, velocity p95 ≤ 0.15 m/s) where this build meets them (README,
+//! Moving obstacles, has every world's scores).
 
 use ground_station::eval::{eval_world, EvalOptions, TrackingScores};
 use ground_station::pipeline::GroundMethod;
@@ -33,9 +33,21 @@ fn track(name: &str) -> TrackingScores {
 fn a_pedestrian_walking_head_on_is_tracked_moving() {
     let t = track("pedestrian_head_on");
     assert!(t.moving_labels_scored >= 40, "{t:?}");
-    assert!(t.moving_labels_correct as f64 >= 0.85 * t.moving_labels_scored as f64, "{t:?}");
-    assert!(t.velocity_error_mean_mps <= 0.1, "{t:?}");
+    assert!(t.moving_labels_correct as f64 >= 0.95 * t.moving_labels_scored as f64, "{t:?}");
+    assert!(t.velocity_error_mean_mps <= 0.1 && t.velocity_error_p95_mps <= 0.15, "{t:?}");
     assert_eq!(t.id_switches, 0, "{t:?}");
+}
+
+/// Two pedestrians crossing in opposite directions, one passing behind the
+/// other: both tracked moving, with their velocities, no id taken over and
+/// no track that is nobody (a half-hidden body is not measured).
+#[test]
+fn two_pedestrians_crossing_are_told_apart() {
+    let t = track("pedestrians_crossing");
+    assert!(t.moving_labels_scored >= 30, "{t:?}");
+    assert!(t.label_accuracy() >= 0.95, "{t:?}");
+    assert!(t.velocity_error_p95_mps <= 0.15, "{t:?}");
+    assert_eq!((t.id_switches, t.false_tracks), (0, 0), "{t:?}");
 }
 
 /// A box crossing among still boxes and poles: it is moving, they are not.
@@ -44,8 +56,8 @@ fn a_moving_box_among_still_ones_is_told_apart() {
     let t = track("moving_box_clutter");
     assert!(t.moving_labels_scored >= 40 && t.labels_scored > t.moving_labels_scored, "both kinds were scored: {t:?}");
     assert!(t.label_accuracy() >= 0.95, "{t:?}");
-    assert!(t.velocity_error_mean_mps <= 0.1, "{t:?}");
-    assert!(t.id_switches <= 1, "{t:?}");
+    assert!(t.velocity_error_mean_mps <= 0.1 && t.velocity_error_p95_mps <= 0.15, "{t:?}");
+    assert_eq!((t.id_switches, t.false_tracks), (0, 0), "{t:?}");
 }
 
 /// In a world where nothing moves, nothing is labelled moving.

@@ -175,3 +175,8 @@ fn pedestrian_overtaking_from_behind() {
 fn moving_box_beside_still_clutter() {
     check("moving_box_clutter");
 }
+
+#[test]
+fn box_that_stops_on_the_path_and_starts_again() {
+    check("stop_and_start");
+}
