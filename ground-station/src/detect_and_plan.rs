@@ -21,8 +21,16 @@ use crate::tracker::{Measurement, Tracker, TrackerParams};
 use crate::view::{DepthThumb, FrameView, StageMs, ViewCamera, ViewMover, ViewObstacle, ViewPlan, ViewPoints, ViewPose};
 
 /// Clusters with a point within this of the image's left or right side are
-/// not measured by the tracker (rad, about 3°).
+/// cut by it (rad, about 3°).
 const EDGE_BAND_RAD: f32 = 0.05;
+
+/// A cut cluster's depth is measured over its points this near its inner
+/// edge, across the line of sight (m).
+const EDGE_DEPTH_BAND_M: f32 = 0.05;
+
+/// A cut cluster's points have to lie within this many times `cut_radius_m`
+/// of the centre guessed for it.
+const CUT_FIT: f32 = 1.5;
 
 /// A cluster with a nearer obstacle (by this much, m) beside it or in front
 /// of it, in bearing, is partly hidden, and is not measured.
@@ -74,9 +82,12 @@ impl NearestByBearing {
 /// its height band above the ground), one outside the tracker's
 /// `min_radius_m..=max_radius_m` (a pole, a wall seen in part), one spread
 /// along the line of sight (`max_depth_spread_ratio`: flying pixels, a face
-/// seen edge-on), one cut by the side of the image (`mount` and `intr` say
-/// where that is), or one with a nearer obstacle in front of it or just beside
-/// it in bearing: what is seen of those is not where the body is.
+/// seen edge-on), one cut by both sides of the image, or one with a nearer
+/// obstacle in front of it or just beside it in bearing: what is seen of
+/// those is not where the body is. A cluster cut by one side (`mount` and
+/// `intr` say where the sides are) is measured from its inner edge, as a body
+/// of `cut_radius_m` ([`Measurement::cut`]), unless it is a sliver or does
+/// not fit such a body.
 pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, intr: &Intrinsics, tracker: &TrackerParams, planner: &PlannerParams) -> Vec<Option<Measurement>> {
     let body = pose.frame();
     let (left, right) = ((intr.ppx / intr.fx).atan() - EDGE_BAND_RAD, -((intr.width as f32 - intr.ppx) / intr.fx).atan() + EDGE_BAND_RAD);
@@ -101,7 +112,14 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 (b_lo, b_hi) = (b_lo.min(b), b_hi.max(b));
                 nearest_m = nearest_m.min((q[1] - mount.y_m).hypot(q[0] - mount.x_m));
             }
-            if b_hi > left || b_lo < right || sight.hidden(b_lo, b_hi, nearest_m - OCCLUDER_MARGIN_M) {
+            // Cut by the image's left side (+1) or its right (-1); by both, it is bigger than the view.
+            let cut_side = match (b_hi > left, b_lo < right) {
+                (true, true) => return None,
+                (true, false) => 1.0f32,
+                (false, true) => -1.0,
+                (false, false) => 0.0,
+            };
+            if sight.hidden(b_lo, b_hi, nearest_m - OCCLUDER_MARGIN_M) {
                 return None;
             }
             let n = cluster.len() as f32;
@@ -116,7 +134,9 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 su += (e[0] * du[0] + e[1] * du[1]).powi(2);
                 sw += (e[0] * dw[0] + e[1] * dw[1]).powi(2);
             }
-            if su > tracker.max_depth_spread_ratio.powi(2) * sw {
+            // (A cut body's seen part is narrow across by nature: it has to be
+            // `min_radius_m` wide instead, which a streak of flying pixels is not.)
+            if cut_side == 0.0 && su > tracker.max_depth_spread_ratio.powi(2) * sw {
                 return None;
             }
             // The centre: across the line of sight, halfway between the
@@ -132,6 +152,41 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
             dist.clear();
             dist.extend(points().map(|q| (q[0] - mount.x_m) * dw[0] + (q[1] - mount.y_m) * dw[1]));
             let (w_lo, w_hi) = (quantile(&mut dist, 0.02), quantile(&mut dist, 0.98));
+            if cut_side != 0.0 {
+                // Cut: its inner side is its own edge, the other the image's,
+                // which slides over the body as the view turns. So the centre
+                // is taken from the inner edge only: a `cut_radius_m` body's
+                // radius in from it, at the depth of its outline there (where
+                // a round body's outline is, its centre's depth is too). The
+                // outline's depth is the mean of the points within
+                // `EDGE_DEPTH_BAND_M` of it across, less the bias of that mean
+                // for such a body, whose surface turns away from the outline
+                // as sqrt(2 r δ) a distance δ in.
+                let r = tracker.cut_radius_m;
+                let edge = if cut_side > 0.0 { w_lo } else { w_hi };
+                let (mut edge_sum, mut edge_n) = (0.0f32, 0usize);
+                for q in points() {
+                    let (qx, qy) = (q[0] - mount.x_m, q[1] - mount.y_m);
+                    if (qx * dw[0] + qy * dw[1] - edge).abs() <= EDGE_DEPTH_BAND_M {
+                        edge_sum += qx * du[0] + qy * du[1];
+                        edge_n += 1;
+                    }
+                }
+                if edge_n == 0 {
+                    return None;
+                }
+                let band_bias = 2.0 / 3.0 * (2.0 * r * EDGE_DEPTH_BAND_M).sqrt();
+                let (u, w) = (edge_sum / edge_n as f32 + band_bias, edge + cut_side * r);
+                let centre = [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
+                dist.clear();
+                dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
+                // What is seen has to fit the guessed body (a tenth of the points
+                // may stray): a longer body, or a box whose corner is not where a
+                // round body's outline would be, is not where the guess puts it.
+                let radius_m = quantile(&mut dist, 0.9).max(r);
+                return (radius_m <= CUT_FIT * r && w_hi - w_lo >= 2.0 * tracker.min_radius_m)
+                    .then(|| Measurement { xy: body.to_odom(centre), radius_m, cut: true });
+            }
             // The nearest point: the mean depth of the middle third across
             // (averaging the depth noise out, where a round or a corner-on
             // body comes nearest).
@@ -152,7 +207,7 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
             dist.clear();
             dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
             let radius_m = quantile(&mut dist, 0.9);
-            (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: body.to_odom(centre), radius_m })
+            (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: body.to_odom(centre), radius_m, cut: false })
         })
         .collect()
 }
@@ -446,7 +501,10 @@ impl DetectAndPlan {
             }
             if rep.moving {
                 moving_ids.push(rep.track_id);
-            } else {
+            }
+            // A body cut by the image's side is planned by its prediction and by what is
+            // seen of it: its centre is a guess.
+            if !rep.moving || m.is_some_and(|m| m.cut) {
                 self.obstacle_points.extend(cluster.iter().map(|&i| det.obstacle_cloud[i as usize]));
             }
             reported.push(rep);
@@ -682,8 +740,14 @@ mod tests {
         let cam = [Extrinsics::default().x_m, Extrinsics::default().y_m];
         let mut det = Detection::default();
         let mut clusters: Vec<Vec<u32>> = vec![Vec::new(); circles.len() + polygons.len()];
+        // Only what the camera sees: its view is `measure`'s 848×480 D435's.
+        let intr = Intrinsics::d435_848x480();
+        let view = -((intr.width as f32 - intr.ppx) / intr.fx).atan()..=(intr.ppx / intr.fx).atan();
         for k in -300..=300 {
             let b = k as f32 * 0.005;
+            if !view.contains(&b) {
+                continue;
+            }
             let d = [b.cos(), b.sin()];
             let mut best: Option<(f32, usize)> = None;
             for (i, (c, r)) in circles.iter().enumerate() {
@@ -767,6 +831,29 @@ mod tests {
         let det = seen(&[], &[vec![[2.0, 0.43], [2.8, 0.69], [2.8, 0.72], [2.0, 0.46]]]);
         assert_eq!(measure(&det), vec![None]);
         assert!(measure_with(&det, &lenient)[0].is_some(), "it is the spread that rules it out");
+    }
+
+    #[test]
+    fn a_body_cut_by_the_side_of_the_image_is_measured_from_its_inner_edge() {
+        // A person-sized cylinder half out of view on the right, and one on the left:
+        // its centre is found from the edge it shows, as a `cut_radius_m` body.
+        for c in [[1.2f32, -1.0], [1.6, 1.45]] {
+            let det = seen(&[(c, 0.25)], &[]);
+            let m = measure(&det)[0].expect("measured");
+            assert!(m.cut, "{m:?}");
+            assert!((m.xy[0] - c[0]).hypot(m.xy[1] - c[1]) < 0.05, "cylinder at {c:?}: {m:?}");
+        }
+        // A thinner one is off by about the difference in radius, towards the cut: a constant the track carries.
+        let c = [1.2f32, -1.0];
+        let m = measure(&seen(&[(c, 0.15)], &[]))[0].expect("measured");
+        let off = (m.xy[0] - c[0]).hypot(m.xy[1] - c[1]);
+        assert!(m.cut && off < 0.1 + 0.05 && m.xy[1] < c[1], "{m:?}, {off} m off");
+        // A sliver at the side (less than twice `min_radius_m` across) is not measured.
+        let det = seen(&[([1.0, -1.12], 0.25)], &[]);
+        assert!(!det.clusters[0].is_empty(), "a sliver is seen");
+        assert_eq!(measure(&det), vec![None]);
+        let lenient = TrackerParams { min_radius_m: 0.01, ..TrackerParams::default() };
+        assert!(measure_with(&det, &lenient)[0].is_some_and(|m| m.cut), "it is the width that rules it out");
     }
 
     #[test]

@@ -46,6 +46,14 @@ pub struct TrackerParams {
     /// pixels at a depth edge do, and so does a face seen at a grazing angle,
     /// whose visible part slides along it as the camera moves.
     pub max_depth_spread_ratio: f32,
+    /// A body cut by the side of the image (a pedestrian coming in from the
+    /// side, too near ever to be wholly in view) is measured from its inner
+    /// side, the edge it moves with, as a body of this radius (m). The guess
+    /// is off by a constant, not by noise: the track follows the cut
+    /// measurements as it does whole ones, and when it goes from one kind to
+    /// the other it jumps to the new one (within this much more of its
+    /// prediction) and keeps its velocity.
+    pub cut_radius_m: f32,
 }
 
 impl Default for TrackerParams {
@@ -64,6 +72,7 @@ impl Default for TrackerParams {
             min_radius_m: 0.05,
             resume_within_s: 5.0,
             max_depth_spread_ratio: 1.0,
+            cut_radius_m: 0.25,
         }
     }
 }
@@ -82,6 +91,7 @@ impl TrackerParams {
             ("tracker.max_radius_m", self.max_radius_m),
             ("tracker.resume_within_s", self.resume_within_s),
             ("tracker.max_depth_spread_ratio", self.max_depth_spread_ratio),
+            ("tracker.cut_radius_m", self.cut_radius_m),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return err(name, format!("must be > 0 and finite, got {v}"));
@@ -107,14 +117,15 @@ pub struct Measurement {
     pub xy: [f32; 2],
     /// Radius of a circle round the centre that holds what was seen (m).
     pub radius_m: f32,
+    /// Cut by the side of the image: the centre is a guess from the inner
+    /// side ([`TrackerParams::cut_radius_m`]).
+    pub cut: bool,
 }
 
-
-
 impl Measurement {
-    /// A point-sized measurement at `xy`.
+    /// A point-sized measurement at `xy`, seen whole.
     pub fn at(xy: [f32; 2]) -> Measurement {
-        Measurement { xy, radius_m: 0.0 }
+        Measurement { xy, radius_m: 0.0, cut: false }
     }
 }
 
@@ -133,8 +144,12 @@ pub struct Track {
     last_moving_velocity: Option<[f32; 2]>,
     stopped_at_s: f64,
     /// The measured positions of the last `label_window_s` (at most
-    /// [`LABEL_WINDOW_MAX`]), oldest first: time (s) and position.
+    /// [`LABEL_WINDOW_MAX`]), oldest first: time (s) and position; all of
+    /// them of the kind of the last measurement (`cut` or whole), since the
+    /// two are measured differently and a switch is a jump, not motion.
     recent: Vec<(f64, [f32; 2])>,
+    /// The last measurement was of a body cut by the side of the image.
+    cut: bool,
     /// State `[x, y, vx, vy]` (odometry frame, m and m/s) and its covariance.
     x: Vector4<f32>,
     p: Matrix4<f32>,
@@ -266,12 +281,20 @@ impl Tracker {
         Matrix2::identity() * (self.params.measurement_sigma_m * self.params.measurement_sigma_m)
     }
 
+    /// What a measurement may be off a track's prediction by, besides the
+    /// track's own uncertainty: the noise, and `cut_radius_m` more each way
+    /// where it is of the other kind than the track's last (cut or whole).
+    fn gate_noise(&self, t: &Track, m: &Measurement) -> Matrix2<f32> {
+        let jump = if t.cut != m.cut { self.params.cut_radius_m * self.params.cut_radius_m } else { 0.0 };
+        self.noise() + Matrix2::identity() * jump
+    }
+
     /// Every (track, detection) pair inside the gate, by Mahalanobis distance, nearest first.
     fn gated_pairs(&self, detections: &[Measurement]) -> Vec<(f32, usize, usize)> {
         let mut pairs: Vec<(f32, usize, usize)> = Vec::new();
         for (ti, t) in self.tracks.iter().enumerate() {
             for (di, d) in detections.iter().enumerate() {
-                let s = t.p.fixed_view::<2, 2>(0, 0) + self.noise();
+                let s = t.p.fixed_view::<2, 2>(0, 0) + self.gate_noise(t, d);
                 let Some(si) = s.try_inverse() else { continue };
                 let y = Vector2::new(d.xy[0] - t.x[0], d.xy[1] - t.x[1]);
                 let m = (y.transpose() * si * y)[0];
@@ -334,24 +357,37 @@ impl Tracker {
             det_used[di] = true;
             let r = self.noise();
             let t = &mut self.tracks[ti];
+            let d = &detections[di];
             self.assigned[di] = t.id;
-            t.radius_m = t.radius_m.max(detections[di].radius_m);
-            let s = t.p.fixed_view::<2, 2>(0, 0) + r;
-            let Some(si) = s.try_inverse() else { continue };
-            let k = t.p.fixed_view::<4, 2>(0, 0) * si;
-            let y = Vector2::new(detections[di].xy[0] - t.x[0], detections[di].xy[1] - t.x[1]);
-            t.x += k * y;
-            let mut h = nalgebra::Matrix2x4::zeros();
-            h[(0, 0)] = 1.0;
-            h[(1, 1)] = 1.0;
-            t.p = (Matrix4::identity() - k * h) * t.p;
+            t.radius_m = t.radius_m.max(d.radius_m);
+            if t.cut != d.cut || (t.cut && time_s - t.last_seen_s > pr.label_window_s as f64) {
+                // Measured the other way now (whole after cut, or cut after whole): the
+                // centre's guess changed, the body did not move. Jump to the new
+                // measurement, keep the velocity.
+                t.x[0] = d.xy[0];
+                t.x[1] = d.xy[1];
+                t.p.fixed_view_mut::<2, 4>(0, 0).fill(0.0);
+                t.p.fixed_view_mut::<4, 2>(0, 0).fill(0.0);
+                t.p.fixed_view_mut::<2, 2>(0, 0).copy_from(&r);
+            } else {
+                let s = t.p.fixed_view::<2, 2>(0, 0) + r;
+                let Some(si) = s.try_inverse() else { continue };
+                let k = t.p.fixed_view::<4, 2>(0, 0) * si;
+                let y = Vector2::new(d.xy[0] - t.x[0], d.xy[1] - t.x[1]);
+                t.x += k * y;
+                let mut h = nalgebra::Matrix2x4::zeros();
+                h[(0, 0)] = 1.0;
+                h[(1, 1)] = 1.0;
+                t.p = (Matrix4::identity() - k * h) * t.p;
+            }
             t.hits |= 1;
             t.last_seen_s = time_s;
-            t.recent.retain(|(ts, _)| time_s - ts < pr.label_window_s as f64);
+            t.recent.retain(|(ts, _)| time_s - ts < pr.label_window_s as f64 && t.cut == d.cut);
+            t.cut = d.cut;
             if t.recent.len() == LABEL_WINDOW_MAX {
                 t.recent.remove(0);
             }
-            t.recent.push((time_s, detections[di].xy));
+            t.recent.push((time_s, d.xy));
             let window = if pr.confirm_window >= 32 { u32::MAX } else { (1u32 << pr.confirm_window) - 1 };
             if (t.hits & window).count_ones() >= pr.confirm_hits {
                 t.confirmed = true;
@@ -379,6 +415,7 @@ impl Tracker {
                 last_moving_velocity: None,
                 stopped_at_s: time_s,
                 recent: vec![(time_s, d.xy)],
+                cut: d.cut,
                 x: Vector4::new(d.xy[0], d.xy[1], 0.0, 0.0),
                 p,
                 hits: 1,
@@ -431,7 +468,7 @@ mod tests {
     fn ids_per_detection_and_a_label_that_follows_stop_and_start() {
         let mut tr = Tracker::new(TrackerParams::default()).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let first = tr.update(0.0, &[Measurement { xy: [2.0, 0.0], radius_m: 0.2 }, Measurement::at([5.0, 5.0])]).to_vec();
+        let first = tr.update(0.0, &[Measurement { xy: [2.0, 0.0], radius_m: 0.2, cut: false }, Measurement::at([5.0, 5.0])]).to_vec();
         assert_eq!(first, vec![1, 2]);
         // Moves at 0.5 m/s for 2 s, stands for 2 s, moves again.
         let mut y = 0.0f32;
@@ -442,7 +479,7 @@ mod tests {
             if !(2.0..4.0).contains(&t) {
                 y += 0.5 / 15.0;
             }
-            let ids = tr.update(t as f64, &[Measurement { xy: noisy(&mut rng, [2.0, y]).xy, radius_m: 0.3 }]).to_vec();
+            let ids = tr.update(t as f64, &[Measurement { xy: noisy(&mut rng, [2.0, y]).xy, radius_m: 0.3, cut: false }]).to_vec();
             assert_eq!(ids, vec![1], "frame {i}: the same track all along");
             labels.push((t, tr.tracks()[0].is_moving()));
             if i == 55 {
@@ -517,6 +554,32 @@ mod tests {
     }
 
     #[test]
+    fn a_walker_measured_cut_then_whole_keeps_its_track_speed_and_label() {
+        // Coming in from the side: measured cut (its centre guessed 0.1 m off,
+        // towards the cut), then whole. The switch is a jump in the measured
+        // centre, not motion.
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        for i in 0..40 {
+            let t = i as f64 / 15.0;
+            let truth = [2.0, -1.5 + 0.5 * t as f32];
+            let cut = i < 20;
+            let off = if cut { -0.1 } else { 0.0 };
+            let xy = [truth[0] + rng.gen_range(-0.01..0.01), truth[1] + off + rng.gen_range(-0.01..0.01)];
+            let ids = tr.update(t, &[Measurement { xy, radius_m: 0.25, cut }]).to_vec();
+            assert_eq!(ids, vec![1], "frame {i}: one track throughout");
+            let track = &tr.tracks()[0];
+            if i >= 8 {
+                let v = track.velocity();
+                assert!(v[0].abs() < 0.1 && (v[1] - 0.5).abs() < 0.1, "frame {i}: velocity {v:?}");
+                assert!(track.is_moving(), "frame {i}: {track:?}");
+            }
+        }
+        let p = tr.tracks()[0].position();
+        assert!((p[1] - (-1.5 + 0.5 * 39.0 / 15.0)).abs() < 0.05, "on the whole measurements now: {p:?}");
+    }
+
+    #[test]
     fn the_f_quantile_is_the_tabulated_one() {
         // F(2, d) upper quantiles from the tables: (d, confidence, value).
         for (d, c, f) in [(4, 0.95, 6.944), (10, 0.99, 7.559), (6, 0.99, 10.925), (20, 0.95, 3.493)] {
@@ -552,11 +615,12 @@ mod tests {
 
     #[test]
     fn bad_parameters_are_named() {
-        let cases: [(fn(&mut TrackerParams), &str); 6] = [
+        let cases: [(fn(&mut TrackerParams), &str); 7] = [
             (|p| p.gate_chi2 = 0.0, "tracker.gate_chi2"),
             (|p| p.moving_confidence = 1.0, "tracker.moving_confidence"),
             (|p| p.label_window_s = 0.0, "tracker.label_window_s"),
             (|p| p.max_depth_spread_ratio = -1.0, "tracker.max_depth_spread_ratio"),
+            (|p| p.cut_radius_m = f32::INFINITY, "tracker.cut_radius_m"),
             (|p| p.confirm_hits = 6, "tracker.confirm_hits"),
             (|p| p.measurement_sigma_m = f32::NAN, "tracker.measurement_sigma_m"),
         ];

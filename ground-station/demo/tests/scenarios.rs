@@ -167,6 +167,12 @@ fn pedestrian_walking_head_on() {
 }
 
 #[test]
+fn two_pedestrians_crossing_the_way() {
+    // The near one comes in from the side too close ever to be wholly in view: tracked from its inner edge.
+    check("pedestrians_crossing");
+}
+
+#[test]
 fn pedestrian_overtaking_from_behind() {
     check("overtaking");
 }
