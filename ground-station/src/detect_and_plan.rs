@@ -32,6 +32,10 @@ const EDGE_DEPTH_BAND_M: f32 = 0.05;
 /// of the centre guessed for it.
 const CUT_FIT: f32 = 1.5;
 
+/// A cluster is measured as a box when it fits the L-shape's rectangle with
+/// less than this share of its mean squared misfit to a round body.
+const BOX_FIT_MARGIN: f32 = 0.5;
+
 /// A cluster with a nearer obstacle (by this much, m) beside it or in front
 /// of it, in bearing, is partly hidden, and is not measured.
 const OCCLUDER_MARGIN_M: f32 = 0.15;
@@ -91,7 +95,7 @@ impl NearestByBearing {
 pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, intr: &Intrinsics, tracker: &TrackerParams, planner: &PlannerParams) -> Vec<Option<Measurement>> {
     let body = pose.frame();
     let (left, right) = ((intr.ppx / intr.fx).atan() - EDGE_BAND_RAD, -((intr.width as f32 - intr.ppx) / intr.fx).atan() + EDGE_BAND_RAD);
-    let mut dist = Vec::new();
+    let (mut dist, mut flat) = (Vec::new(), Vec::new());
     let sight = NearestByBearing::new(&det.obstacle_cloud, mount);
     det.clusters
         .iter()
@@ -203,7 +207,21 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 return None;
             }
             let (u, w) = (near_sum / near_n as f32 + half_width, w_mid);
-            let centre = [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
+            let round = [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
+            // A box is not where a round body with its outline would be: seen
+            // off the line of sight, its centre lies behind its near face
+            // along the face's normal. The rectangle gives the centre where
+            // the points fit it clearly better than the circle (by
+            // `BOX_FIT_MARGIN`: under depth noise a round body's arc fits a
+            // rectangle nearly as well, and a centre that flips between the
+            // two would jump).
+            flat.clear();
+            flat.extend(points().map(|q| [q[0], q[1]]));
+            let round_residual = flat.iter().map(|q| ((q[0] - round[0]).hypot(q[1] - round[1]) - half_width).powi(2)).sum::<f32>() / flat.len() as f32;
+            let centre = match crate::l_shape::fit(&flat, [mount.x_m, mount.y_m]) {
+                Some(r) if r.residual_m2 < BOX_FIT_MARGIN * round_residual => r.centre,
+                _ => round,
+            };
             dist.clear();
             dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
             let radius_m = quantile(&mut dist, 0.9);
@@ -808,9 +826,11 @@ mod tests {
             assert!((m.xy[0] - c[0]).hypot(m.xy[1] - c[1]) < 0.03, "cylinder at {c:?}: {m:?}");
             assert!((m.radius_m - 0.25).abs() < 0.03, "{m:?}");
         }
-        for (c, yaw) in [([2.0, 0.0], 0.0), ([2.0, 0.0], 45.0), ([1.8, 0.6], 20.0), ([2.5, -0.8], 70.0)] {
+        // A box seen from near and off the line of sight too, where its centre lies behind
+        // its near face along the face's normal, not along the line of sight (L-shape fit).
+        for (c, yaw) in [([2.0, 0.0], 0.0), ([2.0, 0.0], 45.0), ([1.8, 0.6], 20.0), ([2.5, -0.8], 70.0), ([1.0, 0.2], 0.0), ([1.0, -0.3], 30.0), ([2.6, 0.3], 0.0)] {
             let m = measure(&seen(&[], &[square(c, 0.25, yaw)]))[0].expect("measured");
-            assert!((m.xy[0] - c[0]).hypot(m.xy[1] - c[1]) < 0.06, "0.5 m square at {c:?}, {yaw}°: {m:?}");
+            assert!((m.xy[0] - c[0]).hypot(m.xy[1] - c[1]) < 0.03, "0.5 m square at {c:?}, {yaw}°: {m:?}");
         }
     }
 

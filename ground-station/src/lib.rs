@@ -4,6 +4,7 @@ pub mod config;
 pub mod dashboard;
 pub mod detect_and_plan;
 pub mod foxglove_bridge;
+pub mod l_shape;
 pub mod eval;
 pub mod link;
 pub mod live;

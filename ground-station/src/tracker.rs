@@ -308,9 +308,10 @@ impl Tracker {
     }
 
     /// Takes one frame's obstacles (odometry frame) measured at `time_s`, and
-    /// returns, per detection, the id of the track it updated or began. A
-    /// frame older than the last is ignored (no ids). A repeat of the last
-    /// frame's time changes nothing but the assignment.
+    /// returns, per detection, the id of the track it updated or began (0 for
+    /// none: a piece of a tracked body that no track took). A frame older
+    /// than the last is ignored (no ids). A repeat of the last frame's time
+    /// changes nothing but the assignment.
     pub fn update(&mut self, time_s: f64, detections: &[Measurement]) -> &[u64] {
         self.assigned.clear();
         let dt = match self.time_s {
@@ -400,7 +401,12 @@ impl Tracker {
         // Tentative tracks go at their first miss; confirmed ones after max_unseen_s.
         self.tracks.retain(|t| t.hits & 1 == 1 || (t.confirmed && time_s - t.last_seen_s <= pr.max_unseen_s as f64));
         // New tentative tracks: position measured, velocity unknown (a walker's pace as 1 σ).
+        // Not from a detection inside a tracked body, or one begun this frame (a piece of
+        // it the clustering split off): two bodies do not overlap.
         for (di, d) in detections.iter().enumerate().filter(|(i, _)| !det_used[*i]) {
+            if self.tracks.iter().any(|t| (d.xy[0] - t.x[0]).hypot(d.xy[1] - t.x[1]) < t.radius_m.max(d.radius_m)) {
+                continue;
+            }
             self.assigned[di] = self.next_id;
             let mut p = Matrix4::zeros();
             p[(0, 0)] = pr.measurement_sigma_m * pr.measurement_sigma_m;
@@ -577,6 +583,25 @@ mod tests {
         }
         let p = tr.tracks()[0].position();
         assert!((p[1] - (-1.5 + 0.5 * 39.0 / 15.0)).abs() < 0.05, "on the whole measurements now: {p:?}");
+    }
+
+    #[test]
+    fn pieces_of_one_body_begin_one_track() {
+        // A far body the clustering splits in two, from its first frame on: the second
+        // piece lies inside the first's body and begins no track of its own.
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        for i in 0..10 {
+            let y = 2.0 - 0.05 * i as f32;
+            let ids = tr.update(i as f64 / 15.0, &[Measurement { xy: [4.1, y], radius_m: 0.2, cut: false }, Measurement { xy: [4.13, y + 0.02], radius_m: 0.15, cut: false }]).to_vec();
+            let mut sorted = ids.clone();
+            sorted.sort();
+            assert_eq!(sorted, vec![0, 1], "frame {i}: one piece takes the track, the other none: {ids:?}");
+        }
+        assert_eq!(tr.tracks().len(), 1, "{:?}", tr.tracks());
+        // Two bodies side by side are two tracks.
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        let ids = tr.update(0.0, &[Measurement { xy: [4.1, 2.0], radius_m: 0.2, cut: false }, Measurement { xy: [4.1, 2.5], radius_m: 0.2, cut: false }]).to_vec();
+        assert_eq!(ids, vec![1, 2]);
     }
 
     #[test]
