@@ -143,12 +143,13 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
             if cut_side == 0.0 && su > tracker.max_depth_spread_ratio.powi(2) * sw {
                 return None;
             }
-            // The centre: across the line of sight, halfway between the
-            // sides; along it, half the width behind the nearest point. Exact
-            // for a round body and for a square one at any angle, so it stays
-            // put as the view turns and the side seen changes (the mean of
-            // the points sits on the seen side and moves with it). Quantiles,
-            // not extremes, so a stray pixel does not move it.
+            // The centre of a round body: across the line of sight, halfway
+            // between the sides; along it, half the width behind the nearest
+            // point. Exact for a round body (and for a square one straight
+            // ahead), so it stays put as the view turns and the side seen
+            // changes (the mean of the points sits on the seen side and moves
+            // with it). Quantiles, not extremes, so a stray pixel does not
+            // move it. A box is fitted below.
             let quantile = |buf: &mut Vec<f32>, q: f32| {
                 let k = ((buf.len() - 1) as f32 * q).round() as usize;
                 *buf.select_nth_unstable_by(k, f32::total_cmp).1
@@ -188,7 +189,7 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 // may stray): a longer body, or a box whose corner is not where a
                 // round body's outline would be, is not where the guess puts it.
                 let radius_m = quantile(&mut dist, 0.9).max(r);
-                return (radius_m <= CUT_FIT * r && w_hi - w_lo >= 2.0 * tracker.min_radius_m)
+                return (radius_m <= (CUT_FIT * r).min(tracker.max_radius_m) && w_hi - w_lo >= 2.0 * tracker.min_radius_m)
                     .then(|| Measurement { xy: body.to_odom(centre), radius_m, cut: true });
             }
             // The nearest point: the mean depth of the middle third across
