@@ -154,6 +154,26 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 let k = ((buf.len() - 1) as f32 * q).round() as usize;
                 *buf.select_nth_unstable_by(k, f32::total_cmp).1
             };
+            // The point `u` along the line of sight and `w` across it, from the camera.
+            let at = |u: f32, w: f32| [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
+            // The mean depth of the points within `band` of `w` across; None without any.
+            let mean_depth_within = |w: f32, band: f32| {
+                let (mut sum, mut n) = (0.0f32, 0usize);
+                for q in points() {
+                    let (qx, qy) = (q[0] - mount.x_m, q[1] - mount.y_m);
+                    if (qx * dw[0] + qy * dw[1] - w).abs() <= band {
+                        sum += qx * du[0] + qy * du[1];
+                        n += 1;
+                    }
+                }
+                (n > 0).then(|| sum / n as f32)
+            };
+            // The radius round `centre` that holds 90 % of the points.
+            let radius_round = |dist: &mut Vec<f32>, centre: [f32; 2]| {
+                dist.clear();
+                dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
+                quantile(dist, 0.9)
+            };
             dist.clear();
             dist.extend(points().map(|q| (q[0] - mount.x_m) * dw[0] + (q[1] - mount.y_m) * dw[1]));
             let (w_lo, w_hi) = (quantile(&mut dist, 0.02), quantile(&mut dist, 0.98));
@@ -169,26 +189,12 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 // as sqrt(2 r δ) a distance δ in.
                 let r = tracker.cut_radius_m;
                 let edge = if cut_side > 0.0 { w_lo } else { w_hi };
-                let (mut edge_sum, mut edge_n) = (0.0f32, 0usize);
-                for q in points() {
-                    let (qx, qy) = (q[0] - mount.x_m, q[1] - mount.y_m);
-                    if (qx * dw[0] + qy * dw[1] - edge).abs() <= EDGE_DEPTH_BAND_M {
-                        edge_sum += qx * du[0] + qy * du[1];
-                        edge_n += 1;
-                    }
-                }
-                if edge_n == 0 {
-                    return None;
-                }
                 let band_bias = 2.0 / 3.0 * (2.0 * r * EDGE_DEPTH_BAND_M).sqrt();
-                let (u, w) = (edge_sum / edge_n as f32 + band_bias, edge + cut_side * r);
-                let centre = [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
-                dist.clear();
-                dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
+                let centre = at(mean_depth_within(edge, EDGE_DEPTH_BAND_M)? + band_bias, edge + cut_side * r);
                 // What is seen has to fit the guessed body (a tenth of the points
                 // may stray): a longer body, or a box whose corner is not where a
                 // round body's outline would be, is not where the guess puts it.
-                let radius_m = quantile(&mut dist, 0.9).max(r);
+                let radius_m = radius_round(&mut dist, centre).max(r);
                 return (radius_m <= (CUT_FIT * r).min(tracker.max_radius_m) && w_hi - w_lo >= 2.0 * tracker.min_radius_m)
                     .then(|| Measurement { xy: body.to_odom(centre), radius_m, cut: true });
             }
@@ -196,19 +202,7 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
             // (averaging the depth noise out, where a round or a corner-on
             // body comes nearest).
             let (half_width, w_mid) = (0.5 * (w_hi - w_lo), 0.5 * (w_lo + w_hi));
-            let (mut near_sum, mut near_n) = (0.0f32, 0usize);
-            for q in points() {
-                let (qx, qy) = (q[0] - mount.x_m, q[1] - mount.y_m);
-                if (qx * dw[0] + qy * dw[1] - w_mid).abs() <= half_width / 3.0 {
-                    near_sum += qx * du[0] + qy * du[1];
-                    near_n += 1;
-                }
-            }
-            if near_n == 0 {
-                return None;
-            }
-            let (u, w) = (near_sum / near_n as f32 + half_width, w_mid);
-            let round = [mount.x_m + u * du[0] + w * dw[0], mount.y_m + u * du[1] + w * dw[1]];
+            let round = at(mean_depth_within(w_mid, half_width / 3.0)? + half_width, w_mid);
             // A box is not where a round body with its outline would be: seen
             // off the line of sight, its centre lies behind its near face
             // along the face's normal. The rectangle gives the centre where
@@ -223,9 +217,7 @@ pub fn cluster_measurements(det: &Detection, pose: Pose2D, mount: &Extrinsics, i
                 Some(r) if r.residual_m2 < BOX_FIT_MARGIN * round_residual => r.centre,
                 _ => round,
             };
-            dist.clear();
-            dist.extend(points().map(|q| (q[0] - centre[0]).hypot(q[1] - centre[1])));
-            let radius_m = quantile(&mut dist, 0.9);
+            let radius_m = radius_round(&mut dist, centre);
             (radius_m >= tracker.min_radius_m && radius_m <= tracker.max_radius_m).then(|| Measurement { xy: body.to_odom(centre), radius_m, cut: false })
         })
         .collect()

@@ -31,23 +31,28 @@ const FINE_RAD: f32 = 0.5 * std::f32::consts::PI / 180.0;
 /// along it is not seen.
 const GRAZING_RAD: f32 = 0.05;
 
+/// `p` in the axes of a rectangle whose orientation has sine `s` and cosine `c`.
+fn to_axes(p: [f32; 2], s: f32, c: f32) -> [f32; 2] {
+    [c * p[0] + s * p[1], -s * p[0] + c * p[1]]
+}
+
+/// How far `q` (in the rectangle's axes) lies from the nearest edge of `lo..hi`.
+fn edge_distance(q: [f32; 2], lo: [f32; 2], hi: [f32; 2]) -> f32 {
+    (0..2).map(|k| (q[k] - lo[k]).min(hi[k] - q[k])).fold(f32::MAX, f32::min)
+}
+
 /// Extents of the points along the axes at `yaw` and the closeness score.
 fn bounds(points: &[[f32; 2]], yaw: f32) -> ([f32; 2], [f32; 2], f32) {
     let (s, c) = yaw.sin_cos();
     let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
     for p in points {
-        let q = [c * p[0] + s * p[1], -s * p[0] + c * p[1]];
+        let q = to_axes(*p, s, c);
         for k in 0..2 {
             lo[k] = lo[k].min(q[k]);
             hi[k] = hi[k].max(q[k]);
         }
     }
-    let mut score = 0.0f32;
-    for p in points {
-        let q = [c * p[0] + s * p[1], -s * p[0] + c * p[1]];
-        let d = (0..2).map(|k| (q[k] - lo[k]).min(hi[k] - q[k])).fold(f32::MAX, f32::min);
-        score += 1.0 / d.max(ON_EDGE_M);
-    }
+    let score = points.iter().map(|p| 1.0 / edge_distance(to_axes(*p, s, c), lo, hi).max(ON_EDGE_M)).sum();
     (lo, hi, score)
 }
 
@@ -67,15 +72,8 @@ pub fn fit(points: &[[f32; 2]], camera: [f32; 2]) -> Option<Rectangle> {
     let yaw = best_of(&mut (-steps..=steps).map(|i| coarse + i as f32 * FINE_RAD))?;
     let (mut lo, mut hi, _) = bounds(points, yaw);
     let (s, c) = yaw.sin_cos();
-    let residual_m2 = points
-        .iter()
-        .map(|p| {
-            let q = [c * p[0] + s * p[1], -s * p[0] + c * p[1]];
-            (0..2).map(|k| (q[k] - lo[k]).min(hi[k] - q[k])).fold(f32::MAX, f32::min).powi(2)
-        })
-        .sum::<f32>()
-        / points.len() as f32;
-    let cam = [c * camera[0] + s * camera[1], -s * camera[0] + c * camera[1]];
+    let residual_m2 = points.iter().map(|p| edge_distance(to_axes(*p, s, c), lo, hi).powi(2)).sum::<f32>() / points.len() as f32;
+    let cam = to_axes(camera, s, c);
     let extent = [hi[0] - lo[0], hi[1] - lo[1]];
     // The length along axis k is seen on the face that runs along it, the one
     // on the camera's side across it (none when the camera is level with the body).
