@@ -1,5 +1,6 @@
 //! Multi-object tracking of obstacles in the odometry frame: one
-//! constant-velocity Kalman filter per track, association by Mahalanobis
+//! constant-velocity Kalman filter per track, restarted at a step in velocity
+//! (a stop, a start, a turn: [`manoeuvre`]), association by Mahalanobis
 //! distance inside a χ² gate (nearest pairs first), and k-of-n confirmation,
 //! so a one-frame ghost never becomes a track.
 //!
@@ -8,6 +9,8 @@
 
 use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
 use serde::{Deserialize, Serialize};
+
+pub mod manoeuvre;
 
 /// Parameters of [`Tracker`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -54,6 +57,11 @@ pub struct TrackerParams {
     /// the other it jumps to the new one (within this much more of its
     /// prediction) and keeps its velocity.
     pub cut_radius_m: f32,
+    /// A step in a track's velocity (a stop, a start, a turn) that the
+    /// positions measured since its last one show at this confidence restarts
+    /// its filter there ([`manoeuvre::detect`]): the constant-velocity model
+    /// would follow it only 5 or 6 frames late.
+    pub manoeuvre_confidence: f32,
 }
 
 impl Default for TrackerParams {
@@ -73,6 +81,7 @@ impl Default for TrackerParams {
             resume_within_s: 5.0,
             max_depth_spread_ratio: 1.0,
             cut_radius_m: 0.25,
+            manoeuvre_confidence: 0.999,
         }
     }
 }
@@ -97,8 +106,10 @@ impl TrackerParams {
                 return err(name, format!("must be > 0 and finite, got {v}"));
             }
         }
-        if !(self.moving_confidence > 0.0 && self.moving_confidence < 1.0) {
-            return err("tracker.moving_confidence", format!("must be between 0 and 1 (exclusive), got {}", self.moving_confidence));
+        for (name, v) in [("tracker.moving_confidence", self.moving_confidence), ("tracker.manoeuvre_confidence", self.manoeuvre_confidence)] {
+            if !(v > 0.0 && v < 1.0) {
+                return err(name, format!("must be between 0 and 1 (exclusive), got {v}"));
+            }
         }
         if !(self.min_radius_m >= 0.0 && self.min_radius_m < self.max_radius_m) {
             return err("tracker.min_radius_m", format!("must be >= 0 and below max_radius_m ({}), got {}", self.max_radius_m, self.min_radius_m));
@@ -148,6 +159,9 @@ pub struct Track {
     /// them of the kind of the last measurement (`cut` or whole), since the
     /// two are measured differently and a switch is a jump, not motion.
     recent: Vec<(f64, [f32; 2])>,
+    /// The measured positions since the last step in velocity (at most
+    /// [`SEGMENT_MAX`]), of the kind of the last measurement, for [`manoeuvre::detect`].
+    segment: Vec<(f64, [f32; 2])>,
     /// The last measurement was of a body cut by the side of the image.
     cut: bool,
     /// State `[x, y, vx, vy]` (odometry frame, m and m/s) and its covariance.
@@ -191,6 +205,15 @@ impl Track {
         self.last_moving_velocity.filter(|_| !self.moving && now_s - self.stopped_at_s <= within_s as f64)
     }
 
+    /// The segment with this measurement added (the oldest dropped at [`SEGMENT_MAX`]).
+    fn segment_with(&mut self, time_s: f64, xy: [f32; 2]) -> &[(f64, [f32; 2])] {
+        if self.segment.len() == SEGMENT_MAX {
+            self.segment.remove(0);
+        }
+        self.segment.push((time_s, xy));
+        &self.segment
+    }
+
     fn update_label(&mut self, params: &TrackerParams, time_s: f64) {
         let was = self.moving;
         if self.hits & 1 == 1 {
@@ -215,6 +238,8 @@ impl Track {
 
 /// The most measured positions a track keeps for its label.
 pub const LABEL_WINDOW_MAX: usize = 32;
+/// The most measured positions tested for a step in velocity (2 s at 15 fps).
+pub const SEGMENT_MAX: usize = 32;
 
 /// The least-squares line through timed 2-D positions: its speed (m/s) and
 /// the F statistic of its motion against standing still, F(2, 2n − 4)
@@ -370,6 +395,23 @@ impl Tracker {
                 t.p.fixed_view_mut::<2, 4>(0, 0).fill(0.0);
                 t.p.fixed_view_mut::<4, 2>(0, 0).fill(0.0);
                 t.p.fixed_view_mut::<2, 2>(0, 0).copy_from(&r);
+                t.segment.clear();
+                t.segment.push((time_s, d.xy));
+            } else if let Some(c) = manoeuvre::detect(t.segment_with(time_s, d.xy), pr.manoeuvre_confidence)
+                .filter(|c| c.contradicts([t.x[2], t.x[3]], pr.gate_chi2))
+            {
+                // A step the filter has not followed. In velocity: the filter restarts
+                // at the step, as if it had begun there knowing nothing of the velocity,
+                // with what was measured since. In the measured position: it takes the
+                // fit with the jump, and the positions before it are moved by the jump.
+                let var = r[(0, 0)] as f64;
+                let [pp, pv, vv] = c.unit_covariance.map(|u| (u * var) as f32);
+                t.x = Vector4::new(c.position[0], c.position[1], c.velocity[0], c.velocity[1]);
+                t.p = Matrix4::new(pp, 0.0, pv, 0.0, 0.0, pp, 0.0, pv, pv, 0.0, vv, 0.0, 0.0, pv, 0.0, vv);
+                match c.step {
+                    manoeuvre::Step::Velocity => drop(t.segment.drain(..c.knot)),
+                    manoeuvre::Step::Position => t.segment[..c.knot].iter_mut().for_each(|(_, p)| *p = [p[0] + c.jump[0], p[1] + c.jump[1]]),
+                }
             } else {
                 let s = t.p.fixed_view::<2, 2>(0, 0) + r;
                 let Some(si) = s.try_inverse() else { continue };
@@ -421,6 +463,7 @@ impl Tracker {
                 last_moving_velocity: None,
                 stopped_at_s: time_s,
                 recent: vec![(time_s, d.xy)],
+                segment: vec![(time_s, d.xy)],
                 cut: d.cut,
                 x: Vector4::new(d.xy[0], d.xy[1], 0.0, 0.0),
                 p,
@@ -506,6 +549,36 @@ mod tests {
         let last = 89.0f32 / 15.0;
         let again = tr.update(last as f64, &[Measurement::at(before[0].position()), Measurement::at([9.0, 9.0])]).to_vec();
         assert_eq!((again, tr.tracks()), (vec![1, 0], &before[..]), "the same instant again changes nothing");
+    }
+
+    #[test]
+    fn a_stop_a_start_and_a_turn_are_followed_within_three_frames() {
+        // 0.5 m/s along y, still from frame 30, off along x from frame 50, turning back
+        // along y from frame 75; ±1 cm of noise. The constant-velocity filter alone is
+        // 0.2 m/s or more off until 5 or 6 frames after each.
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+        let velocity = |i: u32| match i {
+            0..30 => [0.0, 0.5],
+            30..50 => [0.0, 0.0],
+            50..75 => [0.5, 0.0],
+            _ => [0.0, -0.5],
+        };
+        let mut p = [2.0f32, -1.0];
+        for i in 0..100u32 {
+            if i > 0 {
+                let v = velocity(i - 1);
+                p = [p[0] + v[0] / 15.0, p[1] + v[1] / 15.0];
+            }
+            let m = Measurement::at([p[0] + rng.gen_range(-0.01..0.01), p[1] + rng.gen_range(-0.01..0.01)]);
+            assert_eq!(tr.update(i as f64 / 15.0, &[m]), &[1], "frame {i}: one track throughout");
+            let steps_ago = [30, 50, 75].iter().filter(|&&s| i >= s).map(|s| i - s).min();
+            if i >= 10 && steps_ago.is_none_or(|a| a >= 3) {
+                let (v, truth) = (tr.tracks()[0].velocity(), velocity(i));
+                let err = (v[0] - truth[0]).hypot(v[1] - truth[1]);
+                assert!(err < 0.15, "frame {i}: velocity {v:?}, truth {truth:?}");
+            }
+        }
     }
 
     #[test]
@@ -640,7 +713,8 @@ mod tests {
 
     #[test]
     fn bad_parameters_are_named() {
-        let cases: [(fn(&mut TrackerParams), &str); 7] = [
+        let cases: [(fn(&mut TrackerParams), &str); 8] = [
+            (|p| p.manoeuvre_confidence = 0.0, "tracker.manoeuvre_confidence"),
             (|p| p.gate_chi2 = 0.0, "tracker.gate_chi2"),
             (|p| p.moving_confidence = 1.0, "tracker.moving_confidence"),
             (|p| p.label_window_s = 0.0, "tracker.label_window_s"),

@@ -10,7 +10,11 @@ use ground_station::pipeline::GroundMethod;
 use rover_sim::world::World;
 
 fn track(name: &str) -> TrackingScores {
-    let opts = EvalOptions { width: 424, height: 240, max_frames: 90, methods: vec![GroundMethod::Zones], ..EvalOptions::default() };
+    track_frames(name, 90)
+}
+
+fn track_frames(name: &str, frames: usize) -> TrackingScores {
+    let opts = EvalOptions { width: 424, height: 240, max_frames: frames, methods: vec![GroundMethod::Zones], ..EvalOptions::default() };
     let s = eval_world(&World::bundled(name).unwrap(), &opts, None, &mut || {}).unwrap();
     let t = s[0].tracking.clone();
     eprintln!(
@@ -58,6 +62,21 @@ fn a_moving_box_among_still_ones_is_told_apart() {
     assert!(t.label_accuracy() >= 0.95, "{t:?}");
     assert!(t.velocity_error_mean_mps <= 0.1 && t.velocity_error_p95_mps <= 0.15, "{t:?}");
     assert_eq!((t.id_switches, t.false_tracks), (0, 0), "{t:?}");
+}
+
+/// A box that stops on the rover's path and sets off again, and a pedestrian
+/// who overtakes the rover and turns ahead of it: the steps in velocity are
+/// followed within a few frames (the filter restarts at them), not 5 or 6
+/// frames late.
+#[test]
+fn stops_starts_and_turns_are_followed() {
+    for name in ["stop_and_start", "overtaking"] {
+        let t = track_frames(name, 150);
+        assert!(t.moving_labels_scored >= 60, "{name}: {t:?}");
+        assert!(t.label_accuracy() >= 0.95, "{name}: {t:?}");
+        assert!(t.velocity_error_p95_mps <= 0.15, "{name}: {t:?}");
+        assert_eq!((t.id_switches, t.false_tracks), (0, 0), "{name}: {t:?}");
+    }
 }
 
 /// In a world where nothing moves, nothing is labelled moving.
