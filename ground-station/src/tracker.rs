@@ -403,9 +403,15 @@ impl Tracker {
                 // A step the filter has not followed. In velocity: the filter restarts
                 // at the step, as if it had begun there knowing nothing of the velocity,
                 // with what was measured since. In the measured position: it takes the
-                // fit with the jump, and the positions before it are moved by the jump.
+                // fit with the jump, and the positions before it are moved by the jump;
+                // its velocity is no surer than it was (were the step one of velocity
+                // taken for a jump, the fit's slope would mix the two velocities).
                 let var = r[(0, 0)] as f64;
                 let [pp, pv, vv] = c.unit_covariance.map(|u| (u * var) as f32);
+                let vv = match c.step {
+                    manoeuvre::Step::Velocity => vv,
+                    manoeuvre::Step::Position => vv.max(t.p[(2, 2)]).max(t.p[(3, 3)]),
+                };
                 t.x = Vector4::new(c.position[0], c.position[1], c.velocity[0], c.velocity[1]);
                 t.p = Matrix4::new(pp, 0.0, pv, 0.0, 0.0, pp, 0.0, pv, pv, 0.0, vv, 0.0, 0.0, pv, 0.0, vv);
                 match c.step {
@@ -579,6 +585,31 @@ mod tests {
                 assert!(err < 0.15, "frame {i}: velocity {v:?}, truth {truth:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_walker_on_a_curve_is_followed_as_closely_as_a_steady_one() {
+        // 0.6 m/s round a circle of 0.8 m, ±1 cm of noise, 20 walks: a turning
+        // velocity is no step (the filter is not restarted on it), and the
+        // plain filter's lag keeps its error under 0.15 m/s.
+        let mut errors = Vec::new();
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut tr = Tracker::new(TrackerParams::default()).unwrap();
+            let (r, w) = (0.8f32, 0.6 / 0.8);
+            for i in 0..150 {
+                let t = i as f32 / 15.0;
+                let (s, c) = (w * t).sin_cos();
+                tr.update(t as f64, &[Measurement::at([3.0 + r * c + rng.gen_range(-0.01..0.01), r * s + rng.gen_range(-0.01..0.01)])]);
+                if i >= 15 {
+                    let v = tr.tracks()[0].velocity();
+                    errors.push((v[0] + r * w * s).hypot(v[1] - r * w * c));
+                }
+            }
+        }
+        errors.sort_by(f32::total_cmp);
+        let p95 = errors[errors.len() * 95 / 100];
+        assert!(p95 < 0.15, "velocity error p95 {p95}");
     }
 
     #[test]

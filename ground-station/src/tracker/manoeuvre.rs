@@ -16,7 +16,8 @@
 //! A step in the measured position (the centre's estimate moving as the
 //! view of a body changes) is told apart from a step in velocity: a line with
 //! a jump in it competes with the broken line, and where it fits best the
-//! step is one of position, the velocity staying.
+//! step is one of position, the velocity staying. A parabola competes too: a
+//! walker on a curve, whose velocity turns steadily, makes no step.
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -112,14 +113,16 @@ struct KnotFit {
 }
 
 /// The knot (with at least `after` positions after it) where a line with a
-/// bend or a jump fits best, if it fits significantly better than one
-/// straight line.
+/// bend or a jump fits best, if it fits better than a parabola (a constant
+/// acceleration: a walker on a curve is no step) and significantly better
+/// than one straight line.
 fn significant_knot(pts: &[(f64, [f64; 2])], after: usize, confidence: f32) -> Option<KnotFit> {
     let n = pts.len();
     if n < 6 || n < after + 2 {
         return None;
     }
     let rss_line = line_rss(pts)?;
+    let rss_curve = parabola_rss(pts);
     // A jump's knot is the first position after it, a bend's the last before:
     // as many positions after either.
     let bends = (1..n - after).map(|k| (Step::Velocity, k));
@@ -129,6 +132,9 @@ fn significant_knot(pts: &[(f64, [f64; 2])], after: usize, confidence: f32) -> O
         .chain(jumps)
         .filter_map(|(step, k)| knotted_line(pts, k, step).map(|(rss, m, beta)| (rss, step, k, m, beta)))
         .min_by(|a, b| a.0.total_cmp(&b.0))?;
+    if rss_curve.is_some_and(|c| c <= rss) {
+        return None;
+    }
     let dof = 2 * n - 6;
     // A floor of 1 mm² per coordinate under the scatter, as in the label's
     // test: positions exactly on two lines (a simulator without noise) must
@@ -156,6 +162,14 @@ fn line_rss(pts: &[(f64, [f64; 2])]) -> Option<f64> {
     Some(rss)
 }
 
+/// The residual sum of squares (both axes) of the least-squares parabola in
+/// time (a constant acceleration: a walker on a curve).
+fn parabola_rss(pts: &[(f64, [f64; 2])]) -> Option<f64> {
+    let tm = pts.iter().map(|(t, _)| t).sum::<f64>() / pts.len() as f64;
+    let row = |t: f64| Vector3::new(1.0, t - tm, (t - tm) * (t - tm));
+    least_squares(pts, row).map(|(rss, _, _)| rss)
+}
+
 /// The least-squares line with a knot at position `knot`'s time: its
 /// residual sum of squares (both axes), the inverse of its normal matrix (the
 /// same for both axes) and its parameters an axis. Those are, for a step in
@@ -164,10 +178,16 @@ fn line_rss(pts: &[(f64, [f64; 2])]) -> Option<f64> {
 /// before the jump, the slope and the jump.
 fn knotted_line(pts: &[(f64, [f64; 2])], knot: usize, step: Step) -> Option<(f64, Matrix3<f64>, [Vector3<f64>; 2])> {
     let tk = pts[knot].0;
-    let row = |t: f64| match step {
+    least_squares(pts, |t| match step {
         Step::Velocity => Vector3::new(1.0, (t - tk).min(0.0), (t - tk).max(0.0)),
         Step::Position => Vector3::new(1.0, t - tk, if t >= tk { 1.0 } else { 0.0 }),
-    };
+    })
+}
+
+/// The least-squares fit, both axes, of a model with three parameters an
+/// axis whose regressors at time t are `row(t)`: its residual sum of squares,
+/// the inverse of its normal matrix and its parameters an axis.
+fn least_squares(pts: &[(f64, [f64; 2])], row: impl Fn(f64) -> Vector3<f64>) -> Option<(f64, Matrix3<f64>, [Vector3<f64>; 2])> {
     let mut g = Matrix3::zeros();
     let mut b = [Vector3::zeros(); 2];
     for (t, p) in pts {
@@ -236,6 +256,20 @@ mod tests {
             }
         }
         assert!(false_changes <= 4, "{false_changes} false changes in 1600 walks");
+    }
+
+    #[test]
+    fn a_walker_on_a_curve_makes_no_step() {
+        // 0.8 m/s round a circle of 1.5 m: the velocity turns a radian in the 2 s tested.
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let (r, w) = (1.5f64, 0.8 / 1.5);
+        let pts: Vec<(f64, [f32; 2])> = (0..32)
+            .map(|i| {
+                let t = i as f64 / 15.0;
+                (t, [(r * (w * t).cos()) as f32 + rng.gen_range(-0.005..0.005), (r * (w * t).sin()) as f32 + rng.gen_range(-0.005..0.005)])
+            })
+            .collect();
+        assert_eq!(detect(&pts, 0.999), None);
     }
 
     #[test]
