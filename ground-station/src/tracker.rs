@@ -160,7 +160,8 @@ pub struct Track {
     /// two are measured differently and a switch is a jump, not motion.
     recent: Vec<(f64, [f32; 2])>,
     /// The measured positions since the last step in velocity (at most
-    /// [`SEGMENT_MAX`]), of the kind of the last measurement, for [`manoeuvre::detect`].
+    /// [`SEGMENT_MAX`]; those before a step in the measured position moved by
+    /// its jump), of the kind of the last measurement, for [`manoeuvre::detect`].
     segment: Vec<(f64, [f32; 2])>,
     /// The last measurement was of a body cut by the side of the image.
     cut: bool,
@@ -560,8 +561,8 @@ mod tests {
     #[test]
     fn a_stop_a_start_and_a_turn_are_followed_within_three_frames() {
         // 0.5 m/s along y, still from frame 30, off along x from frame 50, turning back
-        // along y from frame 75; ±1 cm of noise. The constant-velocity filter alone is
-        // 0.2 m/s or more off until 5 or 6 frames after each.
+        // along y from frame 75; ±1 cm of noise. The constant-velocity filter alone
+        // is still more than 0.15 m/s off 3 frames after them.
         let mut rng = ChaCha8Rng::seed_from_u64(17);
         let mut tr = Tracker::new(TrackerParams::default()).unwrap();
         let velocity = |i: u32| match i {
@@ -588,7 +589,7 @@ mod tests {
     }
 
     #[test]
-    fn a_walker_on_a_curve_is_followed_as_closely_as_a_steady_one() {
+    fn a_walker_on_a_curve_is_followed_within_the_velocity_target() {
         // 0.6 m/s round a circle of 0.8 m, ±1 cm of noise, 20 walks: a turning
         // velocity is no step (the filter is not restarted on it), and the
         // plain filter's lag keeps its error under 0.15 m/s.
