@@ -242,11 +242,10 @@ pub const LABEL_WINDOW_MAX: usize = 32;
 /// The most measured positions tested for a step in velocity (2 s at 15 fps).
 pub const SEGMENT_MAX: usize = 32;
 
-/// The least-squares line through timed 2-D positions: its speed (m/s) and
-/// the F statistic of its motion against standing still, F(2, 2n − 4)
-/// (what the slope explains, per degree of freedom, over the scatter round
-/// the line). None with fewer than three positions or no time between them.
-fn line_fit_motion(recent: &[(f64, [f32; 2])]) -> Option<(f32, f32)> {
+/// The least-squares straight line through timed 2-D positions: its velocity
+/// (m/s), its residual sum of squares (both axes, m²) and Σ(t − t̄)² (s²).
+/// None with fewer than three positions or no time between them.
+fn line_fit(recent: &[(f64, [f32; 2])]) -> Option<([f64; 2], f64, f64)> {
     let n = recent.len();
     if n < 3 {
         return None;
@@ -261,10 +260,19 @@ fn line_fit_motion(recent: &[(f64, [f32; 2])]) -> Option<(f32, f32)> {
     }
     let v = [0, 1].map(|a| recent.iter().map(|(t, p)| (t - t0 - tm) * (p[a] as f64 - pm[a])).sum::<f64>() / stt);
     let rss: f64 = recent.iter().map(|(t, p)| (0..2).map(|a| (p[a] as f64 - pm[a] - v[a] * (t - t0 - tm)).powi(2)).sum::<f64>()).sum();
+    Some((v, rss, stt))
+}
+
+/// The least-squares line through timed 2-D positions ([`line_fit`]): its
+/// speed (m/s) and the F statistic of its motion against standing still,
+/// F(2, 2n − 4) (what the slope explains, per degree of freedom, over the
+/// scatter round the line).
+fn line_fit_motion(recent: &[(f64, [f32; 2])]) -> Option<(f32, f32)> {
+    let (v, rss, stt) = line_fit(recent)?;
     let explained = (v[0] * v[0] + v[1] * v[1]) * stt;
     // A floor of 1 mm² per coordinate under the scatter: positions that sit exactly on a line
     // (a simulator without noise) must not make a crawl significant.
-    let scatter = (rss / (2.0 * nf - 4.0)).max(1e-6);
+    let scatter = (rss / (2.0 * recent.len() as f64 - 4.0)).max(1e-6);
     Some((v[0].hypot(v[1]) as f32, ((explained / 2.0) / scatter) as f32))
 }
 

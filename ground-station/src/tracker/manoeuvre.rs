@@ -80,9 +80,10 @@ pub fn detect(positions: &[(f64, [f32; 2])], confidence: f32) -> Option<Change> 
     // Relative to the last position, for precision.
     let (t_last, p_last) = positions[n - 1];
     let pts: Vec<(f64, [f64; 2])> = positions.iter().map(|(t, p)| (t - t_last, [(p[0] - p_last[0]) as f64, (p[1] - p_last[1]) as f64])).collect();
+    let line_rss = |k: usize| super::line_fit(&positions[..k]).map(|(_, rss, _)| rss);
     // Without the last position, one position after the knot cannot tell a bend from a jump.
-    significant_knot(&pts[..n - 1], 1, confidence)?;
-    let fit = significant_knot(&pts, 2, confidence)?;
+    significant_knot(&pts[..n - 1], line_rss(n - 1)?, 1, confidence)?;
+    let fit = significant_knot(&pts, line_rss(n)?, 2, confidence)?;
     // At the last position's time, `tau` after the knot, the position is
     // c·β and the velocity e·β (see [`knotted_line`] for the parameters).
     let tau = -pts[fit.knot].0;
@@ -115,13 +116,12 @@ struct KnotFit {
 /// The knot (with at least `after` positions after it) where a line with a
 /// bend or a jump fits best, if it fits better than a parabola (a constant
 /// acceleration: a walker on a curve is no step) and significantly better
-/// than one straight line.
-fn significant_knot(pts: &[(f64, [f64; 2])], after: usize, confidence: f32) -> Option<KnotFit> {
+/// than one straight line (whose residual sum of squares is `rss_line`).
+fn significant_knot(pts: &[(f64, [f64; 2])], rss_line: f64, after: usize, confidence: f32) -> Option<KnotFit> {
     let n = pts.len();
     if n < 6 || n < after + 2 {
         return None;
     }
-    let rss_line = line_rss(pts)?;
     let rss_curve = parabola_rss(pts);
     // A jump's knot is the first position after it, a bend's the last before:
     // as many positions after either.
@@ -143,23 +143,6 @@ fn significant_knot(pts: &[(f64, [f64; 2])], after: usize, confidence: f32) -> O
     let f = ((rss_line - rss).max(0.0) / 2.0) / scatter_m2;
     let alpha = (1.0 - confidence as f64) / tried as f64;
     (f > super::f_critical_2(dof, (1.0 - alpha) as f32) as f64).then_some(KnotFit { step, knot, m, beta, scatter_m2 })
-}
-
-/// The residual sum of squares (both axes) of the least-squares straight line.
-fn line_rss(pts: &[(f64, [f64; 2])]) -> Option<f64> {
-    let n = pts.len() as f64;
-    let tm = pts.iter().map(|(t, _)| t).sum::<f64>() / n;
-    let stt: f64 = pts.iter().map(|(t, _)| (t - tm).powi(2)).sum();
-    if stt <= 1e-12 {
-        return None;
-    }
-    let mut rss = 0.0;
-    for a in 0..2 {
-        let pm = pts.iter().map(|(_, p)| p[a]).sum::<f64>() / n;
-        let v = pts.iter().map(|(t, p)| (t - tm) * (p[a] - pm)).sum::<f64>() / stt;
-        rss += pts.iter().map(|(t, p)| (p[a] - pm - v * (t - tm)).powi(2)).sum::<f64>();
-    }
-    Some(rss)
 }
 
 /// The residual sum of squares (both axes) of the least-squares parabola in
