@@ -4,7 +4,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::pass_through::{finite, keep, pass_through, Axis, Bounds, PassThroughParams};
+#[cfg(target_arch = "x86_64")]
+mod runs_avx2;
+
+use super::pass_through::{keep, pass_through, Bounds, PassThroughParams};
 use super::PipelineError;
 
 /// Parameters of [`voxel_grid`].
@@ -51,27 +54,42 @@ pub struct VoxelScratch {
 /// Open-addressing map from a voxel's packed absolute cell to a dense id, with per-voxel sums.
 #[derive(Debug, Default)]
 struct VoxelTable {
-    /// (packed cell, id) per slot; EMPTY cell = free.
-    slots: Vec<(u64, u32)>,
+    /// (packed cell, id, epoch) per slot; a slot of an older epoch is free,
+    /// so clearing the table is one increment, not a write per voxel.
+    slots: Vec<(u64, u32, u32)>,
+    epoch: u32,
     cell: Vec<u64>,
-    /// The slot of each voxel, so clearing touches only used slots.
-    slot: Vec<u32>,
     /// x, y, z sums and the point count.
     acc: Vec<([f32; 3], u32)>,
+    /// The branch-free loop's buffers.
+    #[cfg(target_arch = "x86_64")]
+    runs: runs_avx2::RunScratch,
+}
+
+/// The points the accumulation keeps: finite, with `p[axis]` in `[lo, hi]`
+/// (the pass-through test; the voxel grid alone keeps every finite point).
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    axis: usize,
+    lo: f32,
+    hi: f32,
+}
+
+impl Window {
+    const FINITE: Window = Window { axis: 0, lo: f32::NEG_INFINITY, hi: f32::INFINITY };
 }
 
 const EMPTY: u64 = u64::MAX;
 
 impl VoxelTable {
     fn clear(&mut self) {
-        if self.slots.len() < 1 << 12 {
-            self.slots = vec![(EMPTY, 0); 1 << 12];
-        } else {
-            for &s in &self.slot {
-                self.slots[s as usize] = (EMPTY, 0);
-            }
+        self.epoch = self.epoch.wrapping_add(1);
+        if self.slots.len() < 1 << 12 || self.epoch == 0 {
+            let len = self.slots.len().max(1 << 12);
+            self.slots.clear();
+            self.slots.resize(len, (EMPTY, 0, 0));
+            self.epoch = 1;
         }
-        self.slot.clear();
         self.cell.clear();
         self.acc.clear();
     }
@@ -81,24 +99,33 @@ impl VoxelTable {
         (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize & mask
     }
 
+    /// Hints the CPU to fetch `key`'s first slot (the lookup that follows then
+    /// finds it in cache; a voxel's first lookup otherwise misses it).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn prefetch(&self, key: u64) {
+        let s = Self::slot_of(key, self.slots.len() - 1);
+        // SAFETY: a prefetch has no effect on memory; `s` is within `slots`.
+        unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(self.slots.as_ptr().add(s) as *const i8) };
+    }
+
     /// The id of `key`'s voxel, created (with zero sums) if new.
     #[inline]
     fn id(&mut self, key: u64) -> usize {
         let mask = self.slots.len() - 1;
         let mut s = Self::slot_of(key, mask);
         loop {
-            let (k, id) = self.slots[s];
+            let (k, id, epoch) = self.slots[s];
+            if epoch != self.epoch {
+                break;
+            }
             if k == key {
                 return id as usize;
-            }
-            if k == EMPTY {
-                break;
             }
             s = (s + 1) & mask;
         }
         let id = self.cell.len();
-        self.slots[s] = (key, id as u32);
-        self.slot.push(s as u32);
+        self.slots[s] = (key, id as u32, self.epoch);
         self.cell.push(key);
         self.acc.push(([0.0; 3], 0));
         if self.cell.len() * 2 > self.slots.len() {
@@ -109,14 +136,15 @@ impl VoxelTable {
 
     fn grow(&mut self) {
         let cap = self.slots.len() * 2;
-        self.slots = vec![(EMPTY, 0); cap];
+        self.slots.clear();
+        self.slots.resize(cap, (EMPTY, 0, 0));
+        self.epoch = 1;
         for (id, &key) in self.cell.iter().enumerate() {
             let mut s = Self::slot_of(key, cap - 1);
-            while self.slots[s].0 != EMPTY {
+            while self.slots[s].2 == self.epoch {
                 s = (s + 1) & (cap - 1);
             }
-            self.slots[s] = (key, id as u32);
-            self.slot[id] = s as u32;
+            self.slots[s] = (key, id as u32, self.epoch);
         }
     }
 }
@@ -149,7 +177,7 @@ pub fn voxel_grid(
 ) -> Result<(), PipelineError> {
     params.validate()?;
     out.clear();
-    if let Some((_, b)) = accumulate_parallel(points, finite, params, scratch) {
+    if let Some((_, b)) = accumulate_parallel(points, Window::FINITE, params, scratch) {
         if let Some(b) = b {
             emit_in_pcl_order(b, params, scratch, out);
         }
@@ -181,14 +209,8 @@ pub(crate) fn pass_through_voxel_grid_validated(
     out: &mut Vec<[f32; 3]>,
 ) -> Result<usize, PipelineError> {
     out.clear();
-    let (lo, hi) = (pass.min, pass.max);
-    // One loop per axis, so the axis is a constant inside it.
-    let acc = match pass.axis {
-        Axis::X => accumulate_parallel(points, |p| keep(p, 0, lo, hi), params, scratch),
-        Axis::Y => accumulate_parallel(points, |p| keep(p, 1, lo, hi), params, scratch),
-        Axis::Z => accumulate_parallel(points, |p| keep(p, 2, lo, hi), params, scratch),
-    };
-    if let Some((n, b)) = acc {
+    let window = Window { axis: pass.axis.index(), lo: pass.min, hi: pass.max };
+    if let Some((n, b)) = accumulate_parallel(points, window, params, scratch) {
         if let Some(b) = b {
             emit_in_pcl_order(b, params, scratch, out);
         }
@@ -210,16 +232,16 @@ pub(crate) fn pass_through_voxel_grid_validated(
 /// thread, the two halves of a large cloud in parallel, merged.
 fn accumulate_parallel(
     points: &[[f32; 3]],
-    take: impl Fn(&[f32; 3]) -> bool + Sync,
+    window: Window,
     params: &VoxelGridParams,
     s: &mut VoxelScratch,
 ) -> Option<(usize, Option<CellBounds>)> {
     if rayon::current_num_threads() < 2 || points.len() < 1 << 16 {
-        return accumulate_cells(points, &take, params, &mut s.table);
+        return accumulate_cells(points, window, params, &mut s.table);
     }
     let (a, b) = points.split_at(points.len() / 2);
     let (t1, t2) = (&mut s.table, &mut s.table2);
-    let (r1, r2) = rayon::join(|| accumulate_cells(a, &take, params, t1), || accumulate_cells(b, &take, params, t2));
+    let (r1, r2) = rayon::join(|| accumulate_cells(a, window, params, t1), || accumulate_cells(b, window, params, t2));
     let ((n1, b1), (n2, b2)) = (r1?, r2?);
     for (&key, &(sum, count)) in s.table2.cell.iter().zip(&s.table2.acc) {
         let id = s.table.id(key);
@@ -234,32 +256,36 @@ fn accumulate_parallel(
     Some((n1 + n2, bounds))
 }
 
-/// [`accumulate_cells_body`], compiled for AVX2 when the CPU has it (the
-/// rover's board may not: no build-wide target-cpu). Same results either way:
-/// Rust never contracts multiply-adds on its own.
+/// The voxels of the points `window` keeps: on CPUs with AVX2 by the
+/// branch-free loop of [`runs_avx2`], otherwise (the rover's board may have
+/// no AVX2: no build-wide target-cpu) by [`accumulate_cells_body`]. Same
+/// results either way, bit for bit.
 fn accumulate_cells(
     points: &[[f32; 3]],
-    take: impl Fn(&[f32; 3]) -> bool,
+    window: Window,
     params: &VoxelGridParams,
     t: &mut VoxelTable,
 ) -> Option<(usize, Option<CellBounds>)> {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (and so SSE4.1 and POPCNT), checked just above.
-        return unsafe { accumulate_cells_avx2(points, take, params, t) };
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt") && points.len() <= u32::MAX as usize {
+        // SAFETY: the CPU supports AVX2 (and so SSE4.1) and POPCNT, checked just above.
+        return unsafe { runs_avx2::accumulate_cells(points, window, params, t) };
     }
-    accumulate_cells_body(points, take, params, t)
+    accumulate_cells_portable(points, window, params, t)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,sse4.1,popcnt")]
-unsafe fn accumulate_cells_avx2(
+/// [`accumulate_cells_body`] with the window's axis a constant inside the loop.
+fn accumulate_cells_portable(
     points: &[[f32; 3]],
-    take: impl Fn(&[f32; 3]) -> bool,
+    w: Window,
     params: &VoxelGridParams,
     t: &mut VoxelTable,
 ) -> Option<(usize, Option<CellBounds>)> {
-    accumulate_cells_body(points, take, params, t)
+    match w.axis {
+        0 => accumulate_cells_body(points, |p| keep(p, 0, w.lo, w.hi), params, t),
+        1 => accumulate_cells_body(points, |p| keep(p, 1, w.lo, w.hi), params, t),
+        _ => accumulate_cells_body(points, |p| keep(p, 2, w.lo, w.hi), params, t),
+    }
 }
 
 /// Sums the points accepted by `take` per voxel, keyed by absolute cell.
@@ -325,6 +351,13 @@ fn accumulate_cells_body(
     if cur.2 > 0 {
         flush(&mut t.acc[cur.0], cur.1, cur.2);
     }
+    finish_cells(t, n, out_of_range)
+}
+
+/// The accumulation's result from its table: `None` when a cell was out of
+/// range or too many points were kept, else the count and the occupied cells' bounds.
+fn finish_cells(t: &VoxelTable, n: usize, out_of_range: bool) -> Option<(usize, Option<CellBounds>)> {
+    const M: u64 = (1 << 21) - 1;
     if out_of_range || n > u32::MAX as usize {
         return None;
     }
@@ -517,6 +550,7 @@ pub(crate) fn radix_sort_bits(v: &mut Vec<u64>, tmp: &mut Vec<u64>, lo: u32, bit
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::pass_through::Axis;
 
     #[test]
     fn radix_matches_std_sort() {
@@ -601,21 +635,44 @@ mod tests {
         assert_eq!(fva, fvb);
     }
 
-    /// The non-AVX2 build of the hot loop (what a rover board without AVX2 runs) agrees bit for bit.
+    /// The portable loop (what a rover board without AVX2 runs) and the
+    /// dispatched one (the branch-free AVX2 loop here) agree bit for bit: with
+    /// and without a pass-through window on each axis, holes, lengths that are
+    /// not a multiple of the block or the chunk, a voxel run across chunks, and
+    /// an out-of-range point.
     #[test]
     fn portable_and_dispatched_loops_agree() {
-        let pts: Vec<[f32; 3]> = (0..50_000).map(|i| {
+        let pts: Vec<[f32; 3]> = (0..50_003).map(|i| {
             let (u, v) = ((i % 250) as f32, (i / 250) as f32);
-            if i % 11 == 0 { [f32::NAN; 3] } else { [u * 0.004 - 0.5, v * 0.004 - 0.4, 1.0 + 0.2 * (u * 0.03).cos()] }
+            if i % 11 == 0 || (i / 7) % 13 == 0 { [f32::NAN; 3] } else { [u * 0.004 - 0.5, v * 0.004 - 0.4, 1.0 + 0.2 * (u * 0.03).cos()] }
         }).collect();
         let vp = VoxelGridParams { leaf: 0.01, min_points_per_voxel: 0 };
+        let windows = [Window::FINITE, Window { axis: 0, lo: -0.3, hi: 0.4 }, Window { axis: 1, lo: -0.37, hi: 1e9 }, Window { axis: 2, lo: 1.05, hi: 1.15 }];
+        for (w, len) in windows.iter().zip([50_003, 49_999, 1024 * 7 + 5, 3]) {
+            let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
+            let ra = accumulate_cells(&pts[..len], *w, &vp, &mut a);
+            let rb = accumulate_cells_portable(&pts[..len], *w, &vp, &mut b);
+            assert_eq!(ra, rb, "{w:?}");
+            assert_eq!(a.cell, b.cell, "{w:?}");
+            assert!(a.acc.iter().zip(&b.acc).all(|(x, y)| x.1 == y.1 && (0..3).all(|k| x.0[k].to_bits() == y.0[k].to_bits())), "{w:?}");
+            assert!(len < 100 || a.cell.len() > 500, "{w:?}: {}", a.cell.len());
+        }
+        // A thousand points in one voxel spanning chunk boundaries.
+        let one: Vec<[f32; 3]> = (0..3000).map(|i| [0.001 * (i % 7) as f32, 0.002, 0.003 * (i % 3) as f32]).collect();
         let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
-        let ra = accumulate_cells(&pts, finite, &vp, &mut a);
-        let rb = accumulate_cells_body(&pts, finite, &vp, &mut b);
-        assert_eq!(ra, rb);
-        assert_eq!(a.cell, b.cell);
+        assert_eq!(accumulate_cells(&one, Window::FINITE, &vp, &mut a), accumulate_cells_portable(&one, Window::FINITE, &vp, &mut b));
+        assert_eq!((a.cell.len(), a.acc[0].1), (1, 3000));
         assert_eq!(a.acc, b.acc);
-        assert!(a.cell.len() > 1000);
+        // A kept point beyond the packed cells' range sends both to the exact path.
+        let mut far = pts[..2000].to_vec();
+        far[1500] = [0.0, 2e5, 1.0];
+        let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
+        assert_eq!(accumulate_cells(&far, Window::FINITE, &vp, &mut a), None);
+        assert_eq!(accumulate_cells_portable(&far, Window::FINITE, &vp, &mut b), None);
+        // ... but not when the window drops it.
+        let w = Window { axis: 1, lo: -1.0, hi: 1.0 };
+        assert!(accumulate_cells(&far, w, &vp, &mut a).is_some());
+        assert_eq!(accumulate_cells(&far, w, &vp, &mut a), accumulate_cells_portable(&far, w, &vp, &mut b));
     }
 
     #[test]

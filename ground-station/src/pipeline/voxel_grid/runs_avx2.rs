@@ -1,0 +1,264 @@
+//! The voxel grid's accumulation loop without data-dependent branches, for
+//! CPUs with AVX2 (picked at run time; the portable loop in the parent module
+//! is the reference and the fallback).
+//!
+//! Why: the portable loop branches on every point — is it kept, is it still
+//! in the current voxel — and on real clouds (holes between valid pixels,
+//! a new voxel every 2–10 points) those branches mispredict often enough to
+//! cost most of the stage's time. Here each chunk of the cloud goes through
+//! three passes that branch only on loop counts:
+//! 1. eight points at a time: the window test, the cells and their packed
+//!    keys, and the kept points' keys and indices packed together
+//!    (`vpermd` by a table of the kept-lane masks);
+//! 2. the kept points in order: each is added to the running sum of its run
+//!    of equal keys, the sum reset by a mask where a run begins, and every run
+//!    written out as it ends (an unconditional store that only advances when a
+//!    new run begins);
+//! 3. the finished runs: looked up and added to their voxels, as the portable
+//!    loop does at the end of each run.
+//!
+//! Runs, lookups and sums happen in the same order with the same float
+//! operations as the portable loop, so the result is bit for bit the same
+//! (`portable_and_dispatched_loops_agree`).
+
+use std::arch::x86_64::*;
+
+use super::{finish_cells, flush, CellBounds, VoxelGridParams, VoxelTable, Window, EMPTY, HALF_RANGE};
+
+/// Input points per chunk: the chunk's keys, indices and runs (about 40 KiB) stay in L1/L2.
+const CHUNK: usize = 1024;
+/// How many runs ahead pass 3 prefetches the voxel table.
+const PREFETCH: usize = 16;
+
+/// Buffers of the three passes, reused between calls.
+#[derive(Debug, Default)]
+pub(super) struct RunScratch {
+    keys: Vec<u64>,
+    idx: Vec<u32>,
+    run_key: Vec<u64>,
+    run_sum: Vec<[f32; 4]>,
+    run_count: Vec<u32>,
+}
+
+/// For each 8-bit mask of kept lanes, the kept lanes' numbers first (in order).
+static PACK8: [[u8; 8]; 256] = pack8();
+/// For each 4-bit mask of kept 64-bit lanes, the kept lanes' 32-bit halves first.
+static PACK4: [[u32; 8]; 16] = pack4();
+
+const fn pack8() -> [[u8; 8]; 256] {
+    let mut t = [[0u8; 8]; 256];
+    let mut m = 0;
+    while m < 256 {
+        let (mut j, mut n) = (0, 0);
+        while j < 8 {
+            if m & (1 << j) != 0 {
+                t[m][n] = j as u8;
+                n += 1;
+            }
+            j += 1;
+        }
+        m += 1;
+    }
+    t
+}
+
+const fn pack4() -> [[u32; 8]; 16] {
+    let mut t = [[0u32; 8]; 16];
+    let mut m = 0;
+    while m < 16 {
+        let (mut j, mut n) = (0, 0);
+        while j < 4 {
+            if m & (1 << j) != 0 {
+                t[m][2 * n] = 2 * j as u32;
+                t[m][2 * n + 1] = 2 * j as u32 + 1;
+                n += 1;
+            }
+            j += 1;
+        }
+        m += 1;
+    }
+    t
+}
+
+/// [`super::accumulate_cells_body`] of `window.keeps`, the same result bit for bit.
+///
+/// # Safety
+/// The CPU must support AVX2 (and so SSE4.1) and POPCNT.
+#[target_feature(enable = "avx2,sse4.1,popcnt")]
+pub(super) unsafe fn accumulate_cells(
+    points: &[[f32; 3]],
+    window: Window,
+    params: &VoxelGridParams,
+    t: &mut VoxelTable,
+) -> Option<(usize, Option<CellBounds>)> {
+    match window.axis {
+        0 => accumulate::<0>(points, window, params, t),
+        1 => accumulate::<1>(points, window, params, t),
+        _ => accumulate::<2>(points, window, params, t),
+    }
+}
+
+#[target_feature(enable = "avx2,sse4.1,popcnt")]
+unsafe fn accumulate<const AXIS: usize>(
+    points: &[[f32; 3]],
+    window: Window,
+    params: &VoxelGridParams,
+    t: &mut VoxelTable,
+) -> Option<(usize, Option<CellBounds>)> {
+    t.clear();
+    let mut s = std::mem::take(&mut t.runs);
+    // Room for a whole chunk plus one block's spill of the unconditional stores.
+    s.keys.resize(CHUNK + 8, 0);
+    s.idx.resize(CHUNK + 8, 0);
+    s.run_key.resize(CHUNK + 1, 0);
+    s.run_sum.resize(CHUNK + 1, [0.0; 4]);
+    s.run_count.resize(CHUNK + 1, 0);
+    const CACHE_BITS: u32 = 11;
+    let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
+    let inv = 1.0f32 / params.leaf;
+    let mut kept = 0usize;
+    let mut out_of_range = false;
+    // The open run: its key, sums and count (carried from chunk to chunk).
+    let mut cur_key = EMPTY;
+    let mut acc = _mm_setzero_ps();
+    let mut count = 0u32;
+    for (c, chunk) in points.chunks(CHUNK).enumerate() {
+        let base = c * CHUNK;
+        // Pass 1: keys and indices of the kept points.
+        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys, &mut s.idx);
+        kept += n;
+        out_of_range |= oor;
+        // Pass 2: runs of equal keys. Slot r holds the open run's state until a
+        // new run begins; then r moves on and the slot keeps the finished run.
+        let mut r = 0usize;
+        let (keys, idx) = (&s.keys[..n], &s.idx[..n]);
+        let (run_key, run_sum, run_count) = (s.run_key.as_mut_ptr(), s.run_sum.as_mut_ptr(), s.run_count.as_mut_ptr());
+        for (&k, &i) in keys.iter().zip(idx) {
+            let p = points.as_ptr().add(i as usize) as *const f32;
+            let v = _mm_insert_ps::<0x20>(_mm_castpd_ps(_mm_load_sd(p as *const f64)), _mm_load_ss(p.add(2)));
+            // SAFETY of the stores: r ≤ the number of keys so far ≤ CHUNK.
+            *run_key.add(r) = cur_key;
+            _mm_storeu_ps(run_sum.add(r) as *mut f32, acc);
+            *run_count.add(r) = count;
+            let begins = (k != cur_key) as u32;
+            r += begins as usize;
+            let keep = begins.wrapping_sub(1); // all ones inside a run, zero where one begins
+            acc = _mm_add_ps(_mm_and_ps(acc, _mm_castsi128_ps(_mm_set1_epi32(keep as i32))), v);
+            count = (count & keep) + 1;
+            cur_key = k;
+        }
+        // Pass 3: the runs that ended in this chunk, into their voxels.
+        for j in 0..r {
+            // A new voxel's slot is far from the last; fetch it a few runs ahead.
+            t.prefetch(*run_key.add((j + PREFETCH).min(r)));
+            let count = *run_count.add(j);
+            if count == 0 {
+                continue; // the empty run before the first point
+            }
+            let key = *run_key.add(j);
+            let sum = *run_sum.add(j);
+            let slot = &mut cache[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
+            if slot.0 != key {
+                *slot = (key, t.id(key) as u32);
+            }
+            flush(&mut t.acc[slot.1 as usize], [sum[0], sum[1], sum[2]], count);
+        }
+    }
+    if count > 0 {
+        let mut sum = [0f32; 4];
+        _mm_storeu_ps(sum.as_mut_ptr(), acc);
+        let slot = &mut cache[(cur_key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
+        if slot.0 != cur_key {
+            *slot = (cur_key, t.id(cur_key) as u32);
+        }
+        flush(&mut t.acc[slot.1 as usize], [sum[0], sum[1], sum[2]], count);
+    }
+    t.runs = s;
+    finish_cells(t, kept, out_of_range)
+}
+
+/// Pass 1 over one chunk: writes the packed cell key and the index (`base` +
+/// position) of every point the window keeps, in order, to the front of
+/// `keys` and `idx` (each at least `chunk.len() + 8` long). Returns how many,
+/// and whether a kept point's cell is beyond ±[`HALF_RANGE`].
+#[target_feature(enable = "avx2,sse4.1,popcnt")]
+unsafe fn pack_kept<const AXIS: usize>(
+    chunk: &[[f32; 3]],
+    base: usize,
+    w: Window,
+    inv: f32,
+    keys: &mut [u64],
+    idx: &mut [u32],
+) -> (usize, bool) {
+    debug_assert!(keys.len() >= chunk.len() + 8 && idx.len() >= chunk.len() + 8);
+    let abs = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    let (lo, hi) = (_mm256_set1_ps(w.lo), _mm256_set1_ps(w.hi));
+    let vinv = _mm256_set1_ps(inv);
+    let (rlo, rhi) = (_mm256_set1_ps(-HALF_RANGE as f32), _mm256_set1_ps(HALF_RANGE as f32));
+    let half = _mm256_set1_epi32(HALF_RANGE);
+    let m21 = _mm256_set1_epi32((1 << 21) - 1);
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let mut n = 0usize;
+    let mut oor = _mm256_setzero_ps();
+    let blocks = chunk.len() / 8;
+    // The last partial block goes through the same code from a NaN-padded copy
+    // (NaN is never kept, so its lanes are never written).
+    let mut tail = [[f32::NAN; 3]; 8];
+    let rest = &chunk[blocks * 8..];
+    tail[..rest.len()].copy_from_slice(rest);
+    for b in 0..blocks + (!rest.is_empty()) as usize {
+        let p = if b < blocks { chunk.as_ptr().add(b * 8) as *const f32 } else { tail.as_ptr() as *const f32 };
+        // Eight x, y, z from x0 y0 z0 x1 … z7 (the AoS-to-SoA shuffle of Intel's 3-D vector guide).
+        let m03 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(p)), _mm_loadu_ps(p.add(12)));
+        let m14 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(p.add(4))), _mm_loadu_ps(p.add(16)));
+        let m25 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(p.add(8))), _mm_loadu_ps(p.add(20)));
+        let xy = _mm256_shuffle_ps::<0b10_01_11_10>(m14, m25);
+        let yz = _mm256_shuffle_ps::<0b01_00_10_01>(m03, m14);
+        let x = _mm256_shuffle_ps::<0b10_00_11_00>(m03, xy);
+        let y = _mm256_shuffle_ps::<0b11_01_10_00>(yz, xy);
+        let z = _mm256_shuffle_ps::<0b11_00_11_01>(yz, m25);
+        let finite = |v: __m256| _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(v, abs), inf);
+        let a = match AXIS {
+            0 => x,
+            1 => y,
+            _ => z,
+        };
+        let inside = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(a, lo), _mm256_cmp_ps::<_CMP_LE_OQ>(a, hi));
+        let keep = _mm256_and_ps(_mm256_and_ps(finite(x), finite(y)), _mm256_and_ps(finite(z), inside));
+        let mask = _mm256_movemask_ps(keep) as usize;
+        if mask == 0 {
+            continue;
+        }
+        // Cells: floor(p · inv), exact as floats, checked in range before the integer conversion.
+        let fx = _mm256_floor_ps(_mm256_mul_ps(x, vinv));
+        let fy = _mm256_floor_ps(_mm256_mul_ps(y, vinv));
+        let fz = _mm256_floor_ps(_mm256_mul_ps(z, vinv));
+        let in_range = |f: __m256| _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(f, rlo), _mm256_cmp_ps::<_CMP_LT_OQ>(f, rhi));
+        let ok = _mm256_and_ps(in_range(fx), _mm256_and_ps(in_range(fy), in_range(fz)));
+        oor = _mm256_or_ps(oor, _mm256_andnot_ps(ok, keep));
+        // Out-of-range cells alias here, as in the portable loop; the flag discards the result.
+        let cell = |f: __m256| _mm256_and_si256(_mm256_add_epi32(_mm256_cvttps_epi32(f), half), m21);
+        let (cx, cy, cz) = (cell(fx), cell(fy), cell(fz));
+        let key = |h: __m128i, k: __m128i, l: __m128i| {
+            _mm256_or_si256(
+                _mm256_cvtepu32_epi64(h),
+                _mm256_or_si256(_mm256_slli_epi64::<21>(_mm256_cvtepu32_epi64(k)), _mm256_slli_epi64::<42>(_mm256_cvtepu32_epi64(l))),
+            )
+        };
+        let k_lo = key(_mm256_castsi256_si128(cx), _mm256_castsi256_si128(cy), _mm256_castsi256_si128(cz));
+        let k_hi = key(_mm256_extracti128_si256::<1>(cx), _mm256_extracti128_si256::<1>(cy), _mm256_extracti128_si256::<1>(cz));
+        // Kept lanes first, stored at n; the stores run up to 8 past the count.
+        let order = _mm256_cvtepu8_epi32(_mm_loadl_epi64(PACK8[mask].as_ptr() as *const __m128i));
+        let ids = _mm256_add_epi32(_mm256_set1_epi32((base + b * 8) as i32), lanes);
+        _mm256_storeu_si256(idx.as_mut_ptr().add(n) as *mut __m256i, _mm256_permutevar8x32_epi32(ids, order));
+        let (ml, mh) = (mask & 15, mask >> 4);
+        let pl = _mm256_loadu_si256(PACK4[ml].as_ptr() as *const __m256i);
+        _mm256_storeu_si256(keys.as_mut_ptr().add(n) as *mut __m256i, _mm256_permutevar8x32_epi32(k_lo, pl));
+        let nl = ml.count_ones() as usize;
+        let ph = _mm256_loadu_si256(PACK4[mh].as_ptr() as *const __m256i);
+        _mm256_storeu_si256(keys.as_mut_ptr().add(n + nl) as *mut __m256i, _mm256_permutevar8x32_epi32(k_hi, ph));
+        n += mask.count_ones() as usize;
+    }
+    (n, _mm256_movemask_ps(oor) != 0)
+}
