@@ -195,12 +195,11 @@ unsafe fn pack_kept<const AXIS: usize>(
     let inf = _mm256_set1_ps(f32::INFINITY);
     let (lo, hi) = (_mm256_set1_ps(w.lo), _mm256_set1_ps(w.hi));
     let vinv = _mm256_set1_ps(inv);
-    let (rlo, rhi) = (_mm256_set1_ps(-HALF_RANGE as f32), _mm256_set1_ps(HALF_RANGE as f32));
     let half = _mm256_set1_epi32(HALF_RANGE);
     let m21 = _mm256_set1_epi32((1 << 21) - 1);
     let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let mut n = 0usize;
-    let mut oor = _mm256_setzero_ps();
+    let mut oor = _mm256_setzero_si256();
     let blocks = chunk.len() / 8;
     // The last partial block goes through the same code from a NaN-padded copy
     // (NaN is never kept, so its lanes are never written).
@@ -230,24 +229,26 @@ unsafe fn pack_kept<const AXIS: usize>(
         if mask == 0 {
             continue;
         }
-        // Cells: floor(p · inv), exact as floats, checked in range before the integer conversion.
+        // Cells: floor(p · inv).
         let fx = _mm256_floor_ps(_mm256_mul_ps(x, vinv));
         let fy = _mm256_floor_ps(_mm256_mul_ps(y, vinv));
         let fz = _mm256_floor_ps(_mm256_mul_ps(z, vinv));
-        let in_range = |f: __m256| _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(f, rlo), _mm256_cmp_ps::<_CMP_LT_OQ>(f, rhi));
-        let ok = _mm256_and_ps(in_range(fx), _mm256_and_ps(in_range(fy), in_range(fz)));
-        oor = _mm256_or_ps(oor, _mm256_andnot_ps(ok, keep));
+        // Cells offset by HALF_RANGE: in range exactly when no bit above the 21st
+        // is set (below −HALF_RANGE the sum is negative; cvtt gives i32::MIN
+        // beyond ±2^31, and that too sets high bits).
+        let cell = |f: __m256| _mm256_add_epi32(_mm256_cvttps_epi32(f), half);
+        let (ux, uy, uz) = (cell(fx), cell(fy), cell(fz));
+        let high = _mm256_andnot_si256(m21, _mm256_or_si256(ux, _mm256_or_si256(uy, uz)));
+        oor = _mm256_or_si256(oor, _mm256_andnot_si256(_mm256_cmpeq_epi32(high, _mm256_setzero_si256()), _mm256_castps_si256(keep)));
         // Out-of-range cells alias here, as in the portable loop; the flag discards the result.
-        let cell = |f: __m256| _mm256_and_si256(_mm256_add_epi32(_mm256_cvttps_epi32(f), half), m21);
-        let (cx, cy, cz) = (cell(fx), cell(fy), cell(fz));
-        let key = |h: __m128i, k: __m128i, l: __m128i| {
-            _mm256_or_si256(
-                _mm256_cvtepu32_epi64(h),
-                _mm256_or_si256(_mm256_slli_epi64::<21>(_mm256_cvtepu32_epi64(k)), _mm256_slli_epi64::<42>(_mm256_cvtepu32_epi64(l))),
-            )
-        };
-        let k_lo = key(_mm256_castsi256_si128(cx), _mm256_castsi256_si128(cy), _mm256_castsi256_si128(cz));
-        let k_hi = key(_mm256_extracti128_si256::<1>(cx), _mm256_extracti128_si256::<1>(cy), _mm256_extracti128_si256::<1>(cz));
+        let (ux, uy, uz) = (_mm256_and_si256(ux, m21), _mm256_and_si256(uy, m21), _mm256_and_si256(uz, m21));
+        // The 63-bit keys x | y << 21 | z << 42 as their low and high 32-bit halves,
+        // the 64-bit quarters put in the order (0, 2, 1, 3) so that the in-lane
+        // unpacks give the keys of points 0–3 and 4–7.
+        let lo32 = _mm256_or_si256(ux, _mm256_slli_epi32::<21>(uy));
+        let hi32 = _mm256_or_si256(_mm256_srli_epi32::<11>(uy), _mm256_slli_epi32::<10>(uz));
+        let (lo32, hi32) = (_mm256_permute4x64_epi64::<0b11_01_10_00>(lo32), _mm256_permute4x64_epi64::<0b11_01_10_00>(hi32));
+        let (k_lo, k_hi) = (_mm256_unpacklo_epi32(lo32, hi32), _mm256_unpackhi_epi32(lo32, hi32));
         // Kept lanes first, stored at n; the stores run up to 8 past the count.
         let order = _mm256_cvtepu8_epi32(_mm_loadl_epi64(PACK8[mask].as_ptr() as *const __m128i));
         let ids = _mm256_add_epi32(_mm256_set1_epi32((base + b * 8) as i32), lanes);
@@ -260,5 +261,5 @@ unsafe fn pack_kept<const AXIS: usize>(
         _mm256_storeu_si256(keys.as_mut_ptr().add(n + nl) as *mut __m256i, _mm256_permutevar8x32_epi32(k_hi, ph));
         n += mask.count_ones() as usize;
     }
-    (n, _mm256_movemask_ps(oor) != 0)
+    (n, _mm256_testz_si256(oor, oor) == 0)
 }
