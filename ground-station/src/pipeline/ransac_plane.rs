@@ -282,10 +282,29 @@ impl Soa {
         Soa { x: points.iter().map(|p| p[0]).collect(), y: points.iter().map(|p| p[1]).collect(), z: points.iter().map(|p| p[2]).collect() }
     }
 
+    /// How many points lie within `thr` of plane `m`: the loop compiled for
+    /// AVX2 where the CPU has it (twice the lanes), else for the baseline.
+    /// The same count either way (no multiply-add contraction in Rust).
     fn count_within(&self, m: &[f32; 4], thr: f32) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.count_within_avx2(m, thr) };
+        }
+        self.count_within_body(m, thr)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn count_within_avx2(&self, m: &[f32; 4], thr: f32) -> usize {
+        self.count_within_body(m, thr)
+    }
+
+    #[inline(always)]
+    fn count_within_body(&self, m: &[f32; 4], thr: f32) -> usize {
         let mut count = 0usize;
         // Fixed-width chunks with per-lane counters let the compiler emit SIMD
-        // compares on whatever the target has (SSE2 at least), no dispatch needed.
+        // compares on whatever the target has (SSE2 at least).
         const L: usize = 16;
         let n = self.x.len() / L * L;
         let mut lanes = [0u32; L];
@@ -303,20 +322,46 @@ impl Soa {
         count
     }
 
+    /// The indices of the points within `thr` of plane `m`, ascending. Each
+    /// index is written, and the length advanced only for an inlier: no
+    /// branch on the data.
     fn select_within(&self, m: &[f32; 4], thr: f32, out: &mut Vec<u32>) {
         out.clear();
+        out.resize(self.x.len(), 0);
+        let mut len = 0;
         for i in 0..self.x.len() {
             let d = (m[0] * self.x[i] + m[1] * self.y[i] + m[2] * self.z[i] + m[3]).abs();
-            if d < thr {
-                out.push(i as u32);
-            }
+            out[len] = i as u32;
+            len += (d < thr) as usize;
         }
+        out.truncate(len);
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The dispatched count (AVX2 here) and the baseline loop agree, and the
+    /// selection lists exactly the counted points.
+    #[test]
+    fn dispatched_and_baseline_counts_agree() {
+        let pts: Vec<[f32; 3]> = (0..10_007).map(|i| {
+            let (u, v) = ((i % 101) as f32 * 0.01, (i / 101) as f32 * 0.01);
+            [u, v, 0.02 * ((i * 7919) % 13) as f32 / 13.0 - 0.01]
+        }).collect();
+        let soa = Soa::new(&pts);
+        let mut sel = Vec::new();
+        for m in [[0.0, 0.0, 1.0, 0.0], [0.1, 0.0, 0.995, -0.02], [0.0, 1.0, 0.0, -0.5]] {
+            let n = soa.count_within(&m, 0.005);
+            assert_eq!(n, soa.count_within_body(&m, 0.005));
+            soa.select_within(&m, 0.005, &mut sel);
+            assert_eq!(sel.len(), n);
+            assert!(sel.windows(2).all(|w| w[0] < w[1]));
+            assert!(sel.iter().all(|&i| { let p = pts[i as usize]; (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]).abs() < 0.005 }));
+            assert!(n > 100 && n < pts.len(), "{n}");
+        }
+    }
 
     #[test]
     fn no_ground_prior_is_writable_in_a_params_file() {
