@@ -33,6 +33,11 @@ pub struct Args {
     /// Print one JSON object per codec instead of a table row.
     #[arg(long)]
     pub json: bool,
+    /// Also write the frame measured as raw little-endian u16 depth (row-major,
+    /// WIDTHxHEIGHT as printed), so that other codecs can be measured on the
+    /// very same pixels (`scripts/bench-codecs.sh` does).
+    #[arg(long, value_name = "FILE")]
+    pub write_u16: Option<PathBuf>,
 }
 
 /// One measurement, as `--json` prints it.
@@ -40,6 +45,8 @@ pub struct Args {
 pub struct Report {
     pub codec: String,
     pub frame: String,
+    pub width: u32,
+    pub height: u32,
     pub pixels: usize,
     pub valid: usize,
     pub bytes: usize,
@@ -75,6 +82,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give a FILE or --synthetic WxH"),
     };
+    if let Some(path) = &args.write_u16 {
+        let bytes: Vec<u8> = img.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(path, bytes).with_context(|| format!("--write-u16 {}", path.display()))?;
+    }
     let codecs: Vec<String> = if args.codec == "all" {
         ["raw16", "zstd-3", "lossless", "sensor-precision"]
             .iter()
@@ -169,6 +180,8 @@ pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow
     Ok(Report {
         codec: name.to_string(),
         frame: frame.to_string(),
+        width: w,
+        height: h,
         pixels: img.data.len(),
         valid,
         bytes: payload.len(),
