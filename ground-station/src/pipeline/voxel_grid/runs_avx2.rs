@@ -113,8 +113,18 @@ unsafe fn accumulate<const AXIS: usize>(
     s.run_key.resize(CHUNK + 1, 0);
     s.run_sum.resize(CHUNK + 1, [0.0; 4]);
     s.run_count.resize(CHUNK + 1, 0);
+    // Nearby runs (the previous column and row of an organized cloud) mostly
+    // share voxels: a direct-mapped cache of recent voxels stays in L1, where
+    // the table itself would miss on every lookup.
     const CACHE_BITS: u32 = 11;
     let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
+    let mut add_run = |t: &mut VoxelTable, key: u64, sum: [f32; 4], count: u32| {
+        let slot = &mut cache[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
+        if slot.0 != key {
+            *slot = (key, t.id(key) as u32);
+        }
+        flush(&mut t.acc[slot.1 as usize], [sum[0], sum[1], sum[2]], count);
+    };
     let inv = 1.0f32 / params.leaf;
     let mut kept = 0usize;
     let mut out_of_range = false;
@@ -155,23 +165,13 @@ unsafe fn accumulate<const AXIS: usize>(
             if count == 0 {
                 continue; // the empty run before the first point
             }
-            let key = *run_key.add(j);
-            let sum = *run_sum.add(j);
-            let slot = &mut cache[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
-            if slot.0 != key {
-                *slot = (key, t.id(key) as u32);
-            }
-            flush(&mut t.acc[slot.1 as usize], [sum[0], sum[1], sum[2]], count);
+            add_run(t, *run_key.add(j), *run_sum.add(j), count);
         }
     }
     if count > 0 {
         let mut sum = [0f32; 4];
         _mm_storeu_ps(sum.as_mut_ptr(), acc);
-        let slot = &mut cache[(cur_key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
-        if slot.0 != cur_key {
-            *slot = (cur_key, t.id(cur_key) as u32);
-        }
-        flush(&mut t.acc[slot.1 as usize], [sum[0], sum[1], sum[2]], count);
+        add_run(t, cur_key, sum, count);
     }
     t.runs = s;
     finish_cells(t, kept, out_of_range)
