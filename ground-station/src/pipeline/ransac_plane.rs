@@ -163,8 +163,9 @@ pub(crate) fn ransac_plane_validated(points: &[[f32; 3]], params: &RansacParams)
             Some(a) => (model[0] * a[0] + model[1] * a[1] + model[2] * a[2]).abs() >= cos_tilt,
             None => true,
         };
-        let count = if valid { soa.count_within(&model, thr) } else { 0 };
-        if count > best.map_or(0, |b| b.1) {
+        let best_count = best.map_or(0, |b| b.1);
+        let count = if valid { soa.count_within(&model, thr, best_count) } else { 0 };
+        if count > best_count {
             best = Some((model, count));
             let w = count as f64 * one_over_n;
             let p_outliers = (1.0 - w.powi(3)).clamp(f64::EPSILON, 1.0 - f64::EPSILON);
@@ -282,42 +283,57 @@ impl Soa {
         Soa { x: points.iter().map(|p| p[0]).collect(), y: points.iter().map(|p| p[1]).collect(), z: points.iter().map(|p| p[2]).collect() }
     }
 
-    /// How many points lie within `thr` of plane `m`: the loop compiled for
-    /// AVX2 where the CPU has it (twice the lanes), else for the baseline.
-    /// The same count either way (no multiply-add contraction in Rust).
-    fn count_within(&self, m: &[f32; 4], thr: f32) -> usize {
+    /// How many points lie within `thr` of plane `m`, exactly when that is
+    /// more than `beat`; otherwise some count ≤ `beat` (the count stops once
+    /// the points left could not lift it past `beat`: a trial only matters if
+    /// it beats the best so far). The loop is compiled for AVX2 where the CPU
+    /// has it (twice the lanes), else for the baseline; the same count either
+    /// way (no multiply-add contraction in Rust).
+    fn count_within(&self, m: &[f32; 4], thr: f32, beat: usize) -> usize {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.count_within_avx2(m, thr) };
+            return unsafe { self.count_within_avx2(m, thr, beat) };
         }
-        self.count_within_body(m, thr)
+        self.count_within_body(m, thr, beat)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn count_within_avx2(&self, m: &[f32; 4], thr: f32) -> usize {
-        self.count_within_body(m, thr)
+    unsafe fn count_within_avx2(&self, m: &[f32; 4], thr: f32, beat: usize) -> usize {
+        self.count_within_body(m, thr, beat)
     }
 
     #[inline(always)]
-    fn count_within_body(&self, m: &[f32; 4], thr: f32) -> usize {
-        let mut count = 0usize;
+    fn count_within_body(&self, m: &[f32; 4], thr: f32, beat: usize) -> usize {
+        let n = self.x.len();
         // Fixed-width chunks with per-lane counters let the compiler emit SIMD
-        // compares on whatever the target has (SSE2 at least).
+        // compares on whatever the target has (SSE2 at least); the bound is
+        // checked once a block.
         const L: usize = 16;
-        let n = self.x.len() / L * L;
-        let mut lanes = [0u32; L];
-        for ((xs, ys), zs) in self.x[..n].chunks_exact(L).zip(self.y[..n].chunks_exact(L)).zip(self.z[..n].chunks_exact(L)) {
-            for l in 0..L {
-                let d = (m[0] * xs[l] + m[1] * ys[l] + m[2] * zs[l] + m[3]).abs();
-                lanes[l] += (d < thr) as u32;
+        const BLOCK: usize = 128 * L;
+        let mut count = 0usize;
+        let mut start = 0;
+        while start < n {
+            let end = (start + BLOCK).min(n);
+            let whole = start + (end - start) / L * L;
+            let mut lanes = [0u32; L];
+            let (xs, ys, zs) = (&self.x[start..whole], &self.y[start..whole], &self.z[start..whole]);
+            for ((xs, ys), zs) in xs.chunks_exact(L).zip(ys.chunks_exact(L)).zip(zs.chunks_exact(L)) {
+                for l in 0..L {
+                    let d = (m[0] * xs[l] + m[1] * ys[l] + m[2] * zs[l] + m[3]).abs();
+                    lanes[l] += (d < thr) as u32;
+                }
             }
-        }
-        count += lanes.iter().map(|&c| c as usize).sum::<usize>();
-        for i in n..self.x.len() {
-            let d = (m[0] * self.x[i] + m[1] * self.y[i] + m[2] * self.z[i] + m[3]).abs();
-            count += (d < thr) as usize;
+            count += lanes.iter().map(|&c| c as usize).sum::<usize>();
+            for i in whole..end {
+                let d = (m[0] * self.x[i] + m[1] * self.y[i] + m[2] * self.z[i] + m[3]).abs();
+                count += (d < thr) as usize;
+            }
+            start = end;
+            if count + (n - start) <= beat {
+                break;
+            }
         }
         count
     }
@@ -342,8 +358,9 @@ impl Soa {
 mod tests {
     use super::*;
 
-    /// The dispatched count (AVX2 here) and the baseline loop agree, and the
-    /// selection lists exactly the counted points.
+    /// The dispatched count (AVX2 here) and the baseline loop agree, a count
+    /// against a best so far is exact whenever it beats it, and the selection
+    /// lists exactly the counted points.
     #[test]
     fn dispatched_and_baseline_counts_agree() {
         let pts: Vec<[f32; 3]> = (0..10_007).map(|i| {
@@ -353,8 +370,14 @@ mod tests {
         let soa = Soa::new(&pts);
         let mut sel = Vec::new();
         for m in [[0.0, 0.0, 1.0, 0.0], [0.1, 0.0, 0.995, -0.02], [0.0, 1.0, 0.0, -0.5]] {
-            let n = soa.count_within(&m, 0.005);
-            assert_eq!(n, soa.count_within_body(&m, 0.005));
+            let n = soa.count_within(&m, 0.005, 0);
+            assert_eq!(n, soa.count_within_body(&m, 0.005, 0));
+            // Against a best so far: exact when beaten, never above the best otherwise.
+            for beat in [0, n / 2, n - 1, n, n + 1, pts.len() - 1] {
+                let c = soa.count_within(&m, 0.005, beat);
+                assert_eq!(c, soa.count_within_body(&m, 0.005, beat));
+                assert!(if n > beat { c == n } else { c <= beat }, "{n} {beat} {c}");
+            }
             soa.select_within(&m, 0.005, &mut sel);
             assert_eq!(sel.len(), n);
             assert!(sel.windows(2).all(|w| w[0] < w[1]));
