@@ -49,6 +49,15 @@ pub use sensor_precision::sensor_precision_bound_m;
 #[cfg(any(test, feature = "test-utils"))]
 pub use synthetic::synthetic_frame;
 
+/// Makes the calling thread's lossless and sensor-precision coders take their
+/// baseline code path (`true`) even where the CPU has x86-64-v3 (AVX2, BMI2),
+/// or pick by CPU again (`false`, the default). For measuring what a CPU
+/// without AVX2, such as the rover's Apollo Lake board, runs; the bytes are
+/// the same either way.
+pub fn set_baseline_code_only(on: bool) {
+    lossless::BASELINE_ONLY.with(|b| b.set(on));
+}
+
 use crate::camera::{DepthImage, MAX_PIXELS};
 use crate::messages::{CloudFrame, CodecId};
 use sensor_precision::quantizer;

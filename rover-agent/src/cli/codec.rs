@@ -38,6 +38,10 @@ pub struct Args {
     /// very same pixels (`scripts/bench-codecs.sh` does).
     #[arg(long, value_name = "FILE")]
     pub write_u16: Option<PathBuf>,
+    /// Run the depth codecs' baseline code (no AVX2/BMI2), as a CPU without
+    /// x86-64-v3 such as the rover's Apollo Lake board does; the bytes are the same.
+    #[arg(long)]
+    pub baseline: bool,
 }
 
 /// One measurement, as `--json` prints it.
@@ -61,6 +65,8 @@ pub struct Report {
     pub max_abs_error_mm: f64,
     /// Whether every decoded value met the sensor-precision bound (always true for lossless codecs).
     pub within_bound: bool,
+    /// Whether the baseline code ran (`--baseline`), not the CPU's best.
+    pub baseline: bool,
 }
 
 /// Runs `rover-agent codec`.
@@ -82,6 +88,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give a FILE or --synthetic WxH"),
     };
+    depth_codec::set_baseline_code_only(args.baseline);
     if let Some(path) = &args.write_u16 {
         let bytes: Vec<u8> = img.data.iter().flat_map(|v| v.to_le_bytes()).collect();
         std::fs::write(path, bytes).with_context(|| format!("--write-u16 {}", path.display()))?;
@@ -95,13 +102,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vec![args.codec.clone()]
     };
     for name in codecs {
-        let r = measure(&name, &frame, &img, args.runs)?;
+        let mut r = measure(&name, &frame, &img, args.runs)?;
+        r.baseline = args.baseline;
         if args.json {
             println!("{}", serde_json::to_string(&r)?);
         } else {
+            let name = if r.baseline { format!("{} (baseline)", r.codec) } else { r.codec.clone() };
             println!(
-                "{:<17} {:>8} B {:>6.3} bit/valid px  enc {:>7.3} ms (min {:.3})  dec {:>7.3} ms (min {:.3})  max err {:>5.1} mm  {}",
-                r.codec,
+                "{:<28} {:>8} B {:>6.3} bit/valid px  enc {:>7.3} ms (min {:.3})  dec {:>7.3} ms (min {:.3})  max err {:>5.1} mm  {}",
+                name,
                 r.bytes,
                 r.bits_per_valid_px,
                 r.encode_ms,
@@ -194,5 +203,6 @@ pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow
         // Rounded to µm: the unit is an f32 (0.001 is not exact in binary).
         max_abs_error_mm: (max_err as f64 * unit * 1e6).round() / 1e3,
         within_bound: within,
+        baseline: false,
     })
 }

@@ -56,8 +56,7 @@ use rans::{
     PROB_BITS, PROB_SCALE, RANS_L, RANS_TOP, SYMBOLS,
 };
 use simd::encode;
-#[cfg(test)]
-pub(super) use simd::tests::BASELINE_ONLY;
+pub(super) use simd::BASELINE_ONLY;
 
 /// Scratch buffers of the encoder, kept between frames.
 #[derive(Default)]

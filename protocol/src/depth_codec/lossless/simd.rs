@@ -12,14 +12,18 @@ use crate::depth_codec::CodecError;
 /// are compiled twice: for the baseline and for these).
 #[cfg(target_arch = "x86_64")]
 fn has_v3() -> bool {
-    #[cfg(test)]
-    if tests::BASELINE_ONLY.with(|b| b.get()) {
+    if BASELINE_ONLY.with(|b| b.get()) {
         return false;
     }
     std::is_x86_feature_detected!("avx2")
         && std::is_x86_feature_detected!("bmi1")
         && std::is_x86_feature_detected!("bmi2")
         && std::is_x86_feature_detected!("lzcnt")
+}
+
+thread_local! {
+    /// Makes this thread's coders take the baseline (non-x86-64-v3) code path.
+    pub(in crate::depth_codec) static BASELINE_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
 /// Appends the coded image to `out`.
@@ -70,10 +74,7 @@ pub(super) mod tests {
     use crate::depth_codec::{synthetic_frame, DepthDecoder, DepthEncoder};
     use crate::messages::CodecId;
 
-    thread_local! {
-        /// Makes this thread's coders take the baseline (non-x86-64-v3) code path.
-        pub(in crate::depth_codec) static BASELINE_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-    }
+    use super::BASELINE_ONLY;
 
     #[test]
     fn baseline_and_dispatched_code_paths_agree() {
