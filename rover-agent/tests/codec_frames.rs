@@ -118,6 +118,30 @@ fn codec_command_prints_json_measurements() {
     }
     let v = codec_json(["--synthetic", "96x64", "--codec", "lossless"]);
     assert_eq!(v["pixels"], 96 * 64);
+    assert_eq!((v["width"].as_u64(), v["height"].as_u64(), v["baseline"].as_bool()), (Some(96), Some(64), Some(false)));
+    // The baseline code (what a CPU without AVX2 runs) codes the same bytes;
+    // `--write-u16` writes the very pixels measured.
+    let dir = tempfile::tempdir().unwrap();
+    let u16_path = dir.path().join("frame.u16");
+    for codec in ["lossless", "sensor-precision"] {
+        let fast = codec_json([OsStr::new("--runs"), OsStr::new("20"), OsStr::new("--codec"), OsStr::new(codec), file.as_os_str()]);
+        let base = codec_json([
+            OsStr::new("--runs"),
+            OsStr::new("20"),
+            OsStr::new("--codec"),
+            OsStr::new(codec),
+            OsStr::new("--baseline"),
+            OsStr::new("--write-u16"),
+            u16_path.as_os_str(),
+            file.as_os_str(),
+        ]);
+        assert_eq!(base["baseline"], true);
+        assert_eq!(base["bytes"], fast["bytes"], "{codec}");
+    }
+    let written = std::fs::read(&u16_path).unwrap();
+    assert_eq!(written.len(), 640 * 480 * 2);
+    let valid = written.chunks_exact(2).filter(|c| u16::from_le_bytes([c[0], c[1]]) != 0).count();
+    assert_eq!(valid, 209_280);
     // Bad input: a clear error, not a panic.
     let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
         .args(["codec", "--codec", "nope"])
