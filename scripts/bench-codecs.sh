@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Our depth codecs (as this CPU runs them and with their baseline, no-AVX2 code) beside zstd-3,
-# RVL + zstd-3, JPEG-LS and JPEG XL (efforts 1, 2, 7) on the same frames, one thread, in one run: the three real frames (the PCL clouds as 1 mm depth,
-# 640×480) and the 848×480 synthetic D435-like frame. A benchmark, not a test: times depend on
-# the machine; compare each row with the zstd-3 row measured beside it.
+# Our depth codecs (as this CPU runs them, and their baseline no-AVX2 code) beside zstd-3,
+# RVL + zstd-3, JPEG-LS and JPEG XL (efforts 1, 2, 7) on the same frames, one thread, in one
+# run: the three real frames (the PCL clouds as 1 mm depth, 640×480) and the 848×480 synthetic
+# D435-like frame. A benchmark, not a test: times depend on the machine; compare each row with
+# the zstd-3 row measured beside it.
 #
 #   scripts/bench-codecs.sh [OUT_DIR] [RUNS]     (defaults target/bench-codecs, 21 runs)
 #
@@ -30,8 +31,10 @@ for frame in "$DATA/frame_20121214T142255.814212.pcd" "$DATA/milk_cartoon_all_sm
   u16="$OUT/frame$i.u16"
   if [[ $frame == synthetic ]]; then src=(--synthetic 848x480); else src=("$frame"); fi
   # Ours twice: the code this CPU picks, and the baseline code a CPU without AVX2 runs.
-  for code in "" --baseline; do
-    taskset -c 0 "$AGENT" codec "${src[@]}" --codec all --runs "$RUNS" --json --write-u16 "$u16" $code |
+  for code in cpu baseline; do
+    extra=()
+    [[ $code == baseline ]] && extra=(--baseline)
+    taskset -c 0 "$AGENT" codec "${src[@]}" --codec all --runs "$RUNS" --json --write-u16 "$u16" "${extra[@]}" |
       sed "s|^{|{\"u16\":\"$u16\",|" >>"$OURS"
   done
   i=$((i + 1))
