@@ -149,6 +149,30 @@ impl VoxelTable {
     }
 }
 
+/// A direct-mapped cache of recently used voxels in front of a [`VoxelTable`].
+/// Nearby points (the previous column and row of an organized cloud) mostly
+/// share voxels: the cache stays in L1, where the table itself would miss the
+/// cache on every lookup.
+struct RecentVoxels(Vec<(u64, u32)>);
+
+impl RecentVoxels {
+    const BITS: u32 = 11;
+
+    fn new() -> Self {
+        RecentVoxels(vec![(EMPTY, 0); 1 << Self::BITS])
+    }
+
+    /// The id of `key`'s voxel in `t` (created if new).
+    #[inline(always)]
+    fn id(&mut self, t: &mut VoxelTable, key: u64) -> usize {
+        let slot = &mut self.0[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - Self::BITS)) as usize];
+        if slot.0 != key {
+            *slot = (key, t.id(key) as u32);
+        }
+        slot.1 as usize
+    }
+}
+
 /// `floor(v)` as an integer, for |v| < 2^31 (SSE2 has no float floor; this avoids a libm call).
 #[inline(always)]
 fn ffloor(v: f32) -> i32 {
@@ -303,11 +327,7 @@ fn accumulate_cells_body(
     t.clear();
     let mut n = 0usize;
     let mut out_of_range = false;
-    // Nearby points (the previous column and row of an organized cloud) mostly
-    // share voxels: a small direct-mapped cache of recent voxels stays in L1,
-    // where the table itself would miss the cache on every lookup.
-    const CACHE_BITS: u32 = 11;
-    let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
+    let mut recent = RecentVoxels::new();
     // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
     // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).
     let mut cur_lo = [f32::NAN; 3];
@@ -335,11 +355,7 @@ fn accumulate_cells_body(
             let key = ((c[0] + HALF_RANGE) as u64 & M)
                 | (((c[1] + HALF_RANGE) as u64 & M) << 21)
                 | (((c[2] + HALF_RANGE) as u64 & M) << 42);
-            let slot = &mut cache[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
-            if slot.0 != key {
-                *slot = (key, t.id(key) as u32);
-            }
-            cur = (slot.1 as usize, [0.0; 3], 0);
+            cur = (recent.id(t, key), [0.0; 3], 0);
             cur_lo = [c[0] as f32, c[1] as f32, c[2] as f32];
             cur_hi = [cur_lo[0] + 1.0, cur_lo[1] + 1.0, cur_lo[2] + 1.0];
         }

@@ -23,7 +23,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{finish_cells, flush, CellBounds, VoxelGridParams, VoxelTable, Window, EMPTY, HALF_RANGE};
+use super::{finish_cells, flush, CellBounds, RecentVoxels, VoxelGridParams, VoxelTable, Window, EMPTY, HALF_RANGE};
 
 /// Input points per chunk: the chunk's keys, indices and runs (about 40 KiB) stay in L1/L2.
 const CHUNK: usize = 1024;
@@ -80,7 +80,7 @@ const fn pack4() -> [[u32; 8]; 16] {
     t
 }
 
-/// [`super::accumulate_cells_body`] of `window.keeps`, the same result bit for bit.
+/// [`super::accumulate_cells_body`] of the points `window` keeps, the same result bit for bit.
 ///
 /// # Safety
 /// The CPU must support AVX2 (and so SSE4.1) and POPCNT.
@@ -113,17 +113,10 @@ unsafe fn accumulate<const AXIS: usize>(
     s.run_key.resize(CHUNK + 1, 0);
     s.run_sum.resize(CHUNK + 1, [0.0; 4]);
     s.run_count.resize(CHUNK + 1, 0);
-    // Nearby runs (the previous column and row of an organized cloud) mostly
-    // share voxels: a direct-mapped cache of recent voxels stays in L1, where
-    // the table itself would miss on every lookup.
-    const CACHE_BITS: u32 = 11;
-    let mut cache = vec![(EMPTY, 0u32); 1 << CACHE_BITS];
+    let mut recent = RecentVoxels::new();
     let mut add_run = |t: &mut VoxelTable, key: u64, sum: [f32; 4], count: u32| {
-        let slot = &mut cache[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - CACHE_BITS)) as usize];
-        if slot.0 != key {
-            *slot = (key, t.id(key) as u32);
-        }
-        flush(&mut t.acc[slot.1 as usize], [sum[0], sum[1], sum[2]], count);
+        let id = recent.id(t, key);
+        flush(&mut t.acc[id], [sum[0], sum[1], sum[2]], count);
     };
     let inv = 1.0f32 / params.leaf;
     let mut kept = 0usize;
