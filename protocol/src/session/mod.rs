@@ -16,6 +16,8 @@
 //!   processor takes and when, command issue/repeat, stale-frame stops.
 //! - [`loss_tolerant`] (feature `quic`): a congestion-controller wrapper that
 //!   does not take random radio loss for congestion.
+//! - [`delivery_rate`] (feature `quic`): the congestion controller for the
+//!   frame flow, BBR's path model without its ProbeRTT stalls.
 //! - [`pki`] (feature `quic`): checks a pairing identity can work (chain,
 //!   role, names, expiry, key) before any handshake is tried.
 //!
@@ -28,6 +30,8 @@
 //! [`FrameJob`]s in `station/jobs.rs`), all re-exported
 //! here. This module keeps [`SessionError`] and the warning both ends share.
 
+#[cfg(feature = "quic")]
+pub mod delivery_rate;
 #[cfg(feature = "quic")]
 pub mod loss_tolerant;
 #[cfg(feature = "quic")]

@@ -45,9 +45,14 @@ pub enum Congestion {
     Cubic,
     /// Classic Reno; the most conservative.
     NewReno,
-    /// Model-based (bandwidth and RTT): bounds the queue it builds. The default.
-    #[default]
+    /// Model-based (bandwidth and RTT): bounds the queue it builds (quinn's
+    /// BBR, which stalls the first frames; see `delivery_rate`).
     Bbr,
+    /// BBR's model without its ProbeRTT stalls: window = 2 × measured delivery
+    /// rate × min RTT, floored at the initial window until congestion shows
+    /// (`session::delivery_rate`). The default.
+    #[default]
+    DeliveryRate,
 }
 
 /// Transport settings. quinn's defaults (30 s idle timeout, no keep-alive) are
@@ -96,7 +101,7 @@ impl Default for TransportParams {
         TransportParams {
             idle_timeout_ms: 2000,
             keep_alive_ms: 250,
-            congestion: Congestion::Bbr,
+            congestion: Congestion::DeliveryRate,
             loss_tolerance: 0.15,
             max_frame_streams: 4,
             stream_window_kib: 8 * 1024,
@@ -150,6 +155,7 @@ impl TransportParams {
             Congestion::Cubic => Arc::new(quinn_proto::congestion::CubicConfig::default()),
             Congestion::NewReno => Arc::new(quinn_proto::congestion::NewRenoConfig::default()),
             Congestion::Bbr => Arc::new(quinn_proto::congestion::BbrConfig::default()),
+            Congestion::DeliveryRate => Arc::new(super::delivery_rate::DeliveryRateConfig::default()),
         };
         if self.loss_tolerance > 0.0 {
             t.congestion_controller_factory(Arc::new(super::loss_tolerant::LossTolerantConfig {

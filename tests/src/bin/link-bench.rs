@@ -6,7 +6,7 @@
 //!
 //! `cargo run --release -p integration-tests --bin link-bench -- [--seconds N]
 //!  [--width W --height H] [--processor decode|detect]
-//!  [--transport datagrams|stream|both] [--congestion bbr|cubic|new_reno|all]
+//!  [--transport datagrams|stream|both] [--congestion delivery_rate|bbr|cubic|new_reno|all]
 //!  [--loss-tolerance X] [--udp-buffer-kib N] [--only SUBSTRING] [--dump FILE]`
 //!
 //! `--dump FILE` appends every processed frame's record (JSON lines, tagged
@@ -57,7 +57,7 @@ struct Opts {
     #[arg(long, value_enum, default_value_t = TransportChoice::Datagrams)]
     transport: TransportChoice,
     /// Congestion controller; `all` runs every scenario with each.
-    #[arg(long, value_enum, default_value_t = CongestionChoice::Bbr)]
+    #[arg(long, value_enum, default_value_t = CongestionChoice::DeliveryRate)]
     congestion: CongestionChoice,
     /// Run only the scenarios whose name contains this.
     #[arg(long)]
@@ -94,6 +94,8 @@ enum TransportChoice {
 
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
 enum CongestionChoice {
+    #[value(name = "delivery_rate")]
+    DeliveryRate,
     Bbr,
     Cubic,
     #[value(name = "new_reno")]
@@ -114,10 +116,11 @@ impl Opts {
     }
     fn congestions(&self) -> Vec<Congestion> {
         match self.congestion {
+            CongestionChoice::DeliveryRate => vec![Congestion::DeliveryRate],
             CongestionChoice::Bbr => vec![Congestion::Bbr],
             CongestionChoice::Cubic => vec![Congestion::Cubic],
             CongestionChoice::NewReno => vec![Congestion::NewReno],
-            CongestionChoice::All => vec![Congestion::Bbr, Congestion::Cubic, Congestion::NewReno],
+            CongestionChoice::All => vec![Congestion::DeliveryRate, Congestion::Bbr, Congestion::Cubic, Congestion::NewReno],
         }
     }
 }
