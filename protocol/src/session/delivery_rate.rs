@@ -17,11 +17,12 @@
 //! ever emptying the pipe on purpose.
 //!
 //! Loss: wrap it in [`super::loss_tolerant::LossTolerant`], which only passes
-//! on loss above the radio's own. A loss passed on (at most once per RTT)
-//! lowers the floor by 30 % and the rate estimate by 15 % (a queue overflowing
-//! says the path carries less than measured); without further loss the floor
-//! grows back to the initial window within a second. Persistent congestion
-//! (RFC 9002 §7.6) drops to the minimum window and forgets the rate.
+//! on loss above the radio's own. A loss passed on (one event per RTT) drops
+//! the floor to the model's window less 30 %, so the model paces from then on,
+//! and lowers the rate estimate by 15 % (a queue overflowing says the path
+//! carries less than measured). After a second without such loss the floor
+//! grows back, by a quarter of the initial window a second. Persistent
+//! congestion (RFC 9002 §7.6) drops to the minimum window and forgets the rate.
 
 use std::any::Any;
 use std::collections::VecDeque;
@@ -37,9 +38,10 @@ const CWND_GAIN: f64 = 2.0;
 const RATE_WINDOW: Duration = Duration::from_secs(2);
 /// The min RTT is the min over this long (8 buckets), as BBR's 10 s filter.
 const MIN_RTT_WINDOW: Duration = Duration::from_secs(10);
-/// A passed-on loss multiplies the floor by this…
+/// A passed-on loss sets the floor to the smaller of itself and the model's
+/// window, times this…
 const FLOOR_BACKOFF: f64 = 0.7;
-/// …and the rate estimate by this.
+/// …and multiplies the rate estimate by this.
 const RATE_BACKOFF: f64 = 0.85;
 /// The floor regrows only after this long without a passed-on loss…
 const FLOOR_QUIET: Duration = Duration::from_secs(1);
@@ -62,8 +64,7 @@ impl Default for DeliveryRateConfig {
     /// sets how fast a frame's burst leaves: at quinn BBR's 240 kB and a 45 ms
     /// RTT a 130 kB frame (848×480 with its recovery shards) takes 20 ms to
     /// go out, at 4 MiB about 1 ms. A path that cannot take such bursts loses
-    /// more than the radio does, and the floor backs off (measured through
-    /// the relay's 20 Mbit/s cap: p99 65 ms against 90 ms at 240 kB).
+    /// more than the radio does, and the floor gives way to the model.
     fn default() -> Self {
         DeliveryRateConfig { initial_window: 4 * 1024 * 1024 }
     }
@@ -165,7 +166,7 @@ pub struct DeliveryRate {
     delivered_time: Instant,
     /// Send time of the packet most recently acked (BBR's `first_sent_time`).
     first_sent_time: Instant,
-    /// Bytes in flight as quinn last reported them, plus what was sent since.
+    /// Bytes in flight as quinn last reported them, kept up by what was sent, acked or lost since.
     in_flight: u64,
     sent: VecDeque<SentRecord>,
     /// Delivery rate (bytes/s), windowed max.
@@ -224,7 +225,11 @@ impl DeliveryRate {
             return false;
         }
         self.last_backoff = Some(now);
-        self.floor = (self.floor * FLOOR_BACKOFF).max(self.min_window() as f64);
+        // Congestion says the measured model is the better guide: the floor
+        // falls to the smaller of itself and the model's window, less 30 %.
+        let model = CWND_GAIN * self.rate_now * self.min_rtt_now.unwrap_or(0.0);
+        let floor = if model > 0.0 { self.floor.min(model) } else { self.floor };
+        self.floor = (floor * FLOOR_BACKOFF).max(self.min_window() as f64);
         true
     }
 
@@ -448,31 +453,41 @@ mod tests {
     }
 
     #[test]
-    fn passed_on_loss_backs_off_once_per_round_trip_then_the_floor_grows_back() {
-        let (mut c, t) = warmed(1_000_000);
-        assert_eq!(c.window(), 1_000_000);
-        c.on_congestion_event(t, t, false, PACKET);
-        assert_eq!(c.window(), 700_000);
+    fn passed_on_loss_drops_the_floor_to_the_model_then_it_grows_back() {
+        let t0 = Instant::now();
+        let mut c = DeliveryRate::new(1_000_000, t0, MTU);
+        // A measured model: 5 MB/s over a 20 ms min RTT, so 2 × BDP = 200 kB.
+        c.rate.update(t0, 5e6);
+        c.min_rtt.update(t0, 0.02);
+        c.smoothed_rtt = Duration::from_millis(40);
+        c.on_end_acks(t0, 0, true, None);
+        let near = |w: u64, want: f64| (w as f64 - want).abs() <= 2.0;
+        assert_eq!(c.window(), 1_000_000, "the floor rules while nothing is congested");
+        c.on_congestion_event(t0, t0, false, PACKET);
+        // The floor falls to the model (200 kB) less 30 %; the rate to 85 %: the model's 170 kB rules.
+        assert!(near(c.window(), 170_000.0), "{}", c.window());
         // The same burst of losses, 10 ms later: no second back-off.
-        c.on_congestion_event(t + Duration::from_millis(10), t, false, PACKET);
-        assert_eq!(c.window(), 700_000);
-        // A round trip later it is a new event.
-        c.on_congestion_event(t + Duration::from_millis(50), t, false, PACKET);
-        assert!(c.window().abs_diff(490_000) <= 1, "{}", c.window());
-        // Acks without loss: the floor holds for FLOOR_QUIET, then grows back
-        // to the initial window (in 2 s from 49 %), and no further.
-        let mut now = t + Duration::from_millis(50);
+        c.on_congestion_event(t0 + Duration::from_millis(10), t0, false, PACKET);
+        assert!(near(c.window(), 170_000.0), "{}", c.window());
+        // A round trip later it is a new event: 85 % again.
+        c.on_congestion_event(t0 + Duration::from_millis(50), t0, false, PACKET);
+        assert!(near(c.window(), 144_500.0), "{}", c.window());
+        // Without loss the floor holds for FLOOR_QUIET, then grows back by a
+        // quarter of the initial window a second, up to it and no further.
+        let floor = 0.7 * 140_000.0;
+        let mut now = t0 + Duration::from_millis(50);
         let mut at = |c: &mut DeliveryRate, ms: u64| {
-            while now < t + Duration::from_millis(50 + ms) {
+            while now < t0 + Duration::from_millis(50 + ms) {
                 now += Duration::from_millis(10);
                 c.on_end_acks(now, 0, true, None);
             }
-            c.window()
+            c.floor
         };
-        assert!(at(&mut c, 900).abs_diff(490_000) <= 1);
-        let mid = at(&mut c, 2000);
-        assert!((700_000..800_000).contains(&mid), "{mid}");
-        assert_eq!(at(&mut c, 4000), 1_000_000);
+        assert!((at(&mut c, 900) - floor).abs() < 1.0);
+        let mid = at(&mut c, 3000);
+        assert!((floor + 400_000.0..floor + 550_000.0).contains(&mid), "{mid}");
+        assert_eq!(at(&mut c, 6000), 1_000_000.0);
+        assert_eq!(c.window(), 1_000_000);
     }
 
     #[test]
