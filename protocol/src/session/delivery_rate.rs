@@ -10,9 +10,10 @@
 //! Why not quinn's BBR (0.11): it enters ProbeRTT on the first round of acks
 //! that is not app-limited, because its min-RTT timestamp starts unset and so
 //! counts as expired. That is the first frame burst of every connection: the
-//! window falls to 4 packets for 200 ms and more, and the frames captured in
-//! the first ~400 ms arrive 100–250 ms late (measured through the lossy relay);
-//! and again every 10 s. A flow like ours, a frame every 33 ms, drains the
+//! window falls to 4 packets for 200 ms and more, the first frame takes
+//! 135–250 ms to leave and the first frames processed get their commands
+//! 65–110 ms after capture (measured through the lossy relay); and again
+//! every 10 s. A flow like ours, a frame every 33 ms, drains the
 //! queue between frames, so its RTT samples find the path's floor without
 //! ever emptying the pipe on purpose.
 //!
