@@ -219,19 +219,10 @@ impl DeliveryRate {
         self.min_rtt_now.map(Duration::from_secs_f64)
     }
 
-    /// Lowers the floor for a congestion signal, at most once per round trip
-    /// (a burst of losses is one event); true if it did.
-    fn back_off(&mut self, now: Instant) -> bool {
-        if self.last_backoff.is_some_and(|t| now.saturating_duration_since(t) < self.smoothed_rtt) {
-            return false;
-        }
-        self.last_backoff = Some(now);
-        // Congestion says the measured model is the better guide: the floor
-        // falls to the smaller of itself and the model's window, less 30 %.
-        let model = CWND_GAIN * self.rate_now * self.min_rtt_now.unwrap_or(0.0);
-        let floor = if model > 0.0 { self.floor.min(model) } else { self.floor };
-        self.floor = (floor * FLOOR_BACKOFF).max(self.min_window() as f64);
-        true
+    /// The model's window: `CWND_GAIN` × rate × min RTT (bytes; 0 before
+    /// anything is measured).
+    fn model_window(&self) -> f64 {
+        CWND_GAIN * self.rate_now * self.min_rtt_now.unwrap_or(0.0)
     }
 
     /// `on_ack` with quinn's smoothed RTT (an `RttEstimator` cannot be built outside quinn).
@@ -258,10 +249,11 @@ impl DeliveryRate {
         let send_elapsed = r.time.saturating_duration_since(r.first_sent_time);
         let ack_elapsed = now.saturating_duration_since(r.delivered_time);
         let interval = send_elapsed.max(ack_elapsed).as_secs_f64();
-        // BBR discards samples over less than a min RTT: ack compression
-        // makes them read fast (and one packet's interval can be ~0).
-        let floor = self.min_rtt_now.unwrap_or(0.0).max(1e-4);
-        if interval < floor {
+        // BBR discards samples over less than a min RTT; here that cannot
+        // happen (the interval is at least this packet's RTT, which is at
+        // least the min RTT), but one over under 100 µs (loopback) is noise
+        // and nearly a division by zero.
+        if interval < 1e-4 {
             return;
         }
         let rate = (self.delivered - r.delivered) as f64 / interval;
@@ -313,11 +305,19 @@ impl Controller for DeliveryRate {
             self.last_backoff = Some(now);
             return;
         }
-        if self.back_off(now) {
-            // A queue overflowing says the path carries less than measured.
-            self.rate.scale(RATE_BACKOFF);
-            self.rate_now *= RATE_BACKOFF;
+        // One back-off per round trip: a burst of losses is one event.
+        if self.last_backoff.is_some_and(|t| now.saturating_duration_since(t) < self.smoothed_rtt) {
+            return;
         }
+        self.last_backoff = Some(now);
+        // Congestion says the measured model is the better guide: the floor
+        // falls to the smaller of itself and the model's window, less 30 %.
+        let model = self.model_window();
+        let floor = if model > 0.0 { self.floor.min(model) } else { self.floor };
+        self.floor = (floor * FLOOR_BACKOFF).max(self.min_window() as f64);
+        // A queue overflowing says the path carries less than measured.
+        self.rate.scale(RATE_BACKOFF);
+        self.rate_now *= RATE_BACKOFF;
     }
 
     fn on_mtu_update(&mut self, new_mtu: u16) {
@@ -325,9 +325,7 @@ impl Controller for DeliveryRate {
     }
 
     fn window(&self) -> u64 {
-        let bdp = self.rate_now * self.min_rtt_now.unwrap_or(0.0);
-        let w = (CWND_GAIN * bdp).max(self.floor) as u64;
-        w.clamp(self.min_window(), MAX_WINDOW)
+        (self.model_window().max(self.floor) as u64).clamp(self.min_window(), MAX_WINDOW)
     }
 
     fn clone_box(&self) -> Box<dyn Controller> {
