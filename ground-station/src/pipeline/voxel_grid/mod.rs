@@ -46,24 +46,62 @@ pub struct VoxelScratch {
     tmp: Vec<u64>,
     wide: Vec<(u64, u32)>,
     passed: Vec<[f32; 3]>,
-    table: VoxelTable,
-    /// The second half's table when two threads accumulate.
-    table2: VoxelTable,
+    runs: Runs,
+    /// The second half's runs when two threads accumulate.
+    runs2: Runs,
 }
 
-/// Open-addressing map from a voxel's packed absolute cell to a dense id, with per-voxel sums.
-#[derive(Debug, Default)]
-struct VoxelTable {
-    /// (packed cell, id, epoch) per slot; a slot of an older epoch is free,
-    /// so clearing the table is one increment, not a write per voxel.
-    slots: Vec<(u64, u32, u32)>,
-    epoch: u32,
-    cell: Vec<u64>,
-    /// x, y, z sums and the point count.
-    acc: Vec<([f32; 3], u32)>,
+/// What the accumulation writes: every run of consecutive kept points that
+/// share a voxel, in input order, with the run's sums.
+///
+/// Why runs and a sort rather than a hash table of voxels: each run is written
+/// once, in order, and a stable sort of the runs by PCL's linear index both
+/// brings a voxel's runs together (in input order) and puts the voxels in
+/// PCL's output order. A table of voxels would be looked up once per run at a
+/// random place (a cache miss per new voxel) and still need that sort.
+#[derive(Debug, Default, PartialEq)]
+struct Runs {
+    /// Packed absolute cell of each run (21 bits per axis, offset by [`HALF_RANGE`]).
+    key: Vec<u64>,
+    /// x, y, z sums of each run's points (the 4th lane is unused) …
+    sum: Vec<[f32; 4]>,
+    /// … and how many points it has (≥ 1).
+    count: Vec<u32>,
+    /// The lowest and highest packed cell coordinate per axis over the runs
+    /// (the accumulation tracks them; `u32::MAX` and 0 while there are none).
+    lo: [u32; 3],
+    hi: [u32; 3],
     /// The branch-free loop's buffers.
     #[cfg(target_arch = "x86_64")]
-    runs: runs_avx2::RunScratch,
+    chunk: runs_avx2::ChunkScratch,
+}
+
+impl Runs {
+    fn clear(&mut self) {
+        self.key.clear();
+        self.sum.clear();
+        self.count.clear();
+        self.lo = [u32::MAX; 3];
+        self.hi = [0; 3];
+    }
+
+    #[inline]
+    fn push(&mut self, key: u64, sum: [f32; 3], count: u32) {
+        self.key.push(key);
+        self.sum.push([sum[0], sum[1], sum[2], 0.0]);
+        self.count.push(count);
+    }
+
+    /// Appends `other`'s runs (a later part of the cloud) after these.
+    fn append(&mut self, other: &Runs) {
+        self.key.extend_from_slice(&other.key);
+        self.sum.extend_from_slice(&other.sum);
+        self.count.extend_from_slice(&other.count);
+        for k in 0..3 {
+            self.lo[k] = self.lo[k].min(other.lo[k]);
+            self.hi[k] = self.hi[k].max(other.hi[k]);
+        }
+    }
 }
 
 /// The points the accumulation keeps: finite, with `p[axis]` in `[lo, hi]`
@@ -80,98 +118,6 @@ impl Window {
 }
 
 const EMPTY: u64 = u64::MAX;
-
-impl VoxelTable {
-    fn clear(&mut self) {
-        self.epoch = self.epoch.wrapping_add(1);
-        if self.slots.len() < 1 << 12 || self.epoch == 0 {
-            let len = self.slots.len().max(1 << 12);
-            self.slots.clear();
-            self.slots.resize(len, (EMPTY, 0, 0));
-            self.epoch = 1;
-        }
-        self.cell.clear();
-        self.acc.clear();
-    }
-
-    #[inline]
-    fn slot_of(key: u64, mask: usize) -> usize {
-        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize & mask
-    }
-
-    /// Hints the CPU to fetch `key`'s first slot (the lookup that follows then
-    /// finds it in cache; a voxel's first lookup otherwise misses it).
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    fn prefetch(&self, key: u64) {
-        let s = Self::slot_of(key, self.slots.len() - 1);
-        // SAFETY: a prefetch has no effect on memory; `s` is within `slots`.
-        unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(self.slots.as_ptr().add(s) as *const i8) };
-    }
-
-    /// The id of `key`'s voxel, created (with zero sums) if new.
-    #[inline]
-    fn id(&mut self, key: u64) -> usize {
-        let mask = self.slots.len() - 1;
-        let mut s = Self::slot_of(key, mask);
-        loop {
-            let (k, id, epoch) = self.slots[s];
-            if epoch != self.epoch {
-                break;
-            }
-            if k == key {
-                return id as usize;
-            }
-            s = (s + 1) & mask;
-        }
-        let id = self.cell.len();
-        self.slots[s] = (key, id as u32, self.epoch);
-        self.cell.push(key);
-        self.acc.push(([0.0; 3], 0));
-        if self.cell.len() * 2 > self.slots.len() {
-            self.grow();
-        }
-        id
-    }
-
-    fn grow(&mut self) {
-        let cap = self.slots.len() * 2;
-        self.slots.clear();
-        self.slots.resize(cap, (EMPTY, 0, 0));
-        self.epoch = 1;
-        for (id, &key) in self.cell.iter().enumerate() {
-            let mut s = Self::slot_of(key, cap - 1);
-            while self.slots[s].2 == self.epoch {
-                s = (s + 1) & (cap - 1);
-            }
-            self.slots[s] = (key, id as u32, self.epoch);
-        }
-    }
-}
-
-/// A direct-mapped cache of recently used voxels in front of a [`VoxelTable`].
-/// Nearby points (the previous column and row of an organized cloud) mostly
-/// share voxels: the cache stays in L1, where the table itself would miss the
-/// cache on every lookup.
-struct RecentVoxels(Vec<(u64, u32)>);
-
-impl RecentVoxels {
-    const BITS: u32 = 11;
-
-    fn new() -> Self {
-        RecentVoxels(vec![(EMPTY, 0); 1 << Self::BITS])
-    }
-
-    /// The id of `key`'s voxel in `t` (created if new).
-    #[inline(always)]
-    fn id(&mut self, t: &mut VoxelTable, key: u64) -> usize {
-        let slot = &mut self.0[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - Self::BITS)) as usize];
-        if slot.0 != key {
-            *slot = (key, t.id(key) as u32);
-        }
-        slot.1 as usize
-    }
-}
 
 /// `floor(v)` as an integer, for |v| < 2^31 (SSE2 has no float floor; this avoids a libm call).
 #[inline(always)]
@@ -201,10 +147,8 @@ pub fn voxel_grid(
 ) -> Result<(), PipelineError> {
     params.validate()?;
     out.clear();
-    if let Some((_, b)) = accumulate_parallel(points, Window::FINITE, params, scratch) {
-        if let Some(b) = b {
-            emit_in_pcl_order(b, params, scratch, out);
-        }
+    if accumulate_parallel(points, Window::FINITE, 1.0 / params.leaf, scratch).is_some() {
+        emit_in_pcl_order(params, scratch, out);
         return Ok(());
     }
     match bounds.or_else(|| Bounds::of(points)) {
@@ -234,10 +178,8 @@ pub(crate) fn pass_through_voxel_grid_validated(
 ) -> Result<usize, PipelineError> {
     out.clear();
     let window = Window { axis: pass.axis.index(), lo: pass.min, hi: pass.max };
-    if let Some((n, b)) = accumulate_parallel(points, window, params, scratch) {
-        if let Some(b) = b {
-            emit_in_pcl_order(b, params, scratch, out);
-        }
+    if let Some(n) = accumulate_parallel(points, window, 1.0 / params.leaf, scratch) {
+        emit_in_pcl_order(params, scratch, out);
         return Ok(n);
     }
     // Points too far from the origin for packed cells: the two stages apart.
@@ -252,90 +194,60 @@ pub(crate) fn pass_through_voxel_grid_validated(
     r.map(|()| n)
 }
 
-/// [`accumulate_cells`] into `s.table`; on a rayon pool of more than one
-/// thread, the two halves of a large cloud in parallel, merged.
-fn accumulate_parallel(
-    points: &[[f32; 3]],
-    window: Window,
-    params: &VoxelGridParams,
-    s: &mut VoxelScratch,
-) -> Option<(usize, Option<CellBounds>)> {
+/// [`accumulate_runs`] into `s.runs` (inverse leaf `inv`); on a rayon pool of
+/// more than one thread, the two halves of a large cloud in parallel, the
+/// second half's runs appended to the first's.
+fn accumulate_parallel(points: &[[f32; 3]], window: Window, inv: f32, s: &mut VoxelScratch) -> Option<usize> {
     if rayon::current_num_threads() < 2 || points.len() < 1 << 16 {
-        return accumulate_cells(points, window, params, &mut s.table);
+        return accumulate_runs(points, window, inv, &mut s.runs);
     }
     let (a, b) = points.split_at(points.len() / 2);
-    let (t1, t2) = (&mut s.table, &mut s.table2);
-    let (r1, r2) = rayon::join(|| accumulate_cells(a, window, params, t1), || accumulate_cells(b, window, params, t2));
-    let ((n1, b1), (n2, b2)) = (r1?, r2?);
-    for (&key, &(sum, count)) in s.table2.cell.iter().zip(&s.table2.acc) {
-        let id = s.table.id(key);
-        flush(&mut s.table.acc[id], sum, count);
-    }
-    let bounds = match (b1, b2) {
-        (Some((l1, h1)), Some((l2, h2))) => {
-            Some(([l1[0].min(l2[0]), l1[1].min(l2[1]), l1[2].min(l2[2])], [h1[0].max(h2[0]), h1[1].max(h2[1]), h1[2].max(h2[2])]))
-        }
-        (x, y) => x.or(y),
-    };
-    Some((n1 + n2, bounds))
+    let (r1, r2) = (&mut s.runs, &mut s.runs2);
+    let (n1, n2) = rayon::join(|| accumulate_runs(a, window, inv, r1), || accumulate_runs(b, window, inv, r2));
+    let n = n1? + n2?;
+    s.runs.append(&s.runs2);
+    Some(n)
 }
 
-/// The voxels of the points `window` keeps: on CPUs with AVX2 by the
-/// branch-free loop of [`runs_avx2`], otherwise (the rover's board may have
-/// no AVX2: no build-wide target-cpu) by [`accumulate_cells_body`]. Same
-/// results either way, bit for bit.
-fn accumulate_cells(
-    points: &[[f32; 3]],
-    window: Window,
-    params: &VoxelGridParams,
-    t: &mut VoxelTable,
-) -> Option<(usize, Option<CellBounds>)> {
+/// The runs of the points `window` keeps (cells `floor(p · inv)`), into `runs`
+/// (cleared first): on CPUs with AVX2 by the branch-free loop of
+/// [`runs_avx2`], otherwise (the rover's board may have no AVX2: no build-wide
+/// target-cpu) by [`accumulate_runs_body`]. Same runs either way, bit for bit.
+/// Returns how many points were kept, or `None` when a kept point's cell is
+/// beyond ±[`HALF_RANGE`] or more than 2³² points were kept.
+fn accumulate_runs(points: &[[f32; 3]], window: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt") && points.len() <= u32::MAX as usize {
         // SAFETY: the CPU supports AVX2 (and so SSE4.1) and POPCNT, checked just above.
-        return unsafe { runs_avx2::accumulate_cells(points, window, params, t) };
+        return unsafe { runs_avx2::accumulate_runs(points, window, inv, runs) };
     }
-    accumulate_cells_portable(points, window, params, t)
+    accumulate_runs_portable(points, window, inv, runs)
 }
 
-/// [`accumulate_cells_body`] with the window's axis a constant inside the loop.
-fn accumulate_cells_portable(
-    points: &[[f32; 3]],
-    w: Window,
-    params: &VoxelGridParams,
-    t: &mut VoxelTable,
-) -> Option<(usize, Option<CellBounds>)> {
+/// [`accumulate_runs_body`] with the window's axis a constant inside the loop.
+fn accumulate_runs_portable(points: &[[f32; 3]], w: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
+    runs.clear();
     match w.axis {
-        0 => accumulate_cells_body(points, |p| keep(p, 0, w.lo, w.hi), params, t),
-        1 => accumulate_cells_body(points, |p| keep(p, 1, w.lo, w.hi), params, t),
-        _ => accumulate_cells_body(points, |p| keep(p, 2, w.lo, w.hi), params, t),
+        0 => accumulate_runs_body(points, |p| keep(p, 0, w.lo, w.hi), inv, runs),
+        1 => accumulate_runs_body(points, |p| keep(p, 1, w.lo, w.hi), inv, runs),
+        _ => accumulate_runs_body(points, |p| keep(p, 2, w.lo, w.hi), inv, runs),
     }
 }
 
-/// Sums the points accepted by `take` per voxel, keyed by absolute cell.
-/// Returns the count taken and the lowest and highest occupied cell per axis
-/// (`None` if none), or `None` when a cell is beyond ±[`HALF_RANGE`].
+/// Appends the runs of the points accepted by `take` to `runs` (and widens
+/// its bounds to them), keyed by absolute cell (see [`accumulate_runs`]).
 #[inline(always)]
-fn accumulate_cells_body(
-    points: &[[f32; 3]],
-    take: impl Fn(&[f32; 3]) -> bool,
-    params: &VoxelGridParams,
-    t: &mut VoxelTable,
-) -> Option<(usize, Option<CellBounds>)> {
-    let inv = 1.0f32 / params.leaf;
+fn accumulate_runs_body(points: &[[f32; 3]], take: impl Fn(&[f32; 3]) -> bool, inv: f32, runs: &mut Runs) -> Option<usize> {
     const M: u64 = (1 << 21) - 1;
-    t.clear();
     let mut n = 0usize;
     let mut out_of_range = false;
-    let mut recent = RecentVoxels::new();
     // The current voxel as scaled-space cell [c, c+1) per axis: a point inside
     // it needs no floor (`c ≤ s < c+1` ⇔ `floor(s) = c` while |c| < 2^24).
     let mut cur_lo = [f32::NAN; 3];
     let mut cur_hi = [f32::NAN; 3];
-    // The run of points in the current voxel is summed in registers and added
-    // to the voxel's sums when the run ends (a different float summation order
+    // The open run, summed in registers (a different float summation order
     // than PCL's sort, which is unspecified too: both agree to ~1e-7).
-    let mut cur = (usize::MAX, [0f32; 3], 0u32);
+    let mut cur = (EMPTY, [0f32; 3], 0u32);
     for p in points {
         if !take(p) {
             continue;
@@ -347,7 +259,7 @@ fn accumulate_cells_body(
             & (sc[2] >= cur_lo[2]) & (sc[2] < cur_hi[2]);
         if !inside {
             if cur.2 > 0 {
-                flush(&mut t.acc[cur.0], cur.1, cur.2);
+                runs.push(cur.0, cur.1, cur.2);
             }
             let c = [ffloor(sc[0]), ffloor(sc[1]), ffloor(sc[2])];
             out_of_range |= c.iter().any(|&v| !(-HALF_RANGE..HALF_RANGE).contains(&v));
@@ -355,7 +267,12 @@ fn accumulate_cells_body(
             let key = ((c[0] + HALF_RANGE) as u64 & M)
                 | (((c[1] + HALF_RANGE) as u64 & M) << 21)
                 | (((c[2] + HALF_RANGE) as u64 & M) << 42);
-            cur = (recent.id(t, key), [0.0; 3], 0);
+            for k in 0..3 {
+                let v = (c[k] + HALF_RANGE) as u32;
+                runs.lo[k] = runs.lo[k].min(v);
+                runs.hi[k] = runs.hi[k].max(v);
+            }
+            cur = (key, [0.0; 3], 0);
             cur_lo = [c[0] as f32, c[1] as f32, c[2] as f32];
             cur_hi = [cur_lo[0] + 1.0, cur_lo[1] + 1.0, cur_lo[2] + 1.0];
         }
@@ -365,82 +282,69 @@ fn accumulate_cells_body(
         cur.2 += 1;
     }
     if cur.2 > 0 {
-        flush(&mut t.acc[cur.0], cur.1, cur.2);
+        runs.push(cur.0, cur.1, cur.2);
     }
-    finish_cells(t, n, out_of_range)
+    (!out_of_range && n <= u32::MAX as usize).then_some(n)
 }
 
-/// The accumulation's result from its table: `None` when a cell was out of
-/// range or too many points were kept, else the count and the occupied cells' bounds.
-fn finish_cells(t: &VoxelTable, n: usize, out_of_range: bool) -> Option<(usize, Option<CellBounds>)> {
+/// Writes the centroids of the accumulated runs' voxels in PCL's order: by
+/// linear index over the occupied cells' bounding box (floor is monotonic, so
+/// PCL's `min_b = floor(min_p / leaf)` is the lowest occupied cell), each the
+/// sum of its runs in input order over the sum of their counts.
+fn emit_in_pcl_order(params: &VoxelGridParams, s: &mut VoxelScratch, out: &mut Vec<[f32; 3]>) {
     const M: u64 = (1 << 21) - 1;
-    if out_of_range || n > u32::MAX as usize {
-        return None;
+    let runs = &s.runs;
+    if runs.key.is_empty() {
+        return;
     }
-    if n == 0 {
-        return Some((0, None));
-    }
-    let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
-    for &c in &t.cell {
-        for k in 0..3 {
-            let v = ((c >> (21 * k)) & M) as i32 - HALF_RANGE;
-            lo[k] = lo[k].min(v);
-            hi[k] = hi[k].max(v);
-        }
-    }
-    Some((n, Some((lo, hi))))
-}
-
-#[inline(always)]
-fn flush(acc: &mut ([f32; 3], u32), sum: [f32; 3], count: u32) {
-    acc.0[0] += sum[0];
-    acc.0[1] += sum[1];
-    acc.0[2] += sum[2];
-    acc.1 += count;
-}
-
-/// Lowest and highest occupied cell per axis.
-type CellBounds = ([i32; 3], [i32; 3]);
-
-/// Writes the centroids of the accumulated voxels in PCL's order: by linear
-/// index over the cell bounding box `(lo, hi)` (floor is monotonic, so PCL's
-/// `min_b = floor(min_p / leaf)` is the lowest occupied cell).
-fn emit_in_pcl_order((lo, hi): CellBounds, params: &VoxelGridParams, s: &mut VoxelScratch, out: &mut Vec<[f32; 3]>) {
-    let div = [(hi[0] - lo[0] + 1) as u64, (hi[1] - lo[1] + 1) as u64, (hi[2] - lo[2] + 1) as u64];
+    let (lo, hi) = (runs.lo.map(u64::from), runs.hi.map(u64::from));
     // ≤ 2^21 per axis, so ≤ 2^63 cells: no overflow.
-    let cells = div[0] * div[1] * div[2];
-    let (m1, m2) = (div[0], div[0] * div[1]);
-    const M: u64 = (1 << 21) - 1;
-    let off = |c: u64, k: usize| (c & M) as i64 - HALF_RANGE as i64 - lo[k] as i64;
-    let t = &s.table;
-    let linear = |c: u64| off(c, 0) as u64 + off(c >> 21, 1) as u64 * m1 + off(c >> 42, 2) as u64 * m2;
-    let nvox = t.cell.len();
+    let (m1, m2) = (hi[0] - lo[0] + 1, (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1));
+    let cells = m2 * (hi[2] - lo[2] + 1);
+    let linear = |c: u64| ((c & M) - lo[0]) + (((c >> 21) & M) - lo[1]) * m1 + ((c >> 42) - lo[2]) * m2;
+    let nruns = runs.key.len();
     let key_bits = 64 - (cells.max(2) - 1).leading_zeros();
-    let id_bits = 64 - (nvox.max(2) as u64 - 1).leading_zeros();
+    let run_bits = 64 - (nruns.max(2) as u64 - 1).leading_zeros();
     let min_pts = params.min_points_per_voxel.max(1);
-    out.reserve(nvox);
-    let mut emit = |id: usize| {
-        let (sum, c) = t.acc[id];
-        if c >= min_pts {
-            let c = c as f32;
-            out.push([sum[0] / c, sum[1] / c, sum[2] / c]);
-        }
-    };
-    if key_bits + id_bits <= 64 {
+    if key_bits + run_bits <= 64 {
         s.keys.clear();
-        s.keys.extend(t.cell.iter().enumerate().map(|(id, &c)| (linear(c) << id_bits) | id as u64));
-        radix_sort_bits(&mut s.keys, &mut s.tmp, id_bits, key_bits);
-        let mask = (1u64 << id_bits) - 1;
-        for &k in &s.keys {
-            emit((k & mask) as usize);
-        }
+        s.keys.extend(runs.key.iter().enumerate().map(|(r, &c)| (linear(c) << run_bits) | r as u64));
+        radix_sort_bits(&mut s.keys, &mut s.tmp, run_bits, key_bits);
+        let mask = (1u64 << run_bits) - 1;
+        sum_sorted_runs(runs, &s.keys, |&k| (k >> run_bits, (k & mask) as usize), min_pts, out);
     } else {
         s.wide.clear();
-        s.wide.extend(t.cell.iter().enumerate().map(|(id, &c)| (linear(c), id as u32)));
+        s.wide.extend(runs.key.iter().enumerate().map(|(r, &c)| (linear(c), r as u32)));
         s.wide.sort_unstable();
-        for &(_, id) in &s.wide {
-            emit(id as usize);
+        sum_sorted_runs(runs, &s.wide, |&(lin, r)| (lin, r as usize), min_pts, out);
+    }
+}
+
+/// Pushes one centroid per voxel with at least `min_pts` points, given the
+/// runs `sorted` in increasing linear index (`at` gives an entry's linear
+/// index and run): each voxel's runs added up in input order from zero (as
+/// PCL's float sums start from zero).
+#[inline(always)]
+fn sum_sorted_runs<T>(runs: &Runs, sorted: &[T], at: impl Fn(&T) -> (u64, usize), min_pts: u32, out: &mut Vec<[f32; 3]>) {
+    let (mut voxel, mut sum, mut count) = (EMPTY, [0f32; 3], 0u32);
+    for e in sorted {
+        let (lin, r) = at(e);
+        if lin != voxel {
+            if count >= min_pts {
+                let c = count as f32;
+                out.push([sum[0] / c, sum[1] / c, sum[2] / c]);
+            }
+            (voxel, sum, count) = (lin, [0.0; 3], 0);
         }
+        let run = &runs.sum[r];
+        sum[0] += run[0];
+        sum[1] += run[1];
+        sum[2] += run[2];
+        count += runs.count[r];
+    }
+    if count >= min_pts {
+        let c = count as f32;
+        out.push([sum[0] / c, sum[1] / c, sum[2] / c]);
     }
 }
 
@@ -530,37 +434,71 @@ pub(crate) fn radix_sort_bits(v: &mut Vec<u64>, tmp: &mut Vec<u64>, lo: u32, bit
     const MAX_DIGIT: u32 = 11;
     let passes = bits.div_ceil(MAX_DIGIT);
     let digit = bits.div_ceil(passes);
-    let buckets = 1usize << digit;
-    let mask = (buckets - 1) as u64;
-    // All histograms in one read of the data.
-    let mut hist = vec![0u32; buckets * passes as usize];
-    for &x in v.iter() {
-        for p in 0..passes as usize {
-            let d = ((x >> (lo + p as u32 * digit)) & mask) as usize;
-            hist[p * buckets + d] += 1;
-        }
-    }
     tmp.clear();
     tmp.resize(v.len(), 0);
-    for p in 0..passes as usize {
-        let h = &mut hist[p * buckets..(p + 1) * buckets];
-        if h.iter().any(|&c| c as usize == v.len()) {
-            continue; // every element has the same digit: this pass would be the identity
+    let mut hist = vec![[0u32; 4]; 1 << digit];
+    for p in 0..passes {
+        if radix_pass(v, tmp, lo + p * digit, (1 << digit) - 1, &mut hist) {
+            std::mem::swap(v, tmp);
         }
-        let mut sum = 0u32;
+    }
+}
+
+/// One stable counting-sort pass of `v` into `out` by the digit `(x >> shift) & mask`
+/// (`hist` has `mask + 1` entries). Returns false, with `out` untouched, when
+/// every element has the same digit (the pass would be the identity).
+///
+/// Why four quarters: neighbouring keys often share a digit, and one running
+/// offset per digit would chain each element's store on the one before (a
+/// store-to-load forward per element). `v`'s four contiguous quarters each get
+/// their own offsets, taken in turn: four independent chains, and still stable
+/// because each quarter's bucket range lies after the previous quarter's.
+#[inline(never)]
+fn radix_pass(v: &[u64], out: &mut [u64], shift: u32, mask: u64, hist: &mut [[u32; 4]]) -> bool {
+    let digit = |x: u64| ((x >> shift) & mask) as usize;
+    let quarter = v.len().div_ceil(4);
+    let q: [&[u64]; 4] = std::array::from_fn(|k| &v[(k * quarter).min(v.len())..((k + 1) * quarter).min(v.len())]);
+    // The last quarter is the shortest; the others' extra elements go after the interleaved loop.
+    let common = q[3].len();
+    hist.fill([0; 4]);
+    for i in 0..common {
+        for k in 0..4 {
+            hist[digit(q[k][i])][k] += 1;
+        }
+    }
+    for k in 0..3 {
+        for &x in &q[k][common..] {
+            hist[digit(x)][k] += 1;
+        }
+    }
+    let mut sum = 0u32;
+    for h in hist.iter_mut() {
+        let total = h[0] + h[1] + h[2] + h[3];
+        if total as usize == v.len() {
+            return false;
+        }
         for c in h.iter_mut() {
             let t = *c;
             *c = sum;
             sum += t;
         }
-        let shift = lo + p as u32 * digit;
-        for &x in v.iter() {
-            let d = ((x >> shift) & mask) as usize;
-            tmp[h[d] as usize] = x;
-            h[d] += 1;
-        }
-        std::mem::swap(v, tmp);
     }
+    for i in 0..common {
+        for k in 0..4 {
+            let x = q[k][i];
+            let slot = &mut hist[digit(x)][k];
+            out[*slot as usize] = x;
+            *slot += 1;
+        }
+    }
+    for k in 0..3 {
+        for &x in &q[k][common..] {
+            let slot = &mut hist[digit(x)][k];
+            out[*slot as usize] = x;
+            *slot += 1;
+        }
+    }
+    true
 }
 
 #[cfg(test)]
@@ -652,43 +590,74 @@ mod tests {
     }
 
     /// The portable loop (what a rover board without AVX2 runs) and the
-    /// dispatched one (the branch-free AVX2 loop here) agree bit for bit: with
-    /// and without a pass-through window on each axis, holes, lengths that are
-    /// not a multiple of the block or the chunk, a voxel run across chunks, and
-    /// an out-of-range point.
+    /// dispatched one (the branch-free AVX2 loop here) write the same runs,
+    /// bit for bit: with and without a pass-through window on each axis,
+    /// holes, lengths that are not a multiple of the block or the chunk, a run
+    /// across chunks, and an out-of-range point.
     #[test]
     fn portable_and_dispatched_loops_agree() {
         let pts: Vec<[f32; 3]> = (0..50_003).map(|i| {
             let (u, v) = ((i % 250) as f32, (i / 250) as f32);
             if i % 11 == 0 || (i / 7) % 13 == 0 { [f32::NAN; 3] } else { [u * 0.004 - 0.5, v * 0.004 - 0.4, 1.0 + 0.2 * (u * 0.03).cos()] }
         }).collect();
-        let vp = VoxelGridParams { leaf: 0.01, min_points_per_voxel: 0 };
+        let inv = 1.0 / 0.01f32;
+        let same = |a: &Runs, b: &Runs| {
+            a.key == b.key && a.count == b.count && (a.lo, a.hi) == (b.lo, b.hi) && a.sum.iter().zip(&b.sum).all(|(x, y)| (0..3).all(|k| x[k].to_bits() == y[k].to_bits()))
+        };
         let windows = [Window::FINITE, Window { axis: 0, lo: -0.3, hi: 0.4 }, Window { axis: 1, lo: -0.37, hi: 1e9 }, Window { axis: 2, lo: 1.05, hi: 1.15 }];
         for (w, len) in windows.iter().zip([50_003, 49_999, 1024 * 7 + 5, 3]) {
-            let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
-            let ra = accumulate_cells(&pts[..len], *w, &vp, &mut a);
-            let rb = accumulate_cells_portable(&pts[..len], *w, &vp, &mut b);
+            let (mut a, mut b) = (Runs::default(), Runs::default());
+            let ra = accumulate_runs(&pts[..len], *w, inv, &mut a);
+            let rb = accumulate_runs_portable(&pts[..len], *w, inv, &mut b);
             assert_eq!(ra, rb, "{w:?}");
-            assert_eq!(a.cell, b.cell, "{w:?}");
-            assert!(a.acc.iter().zip(&b.acc).all(|(x, y)| x.1 == y.1 && (0..3).all(|k| x.0[k].to_bits() == y.0[k].to_bits())), "{w:?}");
-            assert!(len < 100 || a.cell.len() > 500, "{w:?}: {}", a.cell.len());
+            assert!(same(&a, &b), "{w:?}: {} vs {} runs", a.key.len(), b.key.len());
+            assert!(len < 100 || a.key.len() > 1000, "{w:?}: {}", a.key.len());
+            assert!(a.count.iter().all(|&c| c > 0) && a.key.windows(2).all(|k| k[0] != k[1]), "{w:?}");
         }
-        // A thousand points in one voxel spanning chunk boundaries.
+        // A thousand points in one voxel spanning chunk boundaries: one run.
         let one: Vec<[f32; 3]> = (0..3000).map(|i| [0.001 * (i % 7) as f32, 0.002, 0.003 * (i % 3) as f32]).collect();
-        let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
-        assert_eq!(accumulate_cells(&one, Window::FINITE, &vp, &mut a), accumulate_cells_portable(&one, Window::FINITE, &vp, &mut b));
-        assert_eq!((a.cell.len(), a.acc[0].1), (1, 3000));
-        assert_eq!(a.acc, b.acc);
+        let (mut a, mut b) = (Runs::default(), Runs::default());
+        assert_eq!(accumulate_runs(&one, Window::FINITE, inv, &mut a), accumulate_runs_portable(&one, Window::FINITE, inv, &mut b));
+        assert_eq!((a.key.len(), a.count[0]), (1, 3000));
+        assert!(same(&a, &b));
         // A kept point beyond the packed cells' range sends both to the exact path.
         let mut far = pts[..2000].to_vec();
         far[1500] = [0.0, 2e5, 1.0];
-        let (mut a, mut b) = (VoxelTable::default(), VoxelTable::default());
-        assert_eq!(accumulate_cells(&far, Window::FINITE, &vp, &mut a), None);
-        assert_eq!(accumulate_cells_portable(&far, Window::FINITE, &vp, &mut b), None);
+        let (mut a, mut b) = (Runs::default(), Runs::default());
+        assert_eq!(accumulate_runs(&far, Window::FINITE, inv, &mut a), None);
+        assert_eq!(accumulate_runs_portable(&far, Window::FINITE, inv, &mut b), None);
         // ... but not when the window drops it.
         let w = Window { axis: 1, lo: -1.0, hi: 1.0 };
-        assert!(accumulate_cells(&far, w, &vp, &mut a).is_some());
-        assert_eq!(accumulate_cells(&far, w, &vp, &mut a), accumulate_cells_portable(&far, w, &vp, &mut b));
+        let (mut a, mut b) = (Runs::default(), Runs::default());
+        assert!(accumulate_runs(&far, w, inv, &mut a).is_some());
+        assert_eq!(accumulate_runs(&far, w, inv, &mut a), accumulate_runs_portable(&far, w, inv, &mut b));
+        assert!(same(&a, &b));
+    }
+
+    /// A voxel visited by several runs (rows of an organized cloud) gets the
+    /// sum of all of them, and the fast path still equals the exact one on
+    /// such a cloud (runs of many points, not just single points).
+    #[test]
+    fn runs_of_one_voxel_are_summed_together() {
+        // 200 × 100 grid at 2 mm, leaf 1 cm: runs of 5 points, 5 rows per voxel.
+        let pts: Vec<[f32; 3]> = (0..20_000).map(|i| [(i % 200) as f32 * 0.002 + 0.0005, (i / 200) as f32 * 0.002 + 0.0005, 1.0]).collect();
+        let vp = VoxelGridParams { leaf: 0.01, min_points_per_voxel: 0 };
+        let mut s = VoxelScratch::default();
+        let mut fast = Vec::new();
+        voxel_grid(&pts, None, &vp, &mut s, &mut fast).unwrap();
+        assert!(s.runs.key.len() >= 3500, "{}", s.runs.key.len());
+        assert_eq!(fast.len(), 40 * 20);
+        let mut exact = Vec::new();
+        generic(&pts, Bounds::of(&pts).unwrap(), &vp, &mut VoxelScratch::default(), &mut exact).unwrap();
+        assert_eq!(fast.len(), exact.len());
+        for (a, b) in fast.iter().zip(&exact) {
+            assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-6), "{a:?} vs {b:?}");
+        }
+        // 25 points per voxel: min_points 26 drops all, 25 keeps all.
+        for (m, want) in [(25, 800), (26, 0)] {
+            voxel_grid(&pts, None, &VoxelGridParams { leaf: 0.01, min_points_per_voxel: m }, &mut s, &mut fast).unwrap();
+            assert_eq!(fast.len(), want, "min_points {m}");
+        }
     }
 
     #[test]

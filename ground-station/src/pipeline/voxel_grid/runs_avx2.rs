@@ -6,38 +6,31 @@
 //! in the current voxel — and on real clouds (holes between valid pixels,
 //! a new voxel every 2–10 points) those branches mispredict often enough to
 //! cost most of the stage's time. Here each chunk of the cloud goes through
-//! three passes that branch only on loop counts:
+//! two passes that branch only on loop counts:
 //! 1. eight points at a time: the window test, the cells and their packed
 //!    keys, and the kept points' keys and indices packed together
 //!    (`vpermd` by a table of the kept-lane masks);
 //! 2. the kept points in order: each is added to the running sum of its run
 //!    of equal keys, the sum reset by a mask where a run begins, and every run
 //!    written out as it ends (an unconditional store that only advances when a
-//!    new run begins);
-//! 3. the finished runs: looked up and added to their voxels, as the portable
-//!    loop does at the end of each run.
+//!    new run begins).
 //!
-//! Runs, lookups and sums happen in the same order with the same float
-//! operations as the portable loop, so the result is bit for bit the same
+//! Runs and sums happen in the same order with the same float operations as
+//! the portable loop, so the runs are bit for bit the same
 //! (`portable_and_dispatched_loops_agree`).
 
 use std::arch::x86_64::*;
 
-use super::{finish_cells, flush, CellBounds, RecentVoxels, VoxelGridParams, VoxelTable, Window, EMPTY, HALF_RANGE};
+use super::{Runs, Window, EMPTY, HALF_RANGE};
 
-/// Input points per chunk: the chunk's keys, indices and runs (about 40 KiB) stay in L1/L2.
+/// Input points per chunk: the chunk's keys and indices (about 12 KiB) stay in L1.
 const CHUNK: usize = 1024;
-/// How many runs ahead pass 3 prefetches the voxel table.
-const PREFETCH: usize = 16;
 
-/// Buffers of the three passes, reused between calls.
-#[derive(Debug, Default)]
-pub(super) struct RunScratch {
+/// Pass 1's buffers, reused between calls.
+#[derive(Debug, Default, PartialEq)]
+pub(super) struct ChunkScratch {
     keys: Vec<u64>,
     idx: Vec<u32>,
-    run_key: Vec<u64>,
-    run_sum: Vec<[f32; 4]>,
-    run_count: Vec<u32>,
 }
 
 /// For each 8-bit mask of kept lanes, the kept lanes' numbers first (in order).
@@ -80,45 +73,26 @@ const fn pack4() -> [[u32; 8]; 16] {
     t
 }
 
-/// [`super::accumulate_cells_body`] of the points `window` keeps, the same result bit for bit.
+/// [`super::accumulate_runs_body`] of the points `window` keeps, the same runs bit for bit.
 ///
 /// # Safety
 /// The CPU must support AVX2 (and so SSE4.1) and POPCNT.
 #[target_feature(enable = "avx2,sse4.1,popcnt")]
-pub(super) unsafe fn accumulate_cells(
-    points: &[[f32; 3]],
-    window: Window,
-    params: &VoxelGridParams,
-    t: &mut VoxelTable,
-) -> Option<(usize, Option<CellBounds>)> {
+pub(super) unsafe fn accumulate_runs(points: &[[f32; 3]], window: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
     match window.axis {
-        0 => accumulate::<0>(points, window, params, t),
-        1 => accumulate::<1>(points, window, params, t),
-        _ => accumulate::<2>(points, window, params, t),
+        0 => accumulate::<0>(points, window, inv, runs),
+        1 => accumulate::<1>(points, window, inv, runs),
+        _ => accumulate::<2>(points, window, inv, runs),
     }
 }
 
 #[target_feature(enable = "avx2,sse4.1,popcnt")]
-unsafe fn accumulate<const AXIS: usize>(
-    points: &[[f32; 3]],
-    window: Window,
-    params: &VoxelGridParams,
-    t: &mut VoxelTable,
-) -> Option<(usize, Option<CellBounds>)> {
-    t.clear();
-    let mut s = std::mem::take(&mut t.runs);
+unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
+    runs.clear();
+    let mut s = std::mem::take(&mut runs.chunk);
     // Room for a whole chunk plus one block's spill of the unconditional stores.
     s.keys.resize(CHUNK + 8, 0);
     s.idx.resize(CHUNK + 8, 0);
-    s.run_key.resize(CHUNK + 1, 0);
-    s.run_sum.resize(CHUNK + 1, [0.0; 4]);
-    s.run_count.resize(CHUNK + 1, 0);
-    let mut recent = RecentVoxels::new();
-    let mut add_run = |t: &mut VoxelTable, key: u64, sum: [f32; 4], count: u32| {
-        let id = recent.id(t, key);
-        flush(&mut t.acc[id], [sum[0], sum[1], sum[2]], count);
-    };
-    let inv = 1.0f32 / params.leaf;
     let mut kept = 0usize;
     let mut out_of_range = false;
     // The open run: its key, sums and count (carried from chunk to chunk).
@@ -128,18 +102,29 @@ unsafe fn accumulate<const AXIS: usize>(
     for (c, chunk) in points.chunks(CHUNK).enumerate() {
         let base = c * CHUNK;
         // Pass 1: keys and indices of the kept points.
-        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys, &mut s.idx);
+        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys, &mut s.idx, &mut runs.lo, &mut runs.hi);
         kept += n;
         out_of_range |= oor;
-        // Pass 2: runs of equal keys. Slot r holds the open run's state until a
-        // new run begins; then r moves on and the slot keeps the finished run.
+        if n == 0 {
+            continue;
+        }
+        if cur_key == EMPTY {
+            cur_key = s.keys[0]; // the first kept point opens the first run
+        }
+        // Pass 2: runs of equal keys, written straight after the runs so far.
+        // Slot r holds the open run's state until a new run begins; then r
+        // moves on and the slot keeps the finished run.
+        let done = runs.key.len();
+        runs.key.reserve(n + 1);
+        runs.sum.reserve(n + 1);
+        runs.count.reserve(n + 1);
+        let (run_key, run_sum, run_count) = (runs.key.as_mut_ptr().add(done), runs.sum.as_mut_ptr().add(done), runs.count.as_mut_ptr().add(done));
         let mut r = 0usize;
         let (keys, idx) = (&s.keys[..n], &s.idx[..n]);
-        let (run_key, run_sum, run_count) = (s.run_key.as_mut_ptr(), s.run_sum.as_mut_ptr(), s.run_count.as_mut_ptr());
         for (&k, &i) in keys.iter().zip(idx) {
             let p = points.as_ptr().add(i as usize) as *const f32;
             let v = _mm_insert_ps::<0x20>(_mm_castpd_ps(_mm_load_sd(p as *const f64)), _mm_load_ss(p.add(2)));
-            // SAFETY of the stores: r ≤ the number of keys so far ≤ CHUNK.
+            // SAFETY of the stores: r < the number of keys so far ≤ n, within the capacity reserved.
             *run_key.add(r) = cur_key;
             _mm_storeu_ps(run_sum.add(r) as *mut f32, acc);
             *run_count.add(r) = count;
@@ -150,30 +135,28 @@ unsafe fn accumulate<const AXIS: usize>(
             count = (count & keep) + 1;
             cur_key = k;
         }
-        // Pass 3: the runs that ended in this chunk, into their voxels.
-        for j in 0..r {
-            // A new voxel's slot is far from the last; fetch it a few runs ahead.
-            t.prefetch(*run_key.add((j + PREFETCH).min(r)));
-            let count = *run_count.add(j);
-            if count == 0 {
-                continue; // the empty run before the first point
-            }
-            add_run(t, *run_key.add(j), *run_sum.add(j), count);
-        }
+        // SAFETY: slots done .. done + r were written above (each a finished run).
+        runs.key.set_len(done + r);
+        runs.sum.set_len(done + r);
+        runs.count.set_len(done + r);
     }
     if count > 0 {
         let mut sum = [0f32; 4];
         _mm_storeu_ps(sum.as_mut_ptr(), acc);
-        add_run(t, cur_key, sum, count);
+        runs.key.push(cur_key);
+        runs.sum.push(sum);
+        runs.count.push(count);
     }
-    t.runs = s;
-    finish_cells(t, kept, out_of_range)
+    runs.chunk = s;
+    (!out_of_range && kept <= u32::MAX as usize).then_some(kept)
 }
 
 /// Pass 1 over one chunk: writes the packed cell key and the index (`base` +
 /// position) of every point the window keeps, in order, to the front of
-/// `keys` and `idx` (each at least `chunk.len() + 8` long). Returns how many,
-/// and whether a kept point's cell is beyond ±[`HALF_RANGE`].
+/// `keys` and `idx` (each at least `chunk.len() + 8` long), and lowers `lo` and
+/// raises `hi` to the kept cells' packed coordinates. Returns how many, and
+/// whether a kept point's cell is beyond ±[`HALF_RANGE`] (then the bounds are
+/// meaningless).
 #[target_feature(enable = "avx2,sse4.1,popcnt")]
 unsafe fn pack_kept<const AXIS: usize>(
     chunk: &[[f32; 3]],
@@ -182,6 +165,8 @@ unsafe fn pack_kept<const AXIS: usize>(
     inv: f32,
     keys: &mut [u64],
     idx: &mut [u32],
+    cell_lo: &mut [u32; 3],
+    cell_hi: &mut [u32; 3],
 ) -> (usize, bool) {
     debug_assert!(keys.len() >= chunk.len() + 8 && idx.len() >= chunk.len() + 8);
     let abs = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
@@ -193,6 +178,9 @@ unsafe fn pack_kept<const AXIS: usize>(
     let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let mut n = 0usize;
     let mut oor = _mm256_setzero_si256();
+    // Per lane, the kept cells' lowest and highest packed coordinates.
+    let mut vlo = [_mm256_set1_epi32(-1); 3];
+    let mut vhi = [_mm256_setzero_si256(); 3];
     let blocks = chunk.len() / 8;
     // The last partial block goes through the same code from a NaN-padded copy
     // (NaN is never kept, so its lanes are never written).
@@ -233,6 +221,11 @@ unsafe fn pack_kept<const AXIS: usize>(
         let (ux, uy, uz) = (cell(fx), cell(fy), cell(fz));
         let high = _mm256_andnot_si256(m21, _mm256_or_si256(ux, _mm256_or_si256(uy, uz)));
         oor = _mm256_or_si256(oor, _mm256_andnot_si256(_mm256_cmpeq_epi32(high, _mm256_setzero_si256()), _mm256_castps_si256(keep)));
+        let kept = _mm256_castps_si256(keep);
+        for (k, u) in [ux, uy, uz].into_iter().enumerate() {
+            vlo[k] = _mm256_min_epu32(vlo[k], _mm256_or_si256(u, _mm256_xor_si256(kept, _mm256_set1_epi32(-1))));
+            vhi[k] = _mm256_max_epu32(vhi[k], _mm256_and_si256(u, kept));
+        }
         // Out-of-range cells alias here, as in the portable loop; the flag discards the result.
         let (ux, uy, uz) = (_mm256_and_si256(ux, m21), _mm256_and_si256(uy, m21), _mm256_and_si256(uz, m21));
         // The 63-bit keys x | y << 21 | z << 42 as their low and high 32-bit halves,
@@ -253,6 +246,13 @@ unsafe fn pack_kept<const AXIS: usize>(
         let ph = _mm256_loadu_si256(PACK4[mh].as_ptr() as *const __m256i);
         _mm256_storeu_si256(keys.as_mut_ptr().add(n + nl) as *mut __m256i, _mm256_permutevar8x32_epi32(k_hi, ph));
         n += mask.count_ones() as usize;
+    }
+    for k in 0..3 {
+        let (mut l, mut h) = ([0u32; 8], [0u32; 8]);
+        _mm256_storeu_si256(l.as_mut_ptr() as *mut __m256i, vlo[k]);
+        _mm256_storeu_si256(h.as_mut_ptr() as *mut __m256i, vhi[k]);
+        cell_lo[k] = l.into_iter().fold(cell_lo[k], u32::min);
+        cell_hi[k] = h.into_iter().fold(cell_hi[k], u32::max);
     }
     (n, _mm256_testz_si256(oor, oor) == 0)
 }
