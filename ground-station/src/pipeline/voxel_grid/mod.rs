@@ -46,57 +46,125 @@ pub struct VoxelScratch {
     tmp: Vec<u64>,
     wide: Vec<(u64, u32)>,
     passed: Vec<[f32; 3]>,
-    runs: Runs,
-    /// The second half's runs when two threads accumulate.
-    runs2: Runs,
+    parts: Parts,
+    /// The second half's parts when two threads accumulate.
+    parts2: Parts,
 }
 
-/// What the accumulation writes: every run of consecutive kept points that
-/// share a voxel, in input order, with the run's sums.
+/// x, y, z sums of some points of one voxel, and how many.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[repr(C, align(16))]
+struct Sums {
+    xyz: [f32; 3],
+    count: u32,
+}
+
+impl Sums {
+    #[inline(always)]
+    fn add(&mut self, o: &Sums) {
+        self.xyz[0] += o.xyz[0];
+        self.xyz[1] += o.xyz[1];
+        self.xyz[2] += o.xyz[2];
+        self.count += o.count;
+    }
+}
+
+/// What the accumulation writes: partial sums of the voxels, each the sum of
+/// one or more runs of consecutive kept points in one voxel (its *part*).
 ///
-/// Why runs and a sort rather than a hash table of voxels: each run is written
-/// once, in order, and a stable sort of the runs by PCL's linear index both
-/// brings a voxel's runs together (in input order) and puts the voxels in
-/// PCL's output order. A table of voxels would be looked up once per run at a
-/// random place (a cache miss per new voxel) and still need that sort.
-#[derive(Debug, Default, PartialEq)]
-struct Runs {
-    /// Packed absolute cell of each run (21 bits per axis, offset by [`HALF_RANGE`]).
+/// Why runs and a sort rather than a hash table of voxels: a table would be
+/// looked up once per run at a random place (a cache miss per new voxel, the
+/// table being larger than L2) and still need sorting into PCL's order. Here
+/// a run is added to a small direct-mapped cache of recent voxels (in L1); a
+/// voxel it evicts is written out as one part. Rows of an organized cloud
+/// revisit the voxels of the rows just before, so this halves the parts on
+/// real frames. A stable sort of the parts by PCL's linear index then brings
+/// each voxel's parts together and puts the voxels in PCL's order.
+///
+/// A voxel's parts leave the cache in the order they were formed (a new part
+/// of a voxel starts only once its previous one has left), so its float sums
+/// are added in an order fixed by the input alone.
+#[derive(Debug, Default)]
+struct Parts {
+    /// Packed absolute cell of each part (21 bits per axis, offset by [`HALF_RANGE`]) …
     key: Vec<u64>,
-    /// x, y, z sums of each run's points (the 4th lane is unused) …
-    sum: Vec<[f32; 4]>,
-    /// … and how many points it has (≥ 1).
-    count: Vec<u32>,
-    /// The lowest and highest packed cell coordinate per axis over the runs
+    /// … and its sums (count ≥ 1).
+    sums: Vec<Sums>,
+    /// The lowest and highest packed cell coordinate per axis over the parts
     /// (the accumulation tracks them; `u32::MAX` and 0 while there are none).
     lo: [u32; 3],
     hi: [u32; 3],
+    /// The direct-mapped cache of open parts: (key or [`EMPTY`], sums).
+    recent: Vec<(u64, Sums)>,
     /// The branch-free loop's buffers.
     #[cfg(target_arch = "x86_64")]
     chunk: runs_avx2::ChunkScratch,
 }
 
-impl Runs {
+impl Parts {
+    /// Slots of the cache of open parts: 2⁹ × 32 B stay in L1 (a larger cache
+    /// merges a little more but misses L1).
+    const RECENT_BITS: u32 = 9;
+
     fn clear(&mut self) {
         self.key.clear();
-        self.sum.clear();
-        self.count.clear();
+        self.sums.clear();
         self.lo = [u32::MAX; 3];
         self.hi = [0; 3];
+        self.recent.clear();
+        self.recent.resize(1 << Self::RECENT_BITS, (EMPTY, Sums::default()));
     }
 
-    #[inline]
-    fn push(&mut self, key: u64, sum: [f32; 3], count: u32) {
-        self.key.push(key);
-        self.sum.push([sum[0], sum[1], sum[2], 0.0]);
-        self.count.push(count);
+    /// Adds finished runs (voxel key, sums), in input order (see the type's
+    /// docs). Branch-free: whether a run's voxel is in the cache is a coin
+    /// toss on real clouds.
+    #[inline(always)]
+    fn add_runs(&mut self, runs: impl ExactSizeIterator<Item = (u64, Sums)>) {
+        self.key.reserve(runs.len());
+        self.sums.reserve(runs.len());
+        let (keys, sums, mut n) = (self.key.as_mut_ptr(), self.sums.as_mut_ptr(), self.key.len());
+        let recent: &mut [(u64, Sums); 1 << Self::RECENT_BITS] = (&mut self.recent[..]).try_into().expect("clear() sizes the cache");
+        for (key, run) in runs {
+            let slot = &mut recent[(key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - Self::RECENT_BITS)) as usize];
+            let hit = slot.0 == key;
+            // The slot's part is written out unconditionally and kept only
+            // when evicted (a miss on an occupied slot).
+            // SAFETY: n < the length before this call + the runs so far ≤ the capacity reserved above.
+            unsafe {
+                keys.add(n).write(slot.0);
+                sums.add(n).write(slot.1);
+            }
+            n += (!hit & (slot.0 != EMPTY)) as usize;
+            let m = if hit { u32::MAX } else { 0 };
+            let keep = |v: f32| f32::from_bits(v.to_bits() & m);
+            slot.1 = Sums {
+                xyz: [keep(slot.1.xyz[0]) + run.xyz[0], keep(slot.1.xyz[1]) + run.xyz[1], keep(slot.1.xyz[2]) + run.xyz[2]],
+                count: (slot.1.count & m) + run.count,
+            };
+            slot.0 = key;
+        }
+        // SAFETY: every element below n was written above or before.
+        unsafe {
+            self.key.set_len(n);
+            self.sums.set_len(n);
+        }
     }
 
-    /// Appends `other`'s runs (a later part of the cloud) after these.
-    fn append(&mut self, other: &Runs) {
+    /// Writes out the parts still open, after the last run.
+    fn finish(&mut self) {
+        for &(key, sums) in &self.recent {
+            if key != EMPTY {
+                self.key.push(key);
+                self.sums.push(sums);
+            }
+        }
+        self.recent.fill((EMPTY, Sums::default()));
+    }
+
+    /// Appends `other`'s parts (of a later part of the cloud) after these.
+    fn append(&mut self, other: &Parts) {
         self.key.extend_from_slice(&other.key);
-        self.sum.extend_from_slice(&other.sum);
-        self.count.extend_from_slice(&other.count);
+        self.sums.extend_from_slice(&other.sums);
         for k in 0..3 {
             self.lo[k] = self.lo[k].min(other.lo[k]);
             self.hi[k] = self.hi[k].max(other.hi[k]);
@@ -194,50 +262,53 @@ pub(crate) fn pass_through_voxel_grid_validated(
     r.map(|()| n)
 }
 
-/// [`accumulate_runs`] into `s.runs` (inverse leaf `inv`); on a rayon pool of
+/// [`accumulate_runs`] into `s.parts` (inverse leaf `inv`); on a rayon pool of
 /// more than one thread, the two halves of a large cloud in parallel, the
-/// second half's runs appended to the first's.
+/// second half's parts appended to the first's.
 fn accumulate_parallel(points: &[[f32; 3]], window: Window, inv: f32, s: &mut VoxelScratch) -> Option<usize> {
     if rayon::current_num_threads() < 2 || points.len() < 1 << 16 {
-        return accumulate_runs(points, window, inv, &mut s.runs);
+        return accumulate_runs(points, window, inv, &mut s.parts);
     }
     let (a, b) = points.split_at(points.len() / 2);
-    let (r1, r2) = (&mut s.runs, &mut s.runs2);
+    let (r1, r2) = (&mut s.parts, &mut s.parts2);
     let (n1, n2) = rayon::join(|| accumulate_runs(a, window, inv, r1), || accumulate_runs(b, window, inv, r2));
     let n = n1? + n2?;
-    s.runs.append(&s.runs2);
+    s.parts.append(&s.parts2);
     Some(n)
 }
 
-/// The runs of the points `window` keeps (cells `floor(p · inv)`), into `runs`
-/// (cleared first): on CPUs with AVX2 by the branch-free loop of
-/// [`runs_avx2`], otherwise (the rover's board may have no AVX2: no build-wide
-/// target-cpu) by [`accumulate_runs_body`]. Same runs either way, bit for bit.
+/// The parts (see [`Parts`]) of the points `window` keeps (cells
+/// `floor(p · inv)`), into `parts` (cleared first): on CPUs with AVX2 by the
+/// branch-free loop of [`runs_avx2`], otherwise (the rover's board may have no
+/// AVX2: no build-wide target-cpu) by [`accumulate_runs_body`]. Same parts
+/// either way, bit for bit (the same runs, added in the same order).
 /// Returns how many points were kept, or `None` when a kept point's cell is
 /// beyond ±[`HALF_RANGE`] or more than 2³² points were kept.
-fn accumulate_runs(points: &[[f32; 3]], window: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
+fn accumulate_runs(points: &[[f32; 3]], window: Window, inv: f32, parts: &mut Parts) -> Option<usize> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt") && points.len() <= u32::MAX as usize {
         // SAFETY: the CPU supports AVX2 (and so SSE4.1) and POPCNT, checked just above.
-        return unsafe { runs_avx2::accumulate_runs(points, window, inv, runs) };
+        return unsafe { runs_avx2::accumulate_runs(points, window, inv, parts) };
     }
-    accumulate_runs_portable(points, window, inv, runs)
+    accumulate_runs_portable(points, window, inv, parts)
 }
 
 /// [`accumulate_runs_body`] with the window's axis a constant inside the loop.
-fn accumulate_runs_portable(points: &[[f32; 3]], w: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
-    runs.clear();
-    match w.axis {
-        0 => accumulate_runs_body(points, |p| keep(p, 0, w.lo, w.hi), inv, runs),
-        1 => accumulate_runs_body(points, |p| keep(p, 1, w.lo, w.hi), inv, runs),
-        _ => accumulate_runs_body(points, |p| keep(p, 2, w.lo, w.hi), inv, runs),
-    }
+fn accumulate_runs_portable(points: &[[f32; 3]], w: Window, inv: f32, parts: &mut Parts) -> Option<usize> {
+    parts.clear();
+    let n = match w.axis {
+        0 => accumulate_runs_body(points, |p| keep(p, 0, w.lo, w.hi), inv, parts),
+        1 => accumulate_runs_body(points, |p| keep(p, 1, w.lo, w.hi), inv, parts),
+        _ => accumulate_runs_body(points, |p| keep(p, 2, w.lo, w.hi), inv, parts),
+    };
+    parts.finish();
+    n
 }
 
-/// Appends the runs of the points accepted by `take` to `runs` (and widens
-/// its bounds to them), keyed by absolute cell (see [`accumulate_runs`]).
+/// Adds the runs of the points accepted by `take` to `parts` (and widens its
+/// bounds to them), keyed by absolute cell (see [`accumulate_runs`]).
 #[inline(always)]
-fn accumulate_runs_body(points: &[[f32; 3]], take: impl Fn(&[f32; 3]) -> bool, inv: f32, runs: &mut Runs) -> Option<usize> {
+fn accumulate_runs_body(points: &[[f32; 3]], take: impl Fn(&[f32; 3]) -> bool, inv: f32, parts: &mut Parts) -> Option<usize> {
     const M: u64 = (1 << 21) - 1;
     let mut n = 0usize;
     let mut out_of_range = false;
@@ -259,7 +330,7 @@ fn accumulate_runs_body(points: &[[f32; 3]], take: impl Fn(&[f32; 3]) -> bool, i
             & (sc[2] >= cur_lo[2]) & (sc[2] < cur_hi[2]);
         if !inside {
             if cur.2 > 0 {
-                runs.push(cur.0, cur.1, cur.2);
+                parts.add_runs(std::iter::once((cur.0, Sums { xyz: cur.1, count: cur.2 })));
             }
             let c = [ffloor(sc[0]), ffloor(sc[1]), ffloor(sc[2])];
             out_of_range |= c.iter().any(|&v| !(-HALF_RANGE..HALF_RANGE).contains(&v));
@@ -269,8 +340,8 @@ fn accumulate_runs_body(points: &[[f32; 3]], take: impl Fn(&[f32; 3]) -> bool, i
                 | (((c[2] + HALF_RANGE) as u64 & M) << 42);
             for k in 0..3 {
                 let v = (c[k] + HALF_RANGE) as u32;
-                runs.lo[k] = runs.lo[k].min(v);
-                runs.hi[k] = runs.hi[k].max(v);
+                parts.lo[k] = parts.lo[k].min(v);
+                parts.hi[k] = parts.hi[k].max(v);
             }
             cur = (key, [0.0; 3], 0);
             cur_lo = [c[0] as f32, c[1] as f32, c[2] as f32];
@@ -282,69 +353,66 @@ fn accumulate_runs_body(points: &[[f32; 3]], take: impl Fn(&[f32; 3]) -> bool, i
         cur.2 += 1;
     }
     if cur.2 > 0 {
-        runs.push(cur.0, cur.1, cur.2);
+        parts.add_runs(std::iter::once((cur.0, Sums { xyz: cur.1, count: cur.2 })));
     }
     (!out_of_range && n <= u32::MAX as usize).then_some(n)
 }
 
-/// Writes the centroids of the accumulated runs' voxels in PCL's order: by
-/// linear index over the occupied cells' bounding box (floor is monotonic, so
-/// PCL's `min_b = floor(min_p / leaf)` is the lowest occupied cell), each the
-/// sum of its runs in input order over the sum of their counts.
+/// Writes the centroids of the accumulated voxels in PCL's order: by linear
+/// index over the occupied cells' bounding box (floor is monotonic, so PCL's
+/// `min_b = floor(min_p / leaf)` is the lowest occupied cell), each the sum of
+/// its parts in the order they were written over the sum of their counts.
 fn emit_in_pcl_order(params: &VoxelGridParams, s: &mut VoxelScratch, out: &mut Vec<[f32; 3]>) {
     const M: u64 = (1 << 21) - 1;
-    let runs = &s.runs;
-    if runs.key.is_empty() {
+    let parts = &s.parts;
+    if parts.key.is_empty() {
         return;
     }
-    let (lo, hi) = (runs.lo.map(u64::from), runs.hi.map(u64::from));
+    let (lo, hi) = (parts.lo.map(u64::from), parts.hi.map(u64::from));
     // ≤ 2^21 per axis, so ≤ 2^63 cells: no overflow.
     let (m1, m2) = (hi[0] - lo[0] + 1, (hi[0] - lo[0] + 1) * (hi[1] - lo[1] + 1));
     let cells = m2 * (hi[2] - lo[2] + 1);
     let linear = |c: u64| ((c & M) - lo[0]) + (((c >> 21) & M) - lo[1]) * m1 + ((c >> 42) - lo[2]) * m2;
-    let nruns = runs.key.len();
     let key_bits = 64 - (cells.max(2) - 1).leading_zeros();
-    let run_bits = 64 - (nruns.max(2) as u64 - 1).leading_zeros();
+    let part_bits = 64 - (parts.key.len().max(2) as u64 - 1).leading_zeros();
     let min_pts = params.min_points_per_voxel.max(1);
-    if key_bits + run_bits <= 64 {
+    if key_bits + part_bits <= 64 {
         s.keys.clear();
-        s.keys.extend(runs.key.iter().enumerate().map(|(r, &c)| (linear(c) << run_bits) | r as u64));
-        radix_sort_bits(&mut s.keys, &mut s.tmp, run_bits, key_bits);
-        let mask = (1u64 << run_bits) - 1;
-        sum_sorted_runs(runs, &s.keys, |&k| (k >> run_bits, (k & mask) as usize), min_pts, out);
+        s.keys.extend(parts.key.iter().enumerate().map(|(i, &c)| (linear(c) << part_bits) | i as u64));
+        radix_sort_bits(&mut s.keys, &mut s.tmp, part_bits, key_bits);
+        let mask = (1u64 << part_bits) - 1;
+        sum_sorted_parts(parts, &s.keys, |&k| (k >> part_bits, (k & mask) as usize), min_pts, out);
     } else {
         s.wide.clear();
-        s.wide.extend(runs.key.iter().enumerate().map(|(r, &c)| (linear(c), r as u32)));
+        s.wide.extend(parts.key.iter().enumerate().map(|(i, &c)| (linear(c), i as u32)));
         s.wide.sort_unstable();
-        sum_sorted_runs(runs, &s.wide, |&(lin, r)| (lin, r as usize), min_pts, out);
+        sum_sorted_parts(parts, &s.wide, |&(lin, i)| (lin, i as usize), min_pts, out);
     }
 }
 
 /// Pushes one centroid per voxel with at least `min_pts` points, given the
-/// runs `sorted` in increasing linear index (`at` gives an entry's linear
-/// index and run): each voxel's runs added up in input order from zero (as
-/// PCL's float sums start from zero).
+/// parts `sorted` in increasing linear index (`at` gives an entry's linear
+/// index and part): each voxel's parts added up in the order they were
+/// written, from zero (as PCL's float sums start from zero).
 #[inline(always)]
-fn sum_sorted_runs<T>(runs: &Runs, sorted: &[T], at: impl Fn(&T) -> (u64, usize), min_pts: u32, out: &mut Vec<[f32; 3]>) {
-    let (mut voxel, mut sum, mut count) = (EMPTY, [0f32; 3], 0u32);
+fn sum_sorted_parts<T>(parts: &Parts, sorted: &[T], at: impl Fn(&T) -> (u64, usize), min_pts: u32, out: &mut Vec<[f32; 3]>) {
+    let centroid = |v: &Sums| {
+        let c = v.count as f32;
+        [v.xyz[0] / c, v.xyz[1] / c, v.xyz[2] / c]
+    };
+    let (mut voxel, mut sum) = (EMPTY, Sums::default());
     for e in sorted {
-        let (lin, r) = at(e);
+        let (lin, i) = at(e);
         if lin != voxel {
-            if count >= min_pts {
-                let c = count as f32;
-                out.push([sum[0] / c, sum[1] / c, sum[2] / c]);
+            if sum.count >= min_pts {
+                out.push(centroid(&sum));
             }
-            (voxel, sum, count) = (lin, [0.0; 3], 0);
+            (voxel, sum) = (lin, Sums::default());
         }
-        let run = &runs.sum[r];
-        sum[0] += run[0];
-        sum[1] += run[1];
-        sum[2] += run[2];
-        count += runs.count[r];
+        sum.add(&parts.sums[i]);
     }
-    if count >= min_pts {
-        let c = count as f32;
-        out.push([sum[0] / c, sum[1] / c, sum[2] / c]);
+    if sum.count >= min_pts {
+        out.push(centroid(&sum));
     }
 }
 
@@ -543,8 +611,17 @@ mod tests {
         assert_eq!(out, vec![pts[0], pts[2], pts[1]]);
     }
 
+    /// Same voxels in the same order, centroids within `tol` (the paths add a
+    /// voxel's points in different groupings, so the last bits may differ).
+    fn assert_close(a: &[[f32; 3]], b: &[[f32; 3]], tol: f32) {
+        assert_eq!(a.len(), b.len());
+        for (p, q) in a.iter().zip(b) {
+            assert!((0..3).all(|k| (p[k] - q[k]).abs() < tol), "{p:?} vs {q:?}");
+        }
+    }
+
     #[test]
-    fn fast_path_equals_exact_path() {
+    fn fast_path_matches_exact_path() {
         let mut x: u32 = 12345;
         let mut rnd = move || {
             x ^= x << 13;
@@ -558,7 +635,7 @@ mod tests {
         voxel_grid(&pts, None, &vp, &mut VoxelScratch::default(), &mut fast).unwrap();
         generic(&pts, Bounds::of(&pts).unwrap(), &vp, &mut VoxelScratch::default(), &mut exact).unwrap();
         assert!(fast.len() > 200, "{}", fast.len());
-        assert_eq!(fast, exact);
+        assert_close(&fast, &exact, 1e-6);
     }
 
     #[test]
@@ -601,34 +678,35 @@ mod tests {
             if i % 11 == 0 || (i / 7) % 13 == 0 { [f32::NAN; 3] } else { [u * 0.004 - 0.5, v * 0.004 - 0.4, 1.0 + 0.2 * (u * 0.03).cos()] }
         }).collect();
         let inv = 1.0 / 0.01f32;
-        let same = |a: &Runs, b: &Runs| {
-            a.key == b.key && a.count == b.count && (a.lo, a.hi) == (b.lo, b.hi) && a.sum.iter().zip(&b.sum).all(|(x, y)| (0..3).all(|k| x[k].to_bits() == y[k].to_bits()))
+        let same = |a: &Parts, b: &Parts| {
+            a.key == b.key && (a.lo, a.hi) == (b.lo, b.hi)
+                && a.sums.iter().zip(&b.sums).all(|(x, y)| x.count == y.count && (0..3).all(|k| x.xyz[k].to_bits() == y.xyz[k].to_bits()))
         };
         let windows = [Window::FINITE, Window { axis: 0, lo: -0.3, hi: 0.4 }, Window { axis: 1, lo: -0.37, hi: 1e9 }, Window { axis: 2, lo: 1.05, hi: 1.15 }];
         for (w, len) in windows.iter().zip([50_003, 49_999, 1024 * 7 + 5, 3]) {
-            let (mut a, mut b) = (Runs::default(), Runs::default());
+            let (mut a, mut b) = (Parts::default(), Parts::default());
             let ra = accumulate_runs(&pts[..len], *w, inv, &mut a);
             let rb = accumulate_runs_portable(&pts[..len], *w, inv, &mut b);
             assert_eq!(ra, rb, "{w:?}");
-            assert!(same(&a, &b), "{w:?}: {} vs {} runs", a.key.len(), b.key.len());
-            assert!(len < 100 || a.key.len() > 1000, "{w:?}: {}", a.key.len());
-            assert!(a.count.iter().all(|&c| c > 0) && a.key.windows(2).all(|k| k[0] != k[1]), "{w:?}");
+            assert!(same(&a, &b), "{w:?}: {} vs {} parts", a.key.len(), b.key.len());
+            assert!(len < 100 || a.key.len() > 500, "{w:?}: {}", a.key.len());
+            assert!(a.sums.iter().all(|v| v.count > 0) && a.key.windows(2).all(|k| k[0] != k[1]), "{w:?}");
         }
         // A thousand points in one voxel spanning chunk boundaries: one run.
         let one: Vec<[f32; 3]> = (0..3000).map(|i| [0.001 * (i % 7) as f32, 0.002, 0.003 * (i % 3) as f32]).collect();
-        let (mut a, mut b) = (Runs::default(), Runs::default());
+        let (mut a, mut b) = (Parts::default(), Parts::default());
         assert_eq!(accumulate_runs(&one, Window::FINITE, inv, &mut a), accumulate_runs_portable(&one, Window::FINITE, inv, &mut b));
-        assert_eq!((a.key.len(), a.count[0]), (1, 3000));
+        assert_eq!((a.key.len(), a.sums[0].count), (1, 3000));
         assert!(same(&a, &b));
         // A kept point beyond the packed cells' range sends both to the exact path.
         let mut far = pts[..2000].to_vec();
         far[1500] = [0.0, 2e5, 1.0];
-        let (mut a, mut b) = (Runs::default(), Runs::default());
+        let (mut a, mut b) = (Parts::default(), Parts::default());
         assert_eq!(accumulate_runs(&far, Window::FINITE, inv, &mut a), None);
         assert_eq!(accumulate_runs_portable(&far, Window::FINITE, inv, &mut b), None);
         // ... but not when the window drops it.
         let w = Window { axis: 1, lo: -1.0, hi: 1.0 };
-        let (mut a, mut b) = (Runs::default(), Runs::default());
+        let (mut a, mut b) = (Parts::default(), Parts::default());
         assert!(accumulate_runs(&far, w, inv, &mut a).is_some());
         assert_eq!(accumulate_runs(&far, w, inv, &mut a), accumulate_runs_portable(&far, w, inv, &mut b));
         assert!(same(&a, &b));
@@ -645,14 +723,11 @@ mod tests {
         let mut s = VoxelScratch::default();
         let mut fast = Vec::new();
         voxel_grid(&pts, None, &vp, &mut s, &mut fast).unwrap();
-        assert!(s.runs.key.len() >= 3500, "{}", s.runs.key.len());
+        assert!(s.parts.key.len() >= 800, "{}", s.parts.key.len());
         assert_eq!(fast.len(), 40 * 20);
         let mut exact = Vec::new();
         generic(&pts, Bounds::of(&pts).unwrap(), &vp, &mut VoxelScratch::default(), &mut exact).unwrap();
-        assert_eq!(fast.len(), exact.len());
-        for (a, b) in fast.iter().zip(&exact) {
-            assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-6), "{a:?} vs {b:?}");
-        }
+        assert_close(&fast, &exact, 1e-6);
         // 25 points per voxel: min_points 26 drops all, 25 keeps all.
         for (m, want) in [(25, 800), (26, 0)] {
             voxel_grid(&pts, None, &VoxelGridParams { leaf: 0.01, min_points_per_voxel: m }, &mut s, &mut fast).unwrap();
@@ -675,11 +750,8 @@ mod tests {
         rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| {
             voxel_grid(&pts, None, &vp, &mut VoxelScratch::default(), &mut two).unwrap()
         });
-        assert_eq!(one.len(), two.len());
         assert!(one.len() > 1000);
-        for (a, b) in one.iter().zip(&two) {
-            assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-5), "{a:?} vs {b:?}");
-        }
+        assert_close(&one, &two, 1e-5);
     }
 
     #[test]

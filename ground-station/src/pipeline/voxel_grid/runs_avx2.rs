@@ -6,31 +6,36 @@
 //! in the current voxel — and on real clouds (holes between valid pixels,
 //! a new voxel every 2–10 points) those branches mispredict often enough to
 //! cost most of the stage's time. Here each chunk of the cloud goes through
-//! two passes that branch only on loop counts:
+//! three passes that branch only on loop counts:
 //! 1. eight points at a time: the window test, the cells and their packed
 //!    keys, and the kept points' keys and indices packed together
 //!    (`vpermd` by a table of the kept-lane masks);
 //! 2. the kept points in order: each is added to the running sum of its run
 //!    of equal keys, the sum reset by a mask where a run begins, and every run
 //!    written out as it ends (an unconditional store that only advances when a
-//!    new run begins).
+//!    new run begins);
+//! 3. the finished runs: added to the parts ([`Parts::add_runs`]), as the
+//!    portable loop does at the end of each run.
 //!
 //! Runs and sums happen in the same order with the same float operations as
-//! the portable loop, so the runs are bit for bit the same
+//! the portable loop, so the parts are bit for bit the same
 //! (`portable_and_dispatched_loops_agree`).
 
 use std::arch::x86_64::*;
 
-use super::{Runs, Window, EMPTY, HALF_RANGE};
+use super::{Parts, Sums, Window, EMPTY, HALF_RANGE};
 
-/// Input points per chunk: the chunk's keys and indices (about 12 KiB) stay in L1.
+/// Input points per chunk: the chunk's keys, indices and runs (about 40 KiB) stay in L1/L2.
 const CHUNK: usize = 1024;
 
-/// Pass 1's buffers, reused between calls.
-#[derive(Debug, Default, PartialEq)]
+/// The passes' buffers, reused between calls.
+#[derive(Debug, Default)]
 pub(super) struct ChunkScratch {
     keys: Vec<u64>,
     idx: Vec<u32>,
+    run_key: Vec<u64>,
+    run_sum: Vec<[f32; 4]>,
+    run_count: Vec<u32>,
 }
 
 /// For each 8-bit mask of kept lanes, the kept lanes' numbers first (in order).
@@ -73,26 +78,30 @@ const fn pack4() -> [[u32; 8]; 16] {
     t
 }
 
-/// [`super::accumulate_runs_body`] of the points `window` keeps, the same runs bit for bit.
+/// [`super::accumulate_runs_body`] of the points `window` keeps, then
+/// [`Parts::finish`]: the same parts bit for bit.
 ///
 /// # Safety
 /// The CPU must support AVX2 (and so SSE4.1) and POPCNT.
 #[target_feature(enable = "avx2,sse4.1,popcnt")]
-pub(super) unsafe fn accumulate_runs(points: &[[f32; 3]], window: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
+pub(super) unsafe fn accumulate_runs(points: &[[f32; 3]], window: Window, inv: f32, parts: &mut Parts) -> Option<usize> {
     match window.axis {
-        0 => accumulate::<0>(points, window, inv, runs),
-        1 => accumulate::<1>(points, window, inv, runs),
-        _ => accumulate::<2>(points, window, inv, runs),
+        0 => accumulate::<0>(points, window, inv, parts),
+        1 => accumulate::<1>(points, window, inv, parts),
+        _ => accumulate::<2>(points, window, inv, parts),
     }
 }
 
 #[target_feature(enable = "avx2,sse4.1,popcnt")]
-unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv: f32, runs: &mut Runs) -> Option<usize> {
-    runs.clear();
-    let mut s = std::mem::take(&mut runs.chunk);
+unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv: f32, parts: &mut Parts) -> Option<usize> {
+    parts.clear();
+    let mut s = std::mem::take(&mut parts.chunk);
     // Room for a whole chunk plus one block's spill of the unconditional stores.
     s.keys.resize(CHUNK + 8, 0);
     s.idx.resize(CHUNK + 8, 0);
+    s.run_key.resize(CHUNK + 1, 0);
+    s.run_sum.resize(CHUNK + 1, [0.0; 4]);
+    s.run_count.resize(CHUNK + 1, 0);
     let mut kept = 0usize;
     let mut out_of_range = false;
     // The open run: its key, sums and count (carried from chunk to chunk).
@@ -102,7 +111,7 @@ unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv
     for (c, chunk) in points.chunks(CHUNK).enumerate() {
         let base = c * CHUNK;
         // Pass 1: keys and indices of the kept points.
-        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys, &mut s.idx, &mut runs.lo, &mut runs.hi);
+        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys, &mut s.idx, &mut parts.lo, &mut parts.hi);
         kept += n;
         out_of_range |= oor;
         if n == 0 {
@@ -111,20 +120,15 @@ unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv
         if cur_key == EMPTY {
             cur_key = s.keys[0]; // the first kept point opens the first run
         }
-        // Pass 2: runs of equal keys, written straight after the runs so far.
-        // Slot r holds the open run's state until a new run begins; then r
-        // moves on and the slot keeps the finished run.
-        let done = runs.key.len();
-        runs.key.reserve(n + 1);
-        runs.sum.reserve(n + 1);
-        runs.count.reserve(n + 1);
-        let (run_key, run_sum, run_count) = (runs.key.as_mut_ptr().add(done), runs.sum.as_mut_ptr().add(done), runs.count.as_mut_ptr().add(done));
+        // Pass 2: runs of equal keys. Slot r holds the open run's state until a
+        // new run begins; then r moves on and the slot keeps the finished run.
         let mut r = 0usize;
         let (keys, idx) = (&s.keys[..n], &s.idx[..n]);
+        let (run_key, run_sum, run_count) = (s.run_key.as_mut_ptr(), s.run_sum.as_mut_ptr(), s.run_count.as_mut_ptr());
         for (&k, &i) in keys.iter().zip(idx) {
             let p = points.as_ptr().add(i as usize) as *const f32;
             let v = _mm_insert_ps::<0x20>(_mm_castpd_ps(_mm_load_sd(p as *const f64)), _mm_load_ss(p.add(2)));
-            // SAFETY of the stores: r < the number of keys so far ≤ n, within the capacity reserved.
+            // SAFETY of the stores: r ≤ the number of keys so far ≤ CHUNK.
             *run_key.add(r) = cur_key;
             _mm_storeu_ps(run_sum.add(r) as *mut f32, acc);
             *run_count.add(r) = count;
@@ -135,19 +139,17 @@ unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv
             count = (count & keep) + 1;
             cur_key = k;
         }
-        // SAFETY: slots done .. done + r were written above (each a finished run).
-        runs.key.set_len(done + r);
-        runs.sum.set_len(done + r);
-        runs.count.set_len(done + r);
+        // Pass 3: the runs that ended in this chunk, into the parts.
+        let (run_key, run_sum, run_count) = (&s.run_key[..r], &s.run_sum[..r], &s.run_count[..r]);
+        parts.add_runs((0..r).map(|j| (run_key[j], Sums { xyz: [run_sum[j][0], run_sum[j][1], run_sum[j][2]], count: run_count[j] })));
     }
     if count > 0 {
         let mut sum = [0f32; 4];
         _mm_storeu_ps(sum.as_mut_ptr(), acc);
-        runs.key.push(cur_key);
-        runs.sum.push(sum);
-        runs.count.push(count);
+        parts.add_runs(std::iter::once((cur_key, Sums { xyz: [sum[0], sum[1], sum[2]], count })));
     }
-    runs.chunk = s;
+    parts.finish();
+    parts.chunk = s;
     (!out_of_range && kept <= u32::MAX as usize).then_some(kept)
 }
 
