@@ -23,7 +23,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{Parts, Sums, Window, EMPTY, HALF_RANGE};
+use super::{Parts, Sums, Window, HALF_RANGE};
 
 /// Input points per chunk: the chunk's keys, indices and runs (about 40 KiB) stay in L1/L2.
 const CHUNK: usize = 1024;
@@ -31,11 +31,14 @@ const CHUNK: usize = 1024;
 /// The passes' buffers, reused between calls.
 #[derive(Debug, Default)]
 pub(super) struct ChunkScratch {
+    /// The previous kept point's key, then the chunk's kept points' keys.
     keys: Vec<u64>,
     idx: Vec<u32>,
-    run_key: Vec<u64>,
+    /// Per kept point, all ones where it begins a run (its key differs from the one before).
+    begins: Vec<u64>,
+    /// Per run of the chunk, its sums so far and one past its last point's position.
     run_sum: Vec<[f32; 4]>,
-    run_count: Vec<u32>,
+    run_end: Vec<u32>,
 }
 
 /// For each 8-bit mask of kept lanes, the kept lanes' numbers first (in order).
@@ -97,56 +100,64 @@ unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv
     parts.clear();
     let mut s = std::mem::take(&mut parts.chunk);
     // Room for a whole chunk plus one block's spill of the unconditional stores.
-    s.keys.resize(CHUNK + 8, 0);
+    s.keys.resize(1 + CHUNK + 8, 0);
     s.idx.resize(CHUNK + 8, 0);
-    s.run_key.resize(CHUNK + 1, 0);
+    s.begins.resize(CHUNK + 4, 0);
     s.run_sum.resize(CHUNK + 1, [0.0; 4]);
-    s.run_count.resize(CHUNK + 1, 0);
+    s.run_end.resize(CHUNK + 1, 0);
     let mut kept = 0usize;
     let mut out_of_range = false;
-    // The open run: its key, sums and count (carried from chunk to chunk).
-    let mut cur_key = EMPTY;
+    // The open run: its sums and its points in earlier chunks (carried from
+    // chunk to chunk); its key is `s.keys[0]`.
     let mut acc = _mm_setzero_ps();
-    let mut count = 0u32;
+    let mut open_count = 0u32;
     for (c, chunk) in points.chunks(CHUNK).enumerate() {
         let base = c * CHUNK;
         // Pass 1: keys and indices of the kept points.
-        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys, &mut s.idx, &mut parts.lo, &mut parts.hi);
+        let (n, oor) = pack_kept::<AXIS>(chunk, base, window, inv, &mut s.keys[1..], &mut s.idx, &mut parts.lo, &mut parts.hi);
         kept += n;
         out_of_range |= oor;
         if n == 0 {
             continue;
         }
-        if cur_key == EMPTY {
-            cur_key = s.keys[0]; // the first kept point opens the first run
+        if kept == n {
+            s.keys[0] = s.keys[1]; // the first kept point opens the first run
         }
-        // Pass 2: runs of equal keys. Slot r holds the open run's state until a
-        // new run begins; then r moves on and the slot keeps the finished run.
+        // Where runs begin, four keys at a time against the key before each.
+        let (keys, begins) = (s.keys.as_ptr(), s.begins.as_mut_ptr());
+        for i in (0..n).step_by(4) {
+            let same = _mm256_cmpeq_epi64(_mm256_loadu_si256(keys.add(1 + i) as *const __m256i), _mm256_loadu_si256(keys.add(i) as *const __m256i));
+            _mm256_storeu_si256(begins.add(i) as *mut __m256i, _mm256_xor_si256(same, _mm256_set1_epi32(-1)));
+        }
+        // Pass 2: the running sum of each run, reset by the mask where one
+        // begins. Slot r holds the current run's sums and end; a new run moves
+        // r on, and the slot keeps the finished run. Slot 0 starts as the open run.
+        let (run_sum, run_end) = (s.run_sum.as_mut_ptr(), s.run_end.as_mut_ptr());
+        _mm_storeu_ps(run_sum as *mut f32, acc);
+        *run_end = 0;
         let mut r = 0usize;
-        let (keys, idx) = (&s.keys[..n], &s.idx[..n]);
-        let (run_key, run_sum, run_count) = (s.run_key.as_mut_ptr(), s.run_sum.as_mut_ptr(), s.run_count.as_mut_ptr());
-        for (&k, &i) in keys.iter().zip(idx) {
+        for (j, &i) in s.idx[..n].iter().enumerate() {
             let p = points.as_ptr().add(i as usize) as *const f32;
             let v = _mm_insert_ps::<0x20>(_mm_castpd_ps(_mm_load_sd(p as *const f64)), _mm_load_ss(p.add(2)));
-            // SAFETY of the stores: r ≤ the number of keys so far ≤ CHUNK.
-            *run_key.add(r) = cur_key;
+            let m = begins.add(j) as *const f32;
+            r += (*(m as *const u32) & 1) as usize;
+            acc = _mm_add_ps(_mm_andnot_ps(_mm_broadcast_ss(&*m), acc), v);
+            // SAFETY of the stores: r ≤ j + 1 ≤ CHUNK.
             _mm_storeu_ps(run_sum.add(r) as *mut f32, acc);
-            *run_count.add(r) = count;
-            let begins = (k != cur_key) as u32;
-            r += begins as usize;
-            let keep = begins.wrapping_sub(1); // all ones inside a run, zero where one begins
-            acc = _mm_add_ps(_mm_and_ps(acc, _mm_castsi128_ps(_mm_set1_epi32(keep as i32))), v);
-            count = (count & keep) + 1;
-            cur_key = k;
+            *run_end.add(r) = j as u32 + 1;
         }
-        // Pass 3: the runs that ended in this chunk, into the parts.
-        let (run_key, run_sum, run_count) = (&s.run_key[..r], &s.run_sum[..r], &s.run_count[..r]);
-        parts.add_runs((0..r).map(|j| (run_key[j], Sums { xyz: [run_sum[j][0], run_sum[j][1], run_sum[j][2]], count: run_count[j] })));
+        // Pass 3: the runs that ended in this chunk, into the parts (a run's
+        // key is its last point's; slot 0 also has the open run's earlier points).
+        let (run_sum, run_end, keys) = (&s.run_sum[..=r], &s.run_end[..=r], &s.keys[..=n]);
+        let count = |j: usize| if j == 0 { open_count + run_end[0] } else { run_end[j] - run_end[j - 1] };
+        parts.add_runs((0..r).map(|j| (keys[run_end[j] as usize], Sums { xyz: [run_sum[j][0], run_sum[j][1], run_sum[j][2]], count: count(j) })));
+        open_count = count(r);
+        s.keys[0] = s.keys[n];
     }
-    if count > 0 {
+    if kept > 0 {
         let mut sum = [0f32; 4];
         _mm_storeu_ps(sum.as_mut_ptr(), acc);
-        parts.add_runs(std::iter::once((cur_key, Sums { xyz: [sum[0], sum[1], sum[2]], count })));
+        parts.add_runs(std::iter::once((s.keys[0], Sums { xyz: [sum[0], sum[1], sum[2]], count: open_count })));
     }
     parts.finish();
     parts.chunk = s;
