@@ -62,10 +62,36 @@ struct Sums {
 impl Sums {
     #[inline(always)]
     fn add(&mut self, o: &Sums) {
-        self.xyz[0] += o.xyz[0];
-        self.xyz[1] += o.xyz[1];
-        self.xyz[2] += o.xyz[2];
-        self.count += o.count;
+        *self = self.plus(o);
+    }
+
+    /// `self + o`; on x86-64 in one SSE register, so that a [`Parts`] cache slot
+    /// is written by one 16-byte store (the next read of the slot, often soon
+    /// after, then gets it forwarded; three narrower stores would stall it).
+    #[inline(always)]
+    fn plus(&self, o: &Sums) -> Sums {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: SSE2 is part of x86-64; `Sums` is 16 bytes, 16-aligned.
+        unsafe {
+            use std::arch::x86_64::*;
+            let (a, b) = (_mm_load_ps(self as *const Sums as *const f32), _mm_load_ps(o as *const Sums as *const f32));
+            let float = _mm_add_ps(a, b);
+            let int = _mm_castsi128_ps(_mm_add_epi32(_mm_castps_si128(a), _mm_castps_si128(b)));
+            let count_lane = _mm_castsi128_ps(_mm_set_epi32(-1, 0, 0, 0));
+            let mut out = Sums::default();
+            _mm_store_ps(&mut out as *mut Sums as *mut f32, _mm_or_ps(_mm_andnot_ps(count_lane, float), _mm_and_ps(count_lane, int)));
+            out
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Sums { xyz: [self.xyz[0] + o.xyz[0], self.xyz[1] + o.xyz[1], self.xyz[2] + o.xyz[2]], count: self.count + o.count }
+    }
+
+    /// `self` if `keep`, else zero (+0.0 sums, count 0), without a branch.
+    #[inline(always)]
+    fn kept_if(&self, keep: bool) -> Sums {
+        let m = (keep as u32).wrapping_neg();
+        let k = |v: f32| f32::from_bits(v.to_bits() & m);
+        Sums { xyz: [k(self.xyz[0]), k(self.xyz[1]), k(self.xyz[2])], count: self.count & m }
     }
 }
 
@@ -135,12 +161,7 @@ impl Parts {
                 sums.add(n).write(slot.1);
             }
             n += (!hit & (slot.0 != EMPTY)) as usize;
-            let m = if hit { u32::MAX } else { 0 };
-            let keep = |v: f32| f32::from_bits(v.to_bits() & m);
-            slot.1 = Sums {
-                xyz: [keep(slot.1.xyz[0]) + run.xyz[0], keep(slot.1.xyz[1]) + run.xyz[1], keep(slot.1.xyz[2]) + run.xyz[2]],
-                count: (slot.1.count & m) + run.count,
-            };
+            slot.1 = slot.1.kept_if(hit).plus(&run);
             slot.0 = key;
         }
         // SAFETY: every element below n was written above or before.
