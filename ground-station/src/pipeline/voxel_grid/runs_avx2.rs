@@ -136,15 +136,25 @@ unsafe fn accumulate<const AXIS: usize>(points: &[[f32; 3]], window: Window, inv
         _mm_storeu_ps(run_sum as *mut f32, acc);
         *run_end = 0;
         let mut r = 0usize;
-        for (j, &i) in s.idx[..n].iter().enumerate() {
-            let p = points.as_ptr().add(i as usize) as *const f32;
-            let v = _mm_insert_ps::<0x20>(_mm_castpd_ps(_mm_load_sd(p as *const f64)), _mm_load_ss(p.add(2)));
+        let mut step = |j: usize, v: __m128| {
             let m = begins.add(j) as *const f32;
             r += (*(m as *const u32) & 1) as usize;
             acc = _mm_add_ps(_mm_andnot_ps(_mm_broadcast_ss(&*m), acc), v);
             // SAFETY of the stores: r ≤ j + 1 ≤ CHUNK.
             _mm_storeu_ps(run_sum.add(r) as *mut f32, acc);
             *run_end.add(r) = j as u32 + 1;
+        };
+        // A point is loaded as 16 bytes, its x, y, z and the next point's x
+        // (a lane that is summed but never read): one load, not three. The
+        // cloud's last point has nothing after it and is loaded apart.
+        let idx = &s.idx[..n];
+        let at_end = base + chunk.len() == points.len() && idx[n - 1] as usize == points.len() - 1;
+        for (j, &i) in idx[..n - at_end as usize].iter().enumerate() {
+            step(j, _mm_loadu_ps(points.as_ptr().add(i as usize) as *const f32));
+        }
+        if at_end {
+            let p = points.as_ptr().add(points.len() - 1) as *const f32;
+            step(n - 1, _mm_insert_ps::<0x20>(_mm_castpd_ps(_mm_load_sd(p as *const f64)), _mm_load_ss(p.add(2))));
         }
         // Pass 3: the runs that ended in this chunk, into the parts (a run's
         // key is its last point's; slot 0 also has the open run's earlier points).
