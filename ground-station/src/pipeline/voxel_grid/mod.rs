@@ -75,15 +75,36 @@ impl Sums {
         unsafe {
             use std::arch::x86_64::*;
             let (a, b) = (_mm_load_ps(self as *const Sums as *const f32), _mm_load_ps(o as *const Sums as *const f32));
-            let float = _mm_add_ps(a, b);
-            let int = _mm_castsi128_ps(_mm_add_epi32(_mm_castps_si128(a), _mm_castps_si128(b)));
+            // The count lane is left out of the float add: as a float it is a
+            // denormal, which some CPUs add slowly.
             let count_lane = _mm_castsi128_ps(_mm_set_epi32(-1, 0, 0, 0));
+            let float = _mm_add_ps(_mm_andnot_ps(count_lane, a), _mm_andnot_ps(count_lane, b));
+            let int = _mm_castsi128_ps(_mm_add_epi32(_mm_castps_si128(a), _mm_castps_si128(b)));
             let mut out = Sums::default();
-            _mm_store_ps(&mut out as *mut Sums as *mut f32, _mm_or_ps(_mm_andnot_ps(count_lane, float), _mm_and_ps(count_lane, int)));
+            _mm_store_ps(&mut out as *mut Sums as *mut f32, _mm_or_ps(float, _mm_and_ps(count_lane, int)));
             out
         }
         #[cfg(not(target_arch = "x86_64"))]
         Sums { xyz: [self.xyz[0] + o.xyz[0], self.xyz[1] + o.xyz[1], self.xyz[2] + o.xyz[2]], count: self.count + o.count }
+    }
+
+    /// The sums over the count (PCL's float division); on x86-64 one `divps`
+    /// for the three (the division is most of the final pass's time).
+    #[inline(always)]
+    fn centroid(&self) -> [f32; 3] {
+        let c = self.count as f32;
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: SSE is part of x86-64; `Sums` is 16 bytes, 16-aligned.
+        unsafe {
+            use std::arch::x86_64::*;
+            let mut q = [0f32; 4];
+            // The count lane zeroed first (a denormal as a float; see `plus`).
+            let xyz = _mm_and_ps(_mm_load_ps(self as *const Sums as *const f32), _mm_castsi128_ps(_mm_set_epi32(0, -1, -1, -1)));
+            _mm_storeu_ps(q.as_mut_ptr(), _mm_div_ps(xyz, _mm_set1_ps(c)));
+            [q[0], q[1], q[2]]
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        [self.xyz[0] / c, self.xyz[1] / c, self.xyz[2] / c]
     }
 
     /// `self` if `keep`, else zero (+0.0 sums, count 0), without a branch.
@@ -417,23 +438,19 @@ fn emit_in_pcl_order(params: &VoxelGridParams, s: &mut VoxelScratch, out: &mut V
 /// written, from zero (as PCL's float sums start from zero).
 #[inline(always)]
 fn sum_sorted_parts<T>(parts: &Parts, sorted: &[T], at: impl Fn(&T) -> (u64, usize), min_pts: u32, out: &mut Vec<[f32; 3]>) {
-    let centroid = |v: &Sums| {
-        let c = v.count as f32;
-        [v.xyz[0] / c, v.xyz[1] / c, v.xyz[2] / c]
-    };
     let (mut voxel, mut sum) = (EMPTY, Sums::default());
     for e in sorted {
         let (lin, i) = at(e);
         if lin != voxel {
             if sum.count >= min_pts {
-                out.push(centroid(&sum));
+                out.push(sum.centroid());
             }
             (voxel, sum) = (lin, Sums::default());
         }
         sum.add(&parts.sums[i]);
     }
     if sum.count >= min_pts {
-        out.push(centroid(&sum));
+        out.push(sum.centroid());
     }
 }
 
