@@ -223,10 +223,7 @@ impl Pipeline {
                     for &i in &fit.inliers {
                         self.is_inlier[i as usize] = true;
                     }
-                    det.obstacle_cloud.reserve(self.voxel.len() - fit.inliers.len());
-                    for (p, &g) in self.voxel.iter().zip(&self.is_inlier) {
-                        if g { &mut det.ground_cloud } else { &mut det.obstacle_cloud }.push(*p);
-                    }
+                    split_by(&self.voxel, &self.is_inlier, &mut det.ground_cloud, &mut det.obstacle_cloud);
                 }
                 // Too few points or no valid plane: keep everything as obstacle points (the safe side).
                 Err(PipelineError::NoPlane(_)) => det.obstacle_cloud.extend_from_slice(&self.voxel),
@@ -263,6 +260,31 @@ impl Pipeline {
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         det.timings = StageTimes { pass: ms(t0, t1), voxel: ms(t1, t2), ransac: ms(t2, t3), cluster: ms(t3, t4), total: ms(t0, t4) };
         Ok(det)
+    }
+}
+
+/// Appends the points whose flag is set to `yes` and the others to `no`, in
+/// order. Branch-free: each point is written to both ends and only one
+/// advances (the flags change often along the voxel order).
+fn split_by(points: &[[f32; 3]], flags: &[bool], yes: &mut Vec<[f32; 3]>, no: &mut Vec<[f32; 3]>) {
+    let n = points.len().min(flags.len());
+    yes.reserve(n);
+    no.reserve(n);
+    let (mut ny, mut nn) = (yes.len(), no.len());
+    let (py, pn) = (yes.as_mut_ptr(), no.as_mut_ptr());
+    for (p, &f) in points[..n].iter().zip(&flags[..n]) {
+        // SAFETY: ny and nn grow by at most n in all, within the capacity reserved above.
+        unsafe {
+            py.add(ny).write(*p);
+            pn.add(nn).write(*p);
+        }
+        ny += f as usize;
+        nn += !f as usize;
+    }
+    // SAFETY: every element below the new lengths was written above or before.
+    unsafe {
+        yes.set_len(ny);
+        no.set_len(nn);
     }
 }
 
