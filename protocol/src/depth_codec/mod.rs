@@ -328,10 +328,11 @@ pub fn decode(
     })
 }
 
-/// Lossless payload format version (2: four-state 64-bit rANS, 12-bit probabilities).
-const LOSSLESS_VERSION: u8 = 2;
-/// Sensor-precision payload format version (3: the lossless coder of version 2).
-const SENSOR_VERSION: u8 = 3;
+/// Lossless payload format version (2: four-state 64-bit rANS, 12-bit
+/// probabilities; 3: the hole mask coded row against row).
+const LOSSLESS_VERSION: u8 = 3;
+/// Sensor-precision payload format version (4: the lossless coder of version 3).
+const SENSOR_VERSION: u8 = 4;
 
 /// Rebuilds the depth image a [`CloudFrame`] carries, checking it against its intrinsics.
 ///

@@ -16,7 +16,7 @@ pub(super) struct BitWriter {
 impl BitWriter {
     /// Appends the low `len` (≤ 32) bits of `v` (which has no higher bits), most significant first.
     #[inline(always)]
-    fn put(&mut self, v: u32, len: u32) {
+    pub(super) fn put(&mut self, v: u32, len: u32) {
         // n < 32 on entry, so n + len < 64.
         self.acc = (self.acc << len) | v as u64;
         self.n += len;

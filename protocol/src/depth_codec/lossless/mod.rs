@@ -4,8 +4,11 @@
 //! bits_len:u32 | pad:u8 | bits | tables | rans`.
 //! - value table (when packed): the sorted distinct values, as varint deltas;
 //!   the image is then coded as indices into it (histogram packing).
-//! - `mask`: MSB-first bit stream of the hole mask as alternating valid/hole
-//!   run lengths (adaptive Golomb-Rice).
+//! - `mask`: MSB-first bit stream of the hole mask, row by row, each row's
+//!   changes between hole and valid coded against the row above's (CCITT
+//!   T.6's pass / vertical / horizontal modes; the runs of vertical-0 modes,
+//!   the other modes' prefix codes and the horizontal run lengths, adaptive
+//!   Golomb-Rice).
 //! - `bits`: MSB-first bit stream, after `pad` (< 8) zero bits: per valid pixel
 //!   in raster order, the escape code (Exp-Golomb) and low bits of its residual.
 //!   The encoder writes it back to front, in its one pass over the symbols.
@@ -32,7 +35,7 @@
 //! decoder keeps MED's serial chain in SSE4.1 registers.
 //!
 //! Layers, one per submodule: `mask` (the hole mask's valid runs and their
-//! run-length code), `prediction` (MED, contexts, residual mapping), `rans`
+//! row-against-row code), `prediction` (MED, contexts, residual mapping), `rans`
 //! (the residual alphabet, frequency tables and the rANS coder's constants),
 //! `bits` (bit streams and varints), `pixels` (the decoder's per-pixel loop)
 //! and `simd` (the run-time choice of the x86-64-v3 variants). This module
@@ -211,7 +214,7 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
         acc: 0,
         n: 0,
     };
-    write_mask(&s.runs, n, &mut bw);
+    write_mask(&s.runs, w, n, &mut bw);
     let nvalid: usize = s.runs.iter().map(|&(a, b)| (b - a) as usize).sum();
     // Pass 1 writes every element: no need to zero what is kept from the last frame.
     s.ms.resize(nvalid, 0);
@@ -413,7 +416,7 @@ fn decode(
         .and_then(|d| d.get(..mask_len))
         .ok_or(CodecError::Truncated("lossless hole mask"))?;
     let mut mr = BitReader::new(mask);
-    read_mask(&mut mr, n, &mut s.runs)?;
+    read_mask(&mut mr, w, n, &mut s.runs)?;
     if mr.pos().div_ceil(8) as usize != mask.len() {
         return Err(CodecError::Corrupt("hole mask longer than its content"));
     }
