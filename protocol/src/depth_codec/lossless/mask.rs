@@ -1,7 +1,7 @@
 //! The hole mask: valid runs found from validity bit masks, coded row by
 //! row against the row above (CCITT T.6's two-dimensional modes, with
-//! adaptive Golomb-Rice counts and run lengths), and walked row by row by
-//! both coders.
+//! adaptive Golomb-Rice counts and run lengths) or, where that is longer, as
+//! alternating valid/hole run lengths; and walked row by row by both coders.
 
 use super::bits::{BitReader, BitWriter};
 use crate::depth_codec::CodecError;
@@ -198,7 +198,7 @@ fn row_changes(runs: &[(u32, u32)], j: &mut usize, rs: u32, w: u32, out: &mut Ve
 /// Writes the hole mask of an image `w` pixels wide with valid `runs` (of
 /// [`find_valid_runs`]; `n` pixels in all), row by row, each row's changes in
 /// [`Mode`]s against the row above's (the first against a row of holes).
-pub(super) fn write_mask(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) {
+fn write_row_modes(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) {
     let mut ctx = ModeCtx::new();
     let mut v0 = 0u32;
     let (mut up, mut cur) = (Vec::new(), Vec::new());
@@ -293,10 +293,10 @@ fn push_change(cur: &mut Vec<u32>, a0: i64, a: i64, w: usize) -> Result<(), Code
     Ok(())
 }
 
-/// Reads the hole mask of an image `w` pixels wide (`n` pixels in all) into
-/// its valid runs, as [`find_valid_runs`] gives them (non-empty, sorted, a
-/// run that ends a row joined to one that starts the next).
-pub(super) fn read_mask(
+/// Reads what [`write_row_modes`] writes, for an image `w` pixels wide (`n`
+/// pixels in all), into its valid runs as [`find_valid_runs`] gives them
+/// (non-empty, sorted, a run that ends a row joined to one that starts the next).
+fn read_row_modes(
     br: &mut BitReader,
     w: usize,
     n: usize,
@@ -361,6 +361,102 @@ pub(super) fn read_mask(
         return Err(CodecError::Corrupt("hole-mask modes exceed the image"));
     }
     Ok(())
+}
+
+/// Writes the hole mask as alternating valid/hole run lengths, starting with a
+/// (possibly empty) valid run (the code for masks whose rows do not repeat
+/// the row above, such as scattered dropouts).
+fn write_run_lengths(runs: &[(u32, u32)], n: usize, bw: &mut BitWriter) {
+    let mut rc = run_ctxs();
+    let mut put = |kind: usize, r: u32| {
+        bw.rice(r, rc[kind].k(), RUN_RAW_BITS);
+        rc[kind].update(r);
+    };
+    let mut pos = 0u32;
+    for (i, &(s, e)) in runs.iter().enumerate() {
+        if i == 0 {
+            if s > 0 {
+                put(0, 0);
+                put(1, s);
+            }
+        } else {
+            put(1, s - pos);
+        }
+        put(0, e - s);
+        pos = e;
+    }
+    if runs.is_empty() {
+        put(0, 0);
+        put(1, n as u32);
+    } else if (pos as usize) < n {
+        put(1, n as u32 - pos);
+    }
+}
+
+/// Reads what [`write_run_lengths`] writes into valid runs; runs must be
+/// non-empty (but a leading valid run) and tile the image exactly.
+fn read_run_lengths(
+    br: &mut BitReader,
+    n: usize,
+    runs: &mut Vec<(u32, u32)>,
+) -> Result<(), CodecError> {
+    runs.clear();
+    let mut rc = run_ctxs();
+    let (mut i, mut kind) = (0usize, 0usize);
+    while i < n {
+        let r = br.rice(rc[kind].k(), RUN_RAW_BITS) as usize;
+        rc[kind].update(r as u32);
+        if br.overrun() {
+            return Err(CodecError::Truncated("hole mask ends early"));
+        }
+        if r > n - i {
+            return Err(CodecError::Corrupt("hole-mask runs exceed the image"));
+        }
+        if r == 0 && (i > 0 || kind == 1) {
+            return Err(CodecError::Corrupt("empty hole-mask run"));
+        }
+        if kind == 0 && r > 0 {
+            runs.push((i as u32, (i + r) as u32));
+        }
+        i += r;
+        kind ^= 1;
+    }
+    Ok(())
+}
+
+/// Writes the hole mask of an image `w` pixels wide with valid `runs` (of
+/// [`find_valid_runs`]; `n` pixels in all): one bit for the code, then the
+/// mask in the shorter of the two, [`write_row_modes`] (rows that repeat the
+/// row above, as real depth holes do) or [`write_run_lengths`] (scattered
+/// dropouts, where the row above tells little).
+pub(super) fn write_mask(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) {
+    // `bw` starts empty (the mask is a stream of its own), so either code can fill it.
+    debug_assert!(bw.out.is_empty() && bw.n == 0);
+    let mut lengths = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+    lengths.put(0, 1);
+    write_run_lengths(runs, n, &mut lengths);
+    bw.put(1, 1);
+    write_row_modes(runs, w, n, bw);
+    let bits = |b: &BitWriter| b.out.len() * 8 + b.n as usize;
+    if bits(&lengths) < bits(bw) {
+        std::mem::swap(bw, &mut lengths);
+    }
+}
+
+/// Reads the hole mask [`write_mask`] writes into valid runs, as
+/// [`find_valid_runs`] gives them.
+pub(super) fn read_mask(
+    br: &mut BitReader,
+    w: usize,
+    n: usize,
+    runs: &mut Vec<(u32, u32)>,
+) -> Result<(), CodecError> {
+    br.refill();
+    if br.get(1) == 1 {
+        read_row_modes(br, w, n, runs)
+    } else {
+        read_run_lengths(br, n, runs)
+    }
 }
 
 /// The next valid run `[x0, x1)` of the row `[rs, re)` (row-relative), from
@@ -435,20 +531,33 @@ mod tests {
     }
 
     /// Every mask reads back as the very runs `find_valid_runs` gives, using
-    /// every byte of its stream, including rows that change many times.
+    /// every byte of its stream, in each of the two codes and as `write_mask`
+    /// chooses (which takes each code on some of them).
     #[test]
     fn masks_round_trip() {
-        let mut modes = 0;
+        let (mut changes, mut chosen) = (0, [0; 2]);
         for (w, img) in masks() {
             let (runs, bytes) = write(&img, w);
-            let mut br = BitReader::new(&bytes);
-            let mut back = Vec::new();
-            read_mask(&mut br, w, img.len(), &mut back).unwrap();
-            assert_eq!(back, runs, "w {w}");
-            assert_eq!(br.pos().div_ceil(8) as usize, bytes.len(), "w {w}");
-            modes += runs.len();
+            chosen[(bytes.first().copied().unwrap_or(0) >> 7) as usize] += 1;
+            let mut rows = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+            rows.put(1, 1);
+            write_row_modes(&runs, w, img.len(), &mut rows);
+            let mut lengths = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+            lengths.put(0, 1);
+            write_run_lengths(&runs, img.len(), &mut lengths);
+            // (Run lengths of an empty image write a pair the reader never needs; it is never chosen.)
+            let streams = if img.is_empty() { vec![bytes, rows.finish()] } else { vec![bytes, rows.finish(), lengths.finish()] };
+            for bytes in streams {
+                let mut br = BitReader::new(&bytes);
+                let mut back = Vec::new();
+                read_mask(&mut br, w, img.len(), &mut back).unwrap();
+                assert_eq!(back, runs, "w {w}");
+                assert_eq!(br.pos().div_ceil(8) as usize, bytes.len(), "w {w}");
+            }
+            changes += runs.len();
         }
-        assert!(modes > 1000, "{modes}");
+        assert!(changes > 1000, "{changes}");
+        assert!(chosen[0] > 0 && chosen[1] > 0, "{chosen:?}");
     }
 
     /// Drifting holes cost far less than a run length per change would.
