@@ -36,9 +36,14 @@ pub(super) fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
     }
     let mut q = vec![0u16; 65536];
     let bound = |x: u32| -> u32 {
-        // The tiny slack keeps a bound of exactly n units (1 mm at 1 mm units) from
+        // The 1 mm floor (the bound at z = 0) in units, with a relative slack: the
+        // unit arrives as an f32, up to 6e-8 off (0.001f32 is 1.00000005 mm), and
+        // without it the floor became 0 units (lossless) below 1 m at 1 mm units.
+        let floor = (sensor_precision_bound_m(0.0) / unit * (1.0 + 1e-7)).floor();
+        // The z² part: the tiny slack keeps a bound of exactly n units from
         // flooring to n − 1 through floating-point error.
-        ((sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor()).min(65535.0) as u32
+        let z2 = (sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor();
+        floor.max(z2).min(65535.0) as u32
     };
     let mut x = 1u32;
     while x <= u16::MAX as u32 {
@@ -84,6 +89,24 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// The 1 mm floor is one unit at 1 mm units (and ten at 0.1 mm), though
+    /// the unit arrives as an f32 a little above 1 mm: every depth from 0.3 to
+    /// 0.99 m goes to a level at most one unit away, three values a level.
+    #[test]
+    fn the_millimetre_floor_survives_the_f32_unit() {
+        for (unit, step) in [(0.001f32, 1u32), (0.0001, 10)] {
+            let lo = (0.3 / unit as f64).round() as u32;
+            let hi = (0.99 / unit as f64).round() as u32;
+            let data: Vec<u16> = (lo..=hi).map(|v| v as u16).collect();
+            let q = quantizer(&data, unit);
+            let mut levels: Vec<u16> = data.iter().map(|&v| q[v as usize]).collect();
+            assert!(data.iter().all(|&v| (q[v as usize] as i32 - v as i32).unsigned_abs() <= step), "unit {unit}");
+            levels.dedup();
+            let per_level = data.len() as f64 / levels.len() as f64;
+            assert!(per_level > 2.0 * step as f64, "unit {unit}: {} values on {} levels", data.len(), levels.len());
         }
     }
 
