@@ -501,7 +501,7 @@ mod tests {
             let mut img = vec![1u16; w * h];
             let (mut c, mut r) = ((rnd() as usize) % w, 1 + (rnd() as usize) % 8);
             for y in 0..h {
-                c = (c + w + (rnd() % 5) as usize - 2) % w;
+                c = (c + 2 * w + (rnd() % 5) as usize - 2) % w;
                 r = (r + (rnd() % 3) as usize).saturating_sub(1).max(1);
                 for x in 0..w {
                     let hole = (x + w - c) % w < r || rnd() % 23 == 0 || y % 11 == 5 || (y % 13 == 7 && x > w / 2);
