@@ -30,7 +30,8 @@
 //! take each row's contexts from the row above in a pass the compiler
 //! vectorizes, and keep four rANS states in flight; the decoding table is
 //! indexed by context and slot and gives the symbol's frequency, offset and
-//! (when there are no low bits) residual in one load. The hot loops are also
+//! residual in one load (only symbols of contexts with low bits, and escapes,
+//! read the bit stream). The hot loops are also
 //! compiled for x86-64-v3 (AVX2, BMI2) and picked at run time; there the
 //! decoder keeps MED's serial chain in SSE4.1 registers.
 //!
@@ -52,10 +53,10 @@ mod simd;
 use super::CodecError;
 use bits::{get_varint, put_varint, BitReader, BitWriter};
 use mask::{find_valid_runs, next_run, read_mask, write_mask};
-use pixels::Body;
-use prediction::{first_prediction, pack, residual_row, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS};
+use pixels::{Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
+use prediction::{first_prediction, pack, residual_row, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS, HOLE_CTX};
 use rans::{
-    choose_shift, normalize, EncSym, ESC, EXACT, E_BIAS_SHIFT, E_SYM_SHIFT, HIST, LANES, MAX_HIST_SHIFT, MAX_SHIFT,
+    choose_shift, normalize, EncSym, ESC, EXACT, E_BIAS_SHIFT, E_NEEDS_BITS, E_SYM_SHIFT, HIST, LANES, MAX_HIST_SHIFT, MAX_SHIFT,
     PROB_BITS, PROB_SCALE, RANS_L, RANS_TOP, SYMBOLS,
 };
 use simd::encode;
@@ -469,6 +470,24 @@ fn decode(
         }
     }
     let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || freq[c][ESC as usize] > 0);
+    // Which symbols read the bit stream is the decoder's choice (the stream is
+    // the same): when the low-activity half of the contexts, where most
+    // pixels of a frame are, has no low bits, only the symbols that need it
+    // (a rare branch); else every symbol, unconditionally (a noisy frame's
+    // mix of contexts with and without low bits would miss that branch often).
+    let mode = match any_bits {
+        false => BITS_NONE,
+        true if shift[..HOLE_CTX / 2].iter().all(|&s| s == 0) => BITS_SPARSE,
+        true => BITS_EVERY,
+    };
+    #[cfg(test)]
+    let mode = {
+        tests::CHOSEN_BIT_READS.with(|c| c.set(mode));
+        match tests::FORCE_BIT_READS.with(|f| f.get()) {
+            Some(forced) if any_bits => forced,
+            _ => mode,
+        }
+    };
     // Decoding tables; an unused context's stays zero (a corrupt stream that
     // reaches it decodes garbage, which the final checks reject).
     s.tab.resize(CONTEXTS << PROB_BITS, 0);
@@ -480,12 +499,14 @@ fn decode(
         }
         let mut acc = 0usize;
         for (sym, &f) in freq[c].iter().enumerate() {
-            // With low bits the entry carries the symbol, else the residual itself.
-            let top = if any_bits {
-                (sym as u32) << E_SYM_SHIFT
+            let field = if mode == BITS_EVERY {
+                sym as i32
+            } else if shift[c] > 0 || sym as u32 == ESC {
+                E_NEEDS_BITS + sym as i32
             } else {
-                (unzigzag(sym as u32) << E_SYM_SHIFT) as u32
+                unzigzag(sym as u32)
             };
+            let top = (field << E_SYM_SHIFT) as u32;
             for (i, e) in tab[acc..acc + f as usize].iter_mut().enumerate() {
                 *e = f | (i as u32) << E_BIAS_SHIFT | top;
             }
@@ -524,10 +545,10 @@ fn decode(
         zero: &s.zero,
         max,
     };
-    if any_bits {
-        d.run::<true>(&mut br, &mut s.row)?;
-    } else {
-        d.run::<false>(&mut br, &mut s.row)?;
+    match mode {
+        BITS_NONE => d.run::<BITS_NONE>(&mut br, &mut s.row)?,
+        BITS_SPARSE => d.run::<BITS_SPARSE>(&mut br, &mut s.row)?,
+        _ => d.run::<BITS_EVERY>(&mut br, &mut s.row)?,
     }
     if br.overrun() {
         return Err(CodecError::Truncated("bit stream ends early"));
@@ -550,8 +571,52 @@ fn decode(
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use crate::camera::DepthImage;
     use crate::depth_codec::{synthetic_frame, DepthDecoder, DepthEncoder};
     use crate::messages::CodecId;
+
+    thread_local! {
+        /// Makes this thread's decoder read the bit stream this way (when it has one).
+        pub(super) static FORCE_BIT_READS: std::cell::Cell<Option<u8>> = const { std::cell::Cell::new(None) };
+        /// The way this thread's decoder chose for its last frame.
+        pub(super) static CHOSEN_BIT_READS: std::cell::Cell<u8> = const { std::cell::Cell::new(BITS_NONE) };
+    }
+
+    /// Both ways of reading the bit stream decode every frame alike: noisy
+    /// frames (low bits in most contexts, which pick BITS_EVERY), and smooth
+    /// ones with a few large steps (low bits and escapes only where the
+    /// activity is high, which pick BITS_SPARSE).
+    #[test]
+    fn sparse_and_every_bit_reads_decode_alike() {
+        let mut frames = vec![synthetic_frame(848, 480, 1), synthetic_frame(61, 47, 2)];
+        let (w, h) = (160u32, 90u32);
+        let steps: Vec<u16> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let step = if x % 37 == 0 || y % 23 == 0 { 9000 + (x * 7919 + y * 104729) % 20000 } else { 0 };
+                if (x * 13 + y * 7) % 101 == 0 { 0 } else { (1000 + x / 4 + y / 3 + step) as u16 }
+            })
+            .collect();
+        frames.push(DepthImage { width: w, height: h, depth_unit_m: 0.001, data: steps });
+        for (k, img) in frames.iter().enumerate() {
+            let mut out = Vec::new();
+            DepthEncoder::new().encode(CodecId::DepthLossless, img, &mut out).unwrap();
+            let mut chosen = BITS_NONE;
+            for forced in [None, Some(BITS_SPARSE), Some(BITS_EVERY)] {
+                FORCE_BIT_READS.with(|f| f.set(forced));
+                let back = DepthDecoder::new().decode(CodecId::DepthLossless, &out, img.width, img.height).unwrap();
+                assert!(back == img.data, "{}x{} read {forced:?}", img.width, img.height);
+                if forced.is_none() {
+                    chosen = CHOSEN_BIT_READS.with(|c| c.get());
+                }
+            }
+            FORCE_BIT_READS.with(|f| f.set(None));
+            // The synthetic frames are noisy; the last one has its low bits on its steps only.
+            let want = if k == frames.len() - 1 { BITS_SPARSE } else { BITS_EVERY };
+            assert_eq!(chosen, want, "{}x{}", img.width, img.height);
+        }
+    }
 
     #[test]
     fn coders_reuse_scratch_across_frame_sizes() {

@@ -4,8 +4,18 @@
 use super::bits::BitReader;
 use super::mask::next_run;
 use super::prediction::{first_prediction, med, unzigzag, RowCtx, CONTEXTS};
-use super::rans::{E_BIAS_SHIFT, E_FREQ, E_SYM_SHIFT, ESC, LANES, PROB_BITS, PROB_SCALE, RANS_L, SLOT_MASK};
+use super::rans::{E_BIAS_SHIFT, E_FREQ, E_NEEDS_BITS, E_SYM_SHIFT, ESC, LANES, PROB_BITS, PROB_SCALE, RANS_L, SLOT_MASK, SYMBOLS};
 use crate::depth_codec::CodecError;
+
+/// How the decoder's per-pixel loop reads the bit stream (its `BITS`), and
+/// what the decoding table's entries then hold (see [`E_NEEDS_BITS`]):
+/// no bit stream (entries: residuals) …
+pub(super) const BITS_NONE: u8 = 0;
+/// … only for the symbols of contexts with low bits and escapes (entries:
+/// residuals, or [`E_NEEDS_BITS`] + the symbol) …
+pub(super) const BITS_SPARSE: u8 = 1;
+/// … or for every symbol (entries: symbols).
+pub(super) const BITS_EVERY: u8 = 2;
 
 /// The per-pixel part of the decoder.
 pub(super) struct Body<'a> {
@@ -25,7 +35,7 @@ pub(super) struct Body<'a> {
 
 impl Body<'_> {
     #[inline(always)]
-    pub(super) fn run_impl<const BITS: bool, const SIMD: bool>(
+    pub(super) fn run_impl<const BITS: u8, const SIMD: bool>(
         &mut self,
         bits: &mut BitReader,
         row: &mut RowCtx,
@@ -57,16 +67,20 @@ impl Body<'_> {
                     rp += 4;
                 }
                 (x0, x1, x2, x3) = (x1, x2, x3, nx);
-                if BITS {
+                let r = e as i32 >> E_SYM_SHIFT;
+                // BITS_SPARSE: only the symbols that need it read the bit
+                // stream (a rare, well-predicted branch); BITS_EVERY: every
+                // symbol does (most contexts have low bits: no branch to miss).
+                if (BITS == BITS_SPARSE && r < E_NEEDS_BITS + SYMBOLS as i32) || BITS == BITS_EVERY {
                     br.refill();
-                    let mut q = e >> E_SYM_SHIFT;
+                    let mut q = if BITS == BITS_EVERY { r as u32 } else { (r - E_NEEDS_BITS) as u32 };
                     if q == ESC {
                         q += br.exp_golomb()?;
                     }
                     let sh = shift[(off >> PROB_BITS) & 31];
                     unzigzag((q << sh) | br.get(sh))
                 } else {
-                    e as i32 >> E_SYM_SHIFT
+                    r
                 }
             }};
         }
@@ -121,7 +135,7 @@ impl Body<'_> {
             if over || zeros != w - valid {
                 return Err(CodecError::Corrupt("decoded depth out of range"));
             }
-            if BITS && br.overrun() {
+            if BITS != BITS_NONE && br.overrun() {
                 return Err(CodecError::Truncated("bit stream ends early"));
             }
         }

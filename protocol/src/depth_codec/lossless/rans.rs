@@ -24,11 +24,16 @@ pub(super) const EXACT: usize = 1024;
 pub(super) const HIST: usize = EXACT + 8;
 /// Largest shift whose symbol counts the histogram gives exactly (ESC << s ≤ EXACT).
 pub(super) const MAX_HIST_SHIFT: u32 = 6;
-/// Decoding-table entry: frequency (13 bits) | slot − start (12 bits) | the
-/// symbol (4 bits) or, without low bits, the residual (signed, 7 bits).
+/// Decoding-table entry: frequency (13 bits) | slot − start (12 bits) | a
+/// signed 7-bit field: the residual itself where the symbol is the whole of
+/// it (no low bits in its context, not the escape), else [`E_NEEDS_BITS`] +
+/// the symbol, which sends the decoder to the bit stream.
 pub(super) const E_FREQ: u32 = 0x1fff;
 pub(super) const E_BIAS_SHIFT: u32 = 13;
 pub(super) const E_SYM_SHIFT: u32 = 25;
+/// The field of an entry whose residual needs the bit stream, less its
+/// symbol: below every residual a symbol alone gives (|r| ≤ ESC / 2).
+pub(super) const E_NEEDS_BITS: i32 = -64;
 
 /// Scales `counts` to frequencies summing to PROB_SCALE, every seen symbol ≥ 1.
 pub(super) fn normalize(counts: &[u32; SYMBOLS]) -> [u32; SYMBOLS] {

@@ -43,8 +43,8 @@ fn encode_v3(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
 }
 
 impl Body<'_> {
-    /// Decodes every valid pixel; `BITS` when the bit stream has escapes or low bits.
-    pub(super) fn run<const BITS: bool>(
+    /// Decodes every valid pixel, reading the bit stream as `BITS` says ([`super::pixels::BITS_NONE`] …).
+    pub(super) fn run<const BITS: u8>(
         &mut self,
         bits: &mut BitReader,
         row: &mut RowCtx,
@@ -59,7 +59,7 @@ impl Body<'_> {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
-    fn run_v3<const BITS: bool>(
+    fn run_v3<const BITS: u8>(
         &mut self,
         bits: &mut BitReader,
         row: &mut RowCtx,
