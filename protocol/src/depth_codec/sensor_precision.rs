@@ -35,11 +35,11 @@ pub(super) fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
         present[v as usize] = true;
     }
     let mut q = vec![0u16; 65536];
+    // The 1 mm floor (the bound at z = 0) in units, with a relative slack: the
+    // unit arrives as an f32, up to 6e-8 off (0.001f32 is 1.00000005 mm), and
+    // without it the floor became 0 units (lossless) below 1 m at 1 mm units.
+    let floor = (sensor_precision_bound_m(0.0) / unit * (1.0 + 1e-7)).floor();
     let bound = |x: u32| -> u32 {
-        // The 1 mm floor (the bound at z = 0) in units, with a relative slack: the
-        // unit arrives as an f32, up to 6e-8 off (0.001f32 is 1.00000005 mm), and
-        // without it the floor became 0 units (lossless) below 1 m at 1 mm units.
-        let floor = (sensor_precision_bound_m(0.0) / unit * (1.0 + 1e-7)).floor();
         // The z² part: the tiny slack keeps a bound of exactly n units from
         // flooring to n − 1 through floating-point error.
         let z2 = (sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor();
@@ -94,7 +94,7 @@ mod tests {
 
     /// The 1 mm floor is one unit at 1 mm units (and ten at 0.1 mm), though
     /// the unit arrives as an f32 a little above 1 mm: every depth from 0.3 to
-    /// 0.99 m goes to a level at most one unit away, three values a level.
+    /// 0.99 m goes to a level at most one floor away, more than two floors' worth of values a level.
     #[test]
     fn the_millimetre_floor_survives_the_f32_unit() {
         for (unit, step) in [(0.001f32, 1u32), (0.0001, 10)] {

@@ -118,8 +118,8 @@ pub(super) fn find_valid_runs(img: &[u16], runs: &mut Vec<(u32, u32)>) {
 enum Mode {
     Pass,
     Vertical(i32),
-    /// The run up to the next change and the one after it.
-    Horizontal(u32, u32),
+    /// Followed by two run lengths: up to the next change, and the one after it.
+    Horizontal,
 }
 
 /// Largest offset of [`Mode::Vertical`].
@@ -129,7 +129,7 @@ const MAX_VERTICAL: i32 = 3;
 const EVENT_CODES: [(Mode, u32, u32); 8] = [
     (Mode::Vertical(1), 0b00, 2),
     (Mode::Vertical(-1), 0b01, 2),
-    (Mode::Horizontal(0, 0), 0b100, 3),
+    (Mode::Horizontal, 0b100, 3),
     (Mode::Pass, 0b101, 3),
     (Mode::Vertical(2), 0b1100, 4),
     (Mode::Vertical(-2), 0b1101, 4),
@@ -210,6 +210,7 @@ fn write_row_modes(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) 
         while a0 < w as i64 {
             let (b1, b2) = reference(&up, &mut jr, a0, ic, w32);
             let a1 = cur.get(ic).map_or(w32, |&p| p) as i64;
+            let mut h_runs = [0u32; 2];
             let mode = if b2 < a1 {
                 a0 = b2;
                 Mode::Pass
@@ -218,9 +219,9 @@ fn write_row_modes(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) 
                 Mode::Vertical((a1 - b1) as i32)
             } else {
                 let a2 = cur.get(ic + 1).map_or(w32, |&p| p) as i64;
-                let m = Mode::Horizontal((a1 - a0.max(0)) as u32, (a2 - a1) as u32);
+                h_runs = [(a1 - a0.max(0)) as u32, (a2 - a1) as u32];
                 (a0, ic) = (a2, ic + 2);
-                m
+                Mode::Horizontal
             };
             if mode == Mode::Vertical(0) {
                 v0 += 1;
@@ -229,20 +230,13 @@ fn write_row_modes(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) 
             bw.rice(v0, ctx.v0.k(), RUN_RAW_BITS);
             ctx.v0.update(v0);
             v0 = 0;
-            let code = |m: Mode| EVENT_CODES.iter().find(|e| e.0 == m).map(|e| (e.1, e.2));
-            match mode {
-                Mode::Horizontal(r1, r2) => {
-                    let (c, len) = code(Mode::Horizontal(0, 0)).expect("horizontal has a code");
-                    bw.put(c, len);
-                    // ic has moved past both changes: the first run has the colour before ic − 2.
-                    for (k, r) in [(colour_before(ic - 2), r1), (1 - colour_before(ic - 2), r2)] {
-                        bw.rice(r, ctx.runs[k].k(), RUN_RAW_BITS);
-                        ctx.runs[k].update(r);
-                    }
-                }
-                m => {
-                    let (c, len) = code(m).expect("every mode but Vertical(0) has a code");
-                    bw.put(c, len);
+            let &(_, c, len) = EVENT_CODES.iter().find(|e| e.0 == mode).expect("every mode but Vertical(0) has a code");
+            bw.put(c, len);
+            if mode == Mode::Horizontal {
+                // ic has moved past both changes: the first run has the colour before ic − 2.
+                for (k, r) in [colour_before(ic - 2), 1 - colour_before(ic - 2)].into_iter().zip(h_runs) {
+                    bw.rice(r, ctx.runs[k].k(), RUN_RAW_BITS);
+                    ctx.runs[k].update(r);
                 }
             }
         }
@@ -325,7 +319,7 @@ fn read_row_modes(
                     push_change(&mut cur, a0, a1, w)?;
                     (a0, ic) = (a1, ic + 1);
                 }
-                Mode::Horizontal(..) => {
+                Mode::Horizontal => {
                     let mut r = [0u32; 2];
                     for (k, r) in [colour_before(ic), 1 - colour_before(ic)].into_iter().zip(&mut r) {
                         *r = br.rice(ctx.runs[k].k(), RUN_RAW_BITS);
