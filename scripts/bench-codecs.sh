@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Our depth codecs (as this CPU runs them, and their baseline no-AVX2 code) beside zstd-3,
+# Our depth codecs (at this CPU's best x86-64 level, at x86-64-v2 as the rover's Apollo Lake
+# board runs them, and at the plain x86-64 baseline) beside zstd-3,
 # RVL + zstd-3, JPEG-LS and JPEG XL (efforts 1, 2, 7) on the same frames, one thread, in one
 # run: the three real frames (the PCL clouds as 1 mm depth, 640×480) and the 848×480 synthetic
 # D435-like frame. A benchmark, not a test: times depend on the machine; compare each row with
@@ -30,11 +31,10 @@ for frame in "$DATA/frame_20121214T142255.814212.pcd" "$DATA/milk_cartoon_all_sm
   "$DATA/table_scene_mug_stereo_textured.pcd" synthetic; do
   u16="$OUT/frame$i.u16"
   if [[ $frame == synthetic ]]; then src=(--synthetic 848x480); else src=("$frame"); fi
-  # Ours twice: the code this CPU picks, and the baseline code a CPU without AVX2 runs.
-  for code in cpu baseline; do
-    extra=()
-    [[ $code == baseline ]] && extra=(--baseline)
-    taskset -c 0 "$AGENT" codec "${src[@]}" --codec all --runs "$RUNS" --json --write-u16 "$u16" "${extra[@]}" |
+  # Ours at each x86-64 level: the code this CPU picks (the first), x86-64-v2 (what the rover's
+  # Apollo Lake board runs) and the plain x86-64 baseline.
+  for level in v3 v2 baseline; do
+    taskset -c 0 "$AGENT" codec "${src[@]}" --codec all --runs "$RUNS" --json --write-u16 "$u16" --cpu-level "$level" |
       sed "s|^{|{\"u16\":\"$u16\",|" >>"$OURS"
   done
   i=$((i + 1))

@@ -1,8 +1,8 @@
 """Our depth codecs beside the strongest lossless peers, on the same frames, one thread, in one run.
 
 Reads the JSON lines of `rover-agent codec FRAME --codec all --json --write-u16 FRAME.u16
-[--baseline]` (ours and zstd-3 through the Rust zstd crate, in that process; with `--baseline`
-ours run the code a CPU without AVX2 runs) and measures the peers on the
+[--cpu-level LEVEL]` (ours and zstd-3 through the Rust zstd crate, in that process, at the x86-64
+level the line names: v3, v2 (the rover's Apollo Lake) or baseline) and measures the peers on the
 very same u16 pixels in this process: zstd-3 again (python-zstandard, the same libzstd: the
 anchor that puts this process's times on the scale of the other's), RVL + zstd-3, JPEG-LS
 (CharLS) and JPEG XL lossless at efforts 1, 2 and 7 (libjxl), all from imagecodecs. Every
@@ -56,12 +56,14 @@ def main():
         w, h = mine[0]["width"], mine[0]["height"]
         d = np.fromfile(u16, "<u2").reshape(h, w)
         for r in mine:
-            base = r.get("baseline", False)
-            if r["codec"] == "raw16" or (base and r["codec"].startswith("zstd")):
+            # The CPU's best level is "ours"; the lower ones are named.
+            level = r.get("cpu_level", "v3")
+            lower = level != mine[0].get("cpu_level", "v3")
+            if r["codec"] == "raw16" or (lower and r["codec"].startswith("zstd")):
                 continue
             # Each run of ours against the zstd-3 measured in that same run.
-            ref_rust = next(z for z in mine if z["codec"] == "zstd-3" and z.get("baseline", False) == base)
-            name = r["codec"] + (" (baseline code)" if base else "")
+            ref_rust = next(z for z in mine if z["codec"] == "zstd-3" and z.get("cpu_level", "v3") == level)
+            name = r["codec"] + (f" ({level} code)" if lower else "")
             rows.append(dict(frame=frame, codec=name, who="ours (Rust)", bytes=r["bytes"], enc_ms=r["encode_ms"],
                              dec_ms=r["decode_ms"], max_err_mm=r["max_abs_error_mm"],
                              size_x=r["bytes"] / ref_rust["bytes"], enc_x=r["encode_ms"] / ref_rust["encode_ms"],

@@ -118,25 +118,30 @@ fn codec_command_prints_json_measurements() {
     }
     let v = codec_json(["--synthetic", "96x64", "--codec", "lossless"]);
     assert_eq!(v["pixels"], 96 * 64);
-    assert_eq!((v["width"].as_u64(), v["height"].as_u64(), v["baseline"].as_bool()), (Some(96), Some(64), Some(false)));
-    // The baseline code (what a CPU without AVX2 runs) codes the same bytes;
+    assert_eq!((v["width"].as_u64(), v["height"].as_u64(), v["cpu_level"].as_str()), (Some(96), Some(64), Some(protocol::depth_codec::cpu_level().name())));
+    // The lower levels' code (what a CPU without AVX2 runs) codes the same bytes;
     // `--write-u16` writes the very pixels measured.
     let dir = tempfile::tempdir().unwrap();
     let u16_path = dir.path().join("frame.u16");
     for codec in ["lossless", "sensor-precision"] {
         let fast = codec_json([OsStr::new("--runs"), OsStr::new("20"), OsStr::new("--codec"), OsStr::new(codec), file.as_os_str()]);
-        let base = codec_json([
-            OsStr::new("--runs"),
-            OsStr::new("20"),
-            OsStr::new("--codec"),
-            OsStr::new(codec),
-            OsStr::new("--baseline"),
-            OsStr::new("--write-u16"),
-            u16_path.as_os_str(),
-            file.as_os_str(),
-        ]);
-        assert_eq!(base["baseline"], true);
-        assert_eq!(base["bytes"], fast["bytes"], "{codec}");
+        for level in ["v2", "baseline"] {
+            let lower = codec_json([
+                OsStr::new("--runs"),
+                OsStr::new("20"),
+                OsStr::new("--codec"),
+                OsStr::new(codec),
+                OsStr::new("--cpu-level"),
+                OsStr::new(level),
+                OsStr::new("--write-u16"),
+                u16_path.as_os_str(),
+                file.as_os_str(),
+            ]);
+            // The CPU's own level where that is lower (a CPU without SSE4.2 runs the baseline).
+            let ran = lower["cpu_level"].as_str().unwrap().to_string();
+            assert!(ran == level || ran == "baseline", "{level}: ran {ran}");
+            assert_eq!(lower["bytes"], fast["bytes"], "{codec} {level}");
+        }
     }
     let written = std::fs::read(&u16_path).unwrap();
     assert_eq!(written.len(), 640 * 480 * 2);
@@ -150,6 +155,14 @@ fn codec_command_prints_json_measurements() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown codec"));
+    let out = Command::new(env!("CARGO_BIN_EXE_rover-agent"))
+        .args(["codec", "--cpu-level", "v4"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--cpu-level") && err.contains("unknown x86-64 level \"v4\""), "{err}");
 }
 
 /// Writes an organized PCD of the synthetic frame seen through `intr` (NaN where no depth).

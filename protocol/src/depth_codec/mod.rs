@@ -49,13 +49,19 @@ pub use sensor_precision::sensor_precision_bound_m;
 #[cfg(any(test, feature = "test-utils"))]
 pub use synthetic::synthetic_frame;
 
-/// Makes the calling thread's lossless and sensor-precision coders take their
-/// baseline code path (`true`) even where the CPU has x86-64-v3 (AVX2, BMI2),
-/// or pick by CPU again (`false`, the default). For measuring what a CPU
-/// without AVX2, such as the rover's Apollo Lake board, runs; the bytes are
-/// the same either way.
-pub fn set_baseline_code_only(on: bool) {
-    lossless::BASELINE_ONLY.with(|b| b.set(on));
+pub use lossless::CpuLevel;
+
+/// Caps the x86-64 level whose code the calling thread's lossless and
+/// sensor-precision coders run ([`CpuLevel::V3`], the default, lets the CPU
+/// pick its best). For measuring what an older CPU runs, such as the rover's
+/// Apollo Lake board ([`CpuLevel::V2`]); the bytes are the same at every level.
+pub fn set_cpu_level_cap(cap: CpuLevel) {
+    lossless::LEVEL_CAP.with(|c| c.set(cap));
+}
+
+/// The level the calling thread's coders run now: this CPU's best under the thread's cap.
+pub fn cpu_level() -> CpuLevel {
+    lossless::cpu_level()
 }
 
 use crate::camera::{DepthImage, MAX_PIXELS};

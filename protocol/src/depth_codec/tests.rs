@@ -219,13 +219,14 @@ fn garbage_never_panics() {
             }
         }
         let (w, h) = (rng.gen_range(1..100), rng.gen_range(1..100));
-        // Half the rounds take the baseline code path (see `lossless::simd::has_v3`).
-        lossless::BASELINE_ONLY.with(|b| b.set(round % 4 >= 2));
+        // The rounds take each level's code path in turn (see `lossless::simd`).
+        let level = [CpuLevel::V3, CpuLevel::V2, CpuLevel::Baseline][round % 3];
+        set_cpu_level_cap(level);
         for codec in CodecId::ALL {
             let _ = decode(codec, &buf, w, h);
             let _ = decode(codec, &buf, 64, 48);
         }
         let _ = decode_points(&buf);
     }
-    lossless::BASELINE_ONLY.with(|b| b.set(false));
+    set_cpu_level_cap(CpuLevel::V3);
 }

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use protocol::camera::DepthImage;
-use protocol::depth_codec::{self, sensor_precision_bound_m};
+use protocol::depth_codec::{self, sensor_precision_bound_m, CpuLevel};
 use protocol::messages::CodecId;
 use rover_agent::depth_file::{load_depth, parse_size};
 use serde::Serialize;
@@ -38,10 +38,15 @@ pub struct Args {
     /// very same pixels (`scripts/bench-codecs.sh` does).
     #[arg(long, value_name = "FILE")]
     pub write_u16: Option<PathBuf>,
-    /// Run the depth codecs' baseline code (no AVX2/BMI2), as a CPU without
-    /// x86-64-v3 such as the rover's Apollo Lake board does; the bytes are the same.
-    #[arg(long)]
-    pub baseline: bool,
+    /// Highest x86-64 level whose code the depth codecs may run: `v3` (AVX2, BMI2;
+    /// the CPU's best where it has them), `v2` (SSE4.2, POPCNT: what the rover's
+    /// Apollo Lake board runs) or `baseline` (plain x86-64). The bytes are the same.
+    #[arg(long, value_name = "LEVEL", default_value = "v3", value_parser = parse_cpu_level)]
+    pub cpu_level: CpuLevel,
+}
+
+fn parse_cpu_level(s: &str) -> Result<CpuLevel, String> {
+    CpuLevel::from_name(s).ok_or_else(|| format!("unknown x86-64 level {s:?}: give v3, v2 or baseline"))
 }
 
 /// One measurement, as `--json` prints it.
@@ -65,8 +70,8 @@ pub struct Report {
     pub max_abs_error_mm: f64,
     /// Whether every decoded value met the sensor-precision bound (always true for lossless codecs).
     pub within_bound: bool,
-    /// Whether the baseline code ran (`--baseline`), not the CPU's best.
-    pub baseline: bool,
+    /// The x86-64 level whose code ran: `v3`, `v2` or `baseline` (see `--cpu-level`).
+    pub cpu_level: &'static str,
 }
 
 /// Runs `rover-agent codec`.
@@ -88,7 +93,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
         (None, None) => bail!("give a FILE or --synthetic WxH"),
     };
-    depth_codec::set_baseline_code_only(args.baseline);
+    depth_codec::set_cpu_level_cap(args.cpu_level);
     if let Some(path) = &args.write_u16 {
         let bytes: Vec<u8> = img.data.iter().flat_map(|v| v.to_le_bytes()).collect();
         std::fs::write(path, bytes).with_context(|| format!("--write-u16 {}", path.display()))?;
@@ -102,12 +107,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vec![args.codec.clone()]
     };
     for name in codecs {
-        let mut r = measure(&name, &frame, &img, args.runs)?;
-        r.baseline = args.baseline;
+        let r = measure(&name, &frame, &img, args.runs)?;
         if args.json {
             println!("{}", serde_json::to_string(&r)?);
         } else {
-            let name = if r.baseline { format!("{} (baseline)", r.codec) } else { r.codec.clone() };
+            let name = format!("{} ({})", r.codec, r.cpu_level);
             println!(
                 "{:<28} {:>8} B {:>6.3} bit/valid px  enc {:>7.3} ms (min {:.3})  dec {:>7.3} ms (min {:.3})  max err {:>5.1} mm  {}",
                 name,
@@ -203,6 +207,6 @@ pub fn measure(name: &str, frame: &str, img: &DepthImage, runs: usize) -> anyhow
         // Rounded to µm: the unit is an f32 (0.001 is not exact in binary).
         max_abs_error_mm: (max_err as f64 * unit * 1e6).round() / 1e3,
         within_bound: within,
-        baseline: false,
+        cpu_level: depth_codec::cpu_level().name(),
     })
 }

@@ -32,14 +32,14 @@
 //! indexed by context and slot and gives the symbol's frequency, offset and
 //! residual in one load (only symbols of contexts with low bits, and escapes,
 //! read the bit stream). The hot loops are also
-//! compiled for x86-64-v3 (AVX2, BMI2) and picked at run time; there the
-//! decoder keeps MED's serial chain in SSE4.1 registers.
+//! compiled for x86-64-v2 (SSE4.2) and v3 (AVX2, BMI2) and picked at run time;
+//! there the decoder keeps MED's serial chain in SSE4.1 registers.
 //!
 //! Layers, one per submodule: `mask` (the hole mask's valid runs and their
 //! row-against-row code), `prediction` (MED, contexts, residual mapping), `rans`
 //! (the residual alphabet, frequency tables and the rANS coder's constants),
 //! `bits` (bit streams and varints), `pixels` (the decoder's per-pixel loop)
-//! and `simd` (the run-time choice of the x86-64-v3 variants). This module
+//! and `simd` (the run-time choice of the x86-64-v2/v3 variants). This module
 //! holds the frame layout: histogram packing, the encoder's two passes and
 //! the decoder's header and tables, with their scratch buffers.
 
@@ -60,7 +60,8 @@ use rans::{
     PROB_BITS, PROB_SCALE, RANS_L, RANS_TOP, SYMBOLS,
 };
 use simd::encode;
-pub(super) use simd::BASELINE_ONLY;
+pub use simd::CpuLevel;
+pub(super) use simd::{cpu_level, LEVEL_CAP};
 
 /// Scratch buffers of the encoder, kept between frames.
 #[derive(Default)]
@@ -161,10 +162,12 @@ pub(super) fn decode_packed(
             if count == 0 || count > max {
                 return Err(CodecError::Corrupt("value table size out of range"));
             }
-            // A full-size table needs no bounds checks (the decoder keeps indices ≤ count).
+            // A full-size table needs no bounds checks (the decoder keeps
+            // indices ≤ count, so what is left past it from the last frame
+            // is never read; index 0 is a hole).
             let mut table = std::mem::take(&mut s.table);
-            table.clear();
             table.resize(1 << 16, 0);
+            table[0] = 0;
             let mut v = 0u32;
             let mut r = Ok(());
             for t in &mut table[1..=count as usize] {
@@ -186,7 +189,7 @@ pub(super) fn decode_packed(
             }
             let mut idx = std::mem::take(&mut s.idx);
             if r.is_ok() {
-                idx.clear();
+                // `decode` writes every pixel: no need to clear the last frame's.
                 idx.resize(n, 0);
                 r = decode(&rest[pos..], w, &mut idx, count, s);
             }

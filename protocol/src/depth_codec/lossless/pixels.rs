@@ -51,13 +51,13 @@ impl Body<'_> {
         let mut rp = self.rp;
         let [mut x0, mut x1, mut x2, mut x3] = self.x;
         let (mut last, mut j) = (0i32, 0usize);
-        // The residual of the next symbol, from state x0 with the context whose
-        // table starts at `off`; then the states rotate.
-        macro_rules! residual {
-            ($off:expr) => {{
+        // The residual of the next symbol, from lane state `$x` with the
+        // context whose table starts at `off`.
+        macro_rules! residual_on {
+            ($x:ident, $off:expr) => {{
                 let off = $off as usize;
-                let e = tab[off | (x0 & SLOT_MASK) as usize];
-                let mut nx = (e & E_FREQ) as u64 * (x0 >> PROB_BITS)
+                let e = tab[off | ($x & SLOT_MASK) as usize];
+                let mut nx = (e & E_FREQ) as u64 * ($x >> PROB_BITS)
                     + ((e >> E_BIAS_SHIFT) & (PROB_SCALE - 1)) as u64;
                 if nx < RANS_L {
                     let Some(b) = rans.get(rp..rp + 4) else {
@@ -66,7 +66,7 @@ impl Body<'_> {
                     nx = (nx << 32) | u32::from_le_bytes(b.try_into().unwrap()) as u64;
                     rp += 4;
                 }
-                (x0, x1, x2, x3) = (x1, x2, x3, nx);
+                $x = nx;
                 let r = e as i32 >> E_SYM_SHIFT;
                 // BITS_SPARSE: only the symbols that need it read the bit
                 // stream (a rare, well-predicted branch); BITS_EVERY: every
@@ -84,6 +84,16 @@ impl Body<'_> {
                 }
             }};
         }
+        // The residual of the next symbol (its state is x0); then the states
+        // rotate. Four in a row rotate them back, so whole groups of four
+        // name their lanes instead (no moves between registers).
+        macro_rules! residual {
+            ($off:expr) => {{
+                let r = residual_on!(x0, $off);
+                (x0, x1, x2, x3) = (x1, x2, x3, x0);
+                r
+            }};
+        }
         for y in 0..h {
             let (done, rest) = self.out.split_at_mut(y * w);
             let cur = &mut rest[..w];
@@ -98,21 +108,35 @@ impl Body<'_> {
                 // take one cycle each.
                 let mut a = pred.wrapping_add(residual!(ctx << PROB_BITS));
                 cur[xs] = a as u16;
-                let it = cur[xs + 1..xe].iter_mut().zip(&row.t[xs + 1..xe]);
+                let (outs, terms) = (&mut cur[xs + 1..xe], &row.t[xs + 1..xe]);
+                let whole = outs.len() - outs.len() % LANES;
+                let (outs4, outs1) = outs.split_at_mut(whole);
+                let (terms4, terms1) = terms.split_at(whole);
                 #[cfg(target_arch = "x86_64")]
                 if SIMD {
                     use std::arch::x86_64::*;
-                    // SAFETY: SIMD is only set by `run_v3`, which runs on CPUs with SSE4.1.
+                    // SAFETY: SIMD is only set by `run_v2` and `run_v3`, which run on CPUs with SSE4.1.
                     unsafe {
                         let mut av = _mm_cvtsi32_si128(a);
-                        for (o, t) in it {
-                            let e = _mm_cvtsi32_si128(residual!(t.off));
-                            let b = _mm_cvtsi32_si128(t.b);
-                            let lo = _mm_min_epi32(av, b);
-                            let hi = _mm_max_epi32(av, b);
-                            let ab = _mm_add_epi32(av, _mm_cvtsi32_si128(t.bc));
-                            av = _mm_add_epi32(_mm_min_epi32(_mm_max_epi32(ab, lo), hi), e);
-                            *o = _mm_cvtsi128_si32(av) as u16;
+                        macro_rules! med_add {
+                            ($o:expr, $t:expr, $e:expr) => {{
+                                let e = _mm_cvtsi32_si128($e);
+                                let b = _mm_cvtsi32_si128($t.b);
+                                let lo = _mm_min_epi32(av, b);
+                                let hi = _mm_max_epi32(av, b);
+                                let ab = _mm_add_epi32(av, _mm_cvtsi32_si128($t.bc));
+                                av = _mm_add_epi32(_mm_min_epi32(_mm_max_epi32(ab, lo), hi), e);
+                                *$o = _mm_cvtsi128_si32(av) as u16;
+                            }};
+                        }
+                        for (o, t) in outs4.chunks_exact_mut(LANES).zip(terms4.chunks_exact(LANES)) {
+                            med_add!(&mut o[0], t[0], residual_on!(x0, t[0].off));
+                            med_add!(&mut o[1], t[1], residual_on!(x1, t[1].off));
+                            med_add!(&mut o[2], t[2], residual_on!(x2, t[2].off));
+                            med_add!(&mut o[3], t[3], residual_on!(x3, t[3].off));
+                        }
+                        for (o, t) in outs1.iter_mut().zip(terms1) {
+                            med_add!(o, t, residual!(t.off));
                         }
                         a = _mm_cvtsi128_si32(av);
                     }
@@ -120,19 +144,30 @@ impl Body<'_> {
                     valid += xe - xs;
                     continue;
                 }
-                for (o, t) in it {
-                    let e = residual!(t.off);
-                    a = med(a, t.b, t.bc).wrapping_add(e);
-                    *o = a as u16;
+                macro_rules! med_add {
+                    ($o:expr, $t:expr, $e:expr) => {{
+                        let e = $e;
+                        a = med(a, $t.b, $t.bc).wrapping_add(e);
+                        *$o = a as u16;
+                    }};
+                }
+                for (o, t) in outs4.chunks_exact_mut(LANES).zip(terms4.chunks_exact(LANES)) {
+                    med_add!(&mut o[0], t[0], residual_on!(x0, t[0].off));
+                    med_add!(&mut o[1], t[1], residual_on!(x1, t[1].off));
+                    med_add!(&mut o[2], t[2], residual_on!(x2, t[2].off));
+                    med_add!(&mut o[3], t[3], residual_on!(x3, t[3].off));
+                }
+                for (o, t) in outs1.iter_mut().zip(terms1) {
+                    med_add!(o, t, residual!(t.off));
                 }
                 last = a;
                 valid += xe - xs;
             }
             // Every valid pixel in 1..=max: the row's zeros are its holes.
-            let (zeros, over) = cur
-                .iter()
-                .fold((0usize, false), |(z, o), &v| (z + (v == 0) as usize, o | (v as u32 > max)));
-            if over || zeros != w - valid {
+            // (Two plain reductions: each compiles to a vector loop.)
+            let zeros: usize = cur.iter().map(|&v| (v == 0) as usize).sum();
+            let top = cur.iter().fold(0u16, |m, &v| m.max(v));
+            if top as u32 > max || zeros != w - valid {
                 return Err(CodecError::Corrupt("decoded depth out of range"));
             }
             if BITS != BITS_NONE && br.overrun() {
