@@ -53,8 +53,8 @@ mod simd;
 use super::CodecError;
 use bits::{get_varint, put_varint, BitReader, BitWriter};
 use mask::{find_valid_runs, next_run, read_mask, write_mask};
-use pixels::{Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
-use prediction::{first_prediction, pack, residual_row, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS, HOLE_CTX};
+use pixels::{bit_reads, Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
+use prediction::{first_prediction, pack, residual_row, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS};
 use rans::{
     choose_shift, normalize, EncSym, ESC, EXACT, E_BIAS_SHIFT, E_NEEDS_BITS, E_SYM_SHIFT, HIST, LANES, MAX_HIST_SHIFT, MAX_SHIFT,
     PROB_BITS, PROB_SCALE, RANS_L, RANS_TOP, SYMBOLS,
@@ -344,11 +344,13 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
         }};
     }
     macro_rules! code {
-        ($mc:expr, $x:expr) => {{
+        ($mc:expr, $x:expr, $bits:expr) => {{
             let (m, c) = unpack($mc);
             let sh = shift[c];
             let q = m >> sh;
-            if any_bits {
+            // BITS_SPARSE: only the symbols with low bits or an escape (a
+            // rare, well-predicted branch where most contexts have none).
+            if $bits == BITS_EVERY || ($bits == BITS_SPARSE && (sh > 0 || q >= ESC)) {
                 // Decoding order: escape code, then low bits; prepended in reverse.
                 prepend!(m & ((1 << sh) - 1), sh);
                 if q >= ESC {
@@ -361,19 +363,29 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
             syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words, &mut nw);
         }};
     }
-    let mut x = [RANS_L; LANES];
     // The last len mod LANES symbols first, then whole groups (symbol k on state k mod LANES).
     let whole = ms.len() - ms.len() % LANES;
-    for (i, &mc) in ms[whole..].iter().enumerate().rev() {
-        code!(mc, x[i % LANES]);
+    macro_rules! pass2 {
+        ($bits:expr) => {{
+            let mut x = [RANS_L; LANES];
+            for (i, &mc) in ms[whole..].iter().enumerate().rev() {
+                code!(mc, x[i % LANES], $bits);
+            }
+            let [mut x0, mut x1, mut x2, mut x3] = x;
+            for mc in ms[..whole].chunks_exact(LANES).rev() {
+                code!(mc[3], x3, $bits);
+                code!(mc[2], x2, $bits);
+                code!(mc[1], x1, $bits);
+                code!(mc[0], x0, $bits);
+            }
+            [x0, x1, x2, x3]
+        }};
     }
-    let [mut x0, mut x1, mut x2, mut x3] = x;
-    for mc in ms[..whole].chunks_exact(LANES).rev() {
-        code!(mc[3], x3);
-        code!(mc[2], x2);
-        code!(mc[1], x1);
-        code!(mc[0], x0);
-    }
+    let states = match bit_reads(any_bits, &shift) {
+        BITS_NONE => pass2!(BITS_NONE),
+        BITS_SPARSE => pass2!(BITS_SPARSE),
+        _ => pass2!(BITS_EVERY),
+    };
     let (words, body) = (&words[..nw], &body[..nbw]);
     // Body: its length, the zero bits padding its front to whole bytes, then the bits.
     let front = nb.div_ceil(8);
@@ -393,7 +405,7 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
             put_varint(out, f);
         }
     }
-    for st in [x0, x1, x2, x3] {
+    for st in states {
         out.extend_from_slice(&st.to_le_bytes());
     }
     out.reserve(4 * words.len());
@@ -473,24 +485,7 @@ fn decode(
         }
     }
     let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || freq[c][ESC as usize] > 0);
-    // Which symbols read the bit stream is the decoder's choice (the stream is
-    // the same): when the low-activity half of the contexts, where most
-    // pixels of a frame are, has no low bits, only the symbols that need it
-    // (a rare branch); else every symbol, unconditionally (a noisy frame's
-    // mix of contexts with and without low bits would miss that branch often).
-    let mode = match any_bits {
-        false => BITS_NONE,
-        true if shift[..HOLE_CTX / 2].iter().all(|&s| s == 0) => BITS_SPARSE,
-        true => BITS_EVERY,
-    };
-    #[cfg(test)]
-    let mode = {
-        tests::CHOSEN_BIT_READS.with(|c| c.set(mode));
-        match tests::FORCE_BIT_READS.with(|f| f.get()) {
-            Some(forced) if any_bits => forced,
-            _ => mode,
-        }
-    };
+    let mode = bit_reads(any_bits, &shift);
     // Decoding tables; an unused context's stays zero (a corrupt stream that
     // reaches it decodes garbage, which the final checks reject).
     s.tab.resize(CONTEXTS << PROB_BITS, 0);
@@ -580,18 +575,19 @@ mod tests {
     use crate::messages::CodecId;
 
     thread_local! {
-        /// Makes this thread's decoder read the bit stream this way (when it has one).
+        /// Makes this thread's coders touch the bit stream this way (when it has one).
         pub(super) static FORCE_BIT_READS: std::cell::Cell<Option<u8>> = const { std::cell::Cell::new(None) };
-        /// The way this thread's decoder chose for its last frame.
+        /// The way this thread's coder chose for its last frame.
         pub(super) static CHOSEN_BIT_READS: std::cell::Cell<u8> = const { std::cell::Cell::new(BITS_NONE) };
     }
 
-    /// Both ways of reading the bit stream decode every frame alike: noisy
+    /// Both ways of reading the bit stream decode every frame alike, and both
+    /// ways of writing it write the same bytes: noisy
     /// frames (low bits in most contexts, which pick BITS_EVERY), and smooth
     /// ones with a few large steps (low bits and escapes only where the
     /// activity is high, which pick BITS_SPARSE).
     #[test]
-    fn sparse_and_every_bit_reads_decode_alike() {
+    fn sparse_and_every_bit_reads_and_writes_code_alike() {
         let mut frames = vec![synthetic_frame(848, 480, 1), synthetic_frame(61, 47, 2)];
         let (w, h) = (160u32, 90u32);
         let steps: Vec<u16> = (0..w * h)
@@ -608,6 +604,10 @@ mod tests {
             let mut chosen = BITS_NONE;
             for forced in [None, Some(BITS_SPARSE), Some(BITS_EVERY)] {
                 FORCE_BIT_READS.with(|f| f.set(forced));
+                // The encoder's second pass, either way, writes the same bytes.
+                let mut again = Vec::new();
+                DepthEncoder::new().encode(CodecId::DepthLossless, img, &mut again).unwrap();
+                assert!(again == out, "{}x{} written {forced:?}", img.width, img.height);
                 let back = DepthDecoder::new().decode(CodecId::DepthLossless, &out, img.width, img.height).unwrap();
                 assert!(back == img.data, "{}x{} read {forced:?}", img.width, img.height);
                 if forced.is_none() {

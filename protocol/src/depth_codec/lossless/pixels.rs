@@ -3,7 +3,7 @@
 
 use super::bits::BitReader;
 use super::mask::next_run;
-use super::prediction::{first_prediction, med, unzigzag, RowCtx, CONTEXTS};
+use super::prediction::{first_prediction, med, unzigzag, RowCtx, CONTEXTS, HOLE_CTX};
 use super::rans::{E_BIAS_SHIFT, E_FREQ, E_NEEDS_BITS, E_SYM_SHIFT, ESC, LANES, PROB_BITS, PROB_SCALE, RANS_L, SLOT_MASK, SYMBOLS};
 use crate::depth_codec::CodecError;
 
@@ -16,6 +16,31 @@ pub(super) const BITS_NONE: u8 = 0;
 pub(super) const BITS_SPARSE: u8 = 1;
 /// … or for every symbol (entries: symbols).
 pub(super) const BITS_EVERY: u8 = 2;
+
+/// How the per-pixel loops (the decoder's, and the encoder's second pass)
+/// touch the bit stream, from whether the frame has one (`any_bits`) and the
+/// contexts' low-bit shifts. Either side's choice alone (the stream is the
+/// same): when the low-activity half of the contexts, where most pixels of a
+/// frame are, has no low bits, only the symbols that need it (a rare
+/// branch); else every symbol, unconditionally (a noisy frame's mix of
+/// contexts with and without low bits would miss that branch often).
+pub(super) fn bit_reads(any_bits: bool, shift: &[u32; 32]) -> u8 {
+    let mode = match any_bits {
+        false => BITS_NONE,
+        true if shift[..HOLE_CTX / 2].iter().all(|&s| s == 0) => BITS_SPARSE,
+        true => BITS_EVERY,
+    };
+    #[cfg(test)]
+    let mode = {
+        use super::tests::{CHOSEN_BIT_READS, FORCE_BIT_READS};
+        CHOSEN_BIT_READS.with(|c| c.set(mode));
+        match FORCE_BIT_READS.with(|f| f.get()) {
+            Some(forced) if any_bits => forced,
+            _ => mode,
+        }
+    };
+    mode
+}
 
 /// The per-pixel part of the decoder.
 pub(super) struct Body<'a> {
