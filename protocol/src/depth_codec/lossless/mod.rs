@@ -343,6 +343,8 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
             nb -= 32 * full as u32;
         }};
     }
+    // BITS_SPARSE: a context's residuals from this one have low bits or escape.
+    let sparse_from: [u32; 32] = std::array::from_fn(|c| if shift[c] > 0 { 0 } else { ESC });
     macro_rules! code {
         ($mc:expr, $x:expr, $bits:expr) => {{
             let (m, c) = unpack($mc);
@@ -350,7 +352,7 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
             let q = m >> sh;
             // BITS_SPARSE: only the symbols with low bits or an escape (a
             // rare, well-predicted branch where most contexts have none).
-            if $bits == BITS_EVERY || ($bits == BITS_SPARSE && (sh > 0 || q >= ESC)) {
+            if $bits == BITS_EVERY || ($bits == BITS_SPARSE && m >= sparse_from[c]) {
                 // Decoding order: escape code, then low bits; prepended in reverse.
                 prepend!(m & ((1 << sh) - 1), sh);
                 if q >= ESC {
