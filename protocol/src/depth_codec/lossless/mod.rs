@@ -73,7 +73,10 @@ pub(super) struct EncScratch {
     mrow: Vec<u32>,
     zero: Vec<u16>,
     ms: Vec<u32>,
-    hist: Vec<[[u32; 4]; HIST]>,
+    /// Per context and bin (context · HIST + bin), four interleaved counts.
+    hist: Vec<[u32; 4]>,
+    /// One row's histogram bins.
+    brow: Vec<u32>,
     body: Vec<u32>,
     words: Vec<u32>,
     bits: Vec<u8>,
@@ -224,15 +227,17 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
     s.ms.resize(nvalid, 0);
     // One histogram per packable context, so a context index needs no bounds
     // check; only the CONTEXTS used are cleared and read.
-    s.hist.resize(1 << CTX_BITS, [[0; 4]; HIST]);
-    s.hist[..CONTEXTS].fill([[0; 4]; HIST]);
+    s.hist.resize(HIST << CTX_BITS, [0; 4]);
+    s.hist[..CONTEXTS * HIST].fill([0; 4]);
     s.zero.clear();
     s.zero.resize(w, 0);
     // Pass 1: residuals, contexts and per-context histograms.
     {
         let ms = &mut s.ms[..];
-        let hist: &mut [_; 1 << CTX_BITS] = (&mut s.hist[..]).try_into().unwrap();
+        let hist: &mut [[u32; 4]; HIST << CTX_BITS] = (&mut s.hist[..]).try_into().unwrap();
         let mrow = &mut s.mrow;
+        s.brow.resize(w, 0);
+        let brow = &mut s.brow[..];
         let (mut k, mut last, mut j) = (0usize, 0i32, 0usize);
         for y in 0..h {
             let cur = &img[y * w..(y + 1) * w];
@@ -243,18 +248,26 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
                 let (pred, ctx) = first_prediction(up, x0, last);
                 mrow[x0] = pack(zigzag(cur[x0] as i32 - pred), ctx as u32);
                 let k1 = k + x1 - x0;
-                // Four interleaved copies of each bin: runs of equal residuals
-                // would otherwise wait on each other's increments.
-                for (i, (&mc, o)) in mrow[x0..x1].iter().zip(&mut ms[k..k1]).enumerate() {
-                    *o = mc;
+                ms[k..k1].copy_from_slice(&mrow[x0..x1]);
+                // Each symbol's histogram bin, in a pass the compiler
+                // vectorizes (the octave from the float's exponent) …
+                let bins = &mut brow[..x1 - x0];
+                for (b, &mc) in bins.iter_mut().zip(&mrow[x0..x1]) {
                     let (m, c) = unpack(mc);
-                    let h = &mut hist[c];
-                    let bin = if m < EXACT as u32 {
-                        m as usize
-                    } else {
-                        (EXACT - 10 + m.ilog2() as usize).min(HIST - 1)
-                    };
-                    h[bin][i & 3] += 1;
+                    let octave = EXACT as u32 - 10 + ((m as f32).to_bits() >> 23) - 127;
+                    let bin = if m < EXACT as u32 { m } else { octave.min(HIST as u32 - 1) };
+                    *b = c as u32 * HIST as u32 + bin;
+                }
+                // … then the counts, in four interleaved copies of each bin:
+                // runs of equal residuals would otherwise wait on each other's increments.
+                let mut quads = bins.chunks_exact(4);
+                for q in &mut quads {
+                    for (l, &b) in q.iter().enumerate() {
+                        hist[b as usize][l] += 1;
+                    }
+                }
+                for (l, &b) in quads.remainder().iter().enumerate() {
+                    hist[b as usize][l] += 1;
                 }
                 k = k1;
                 last = cur[x1 - 1] as i32;
@@ -262,8 +275,8 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
         }
     }
     let ms = &s.ms[..];
-    let hist: Vec<[u32; HIST]> = s.hist[..CONTEXTS]
-        .iter()
+    let hist: Vec<[u32; HIST]> = s.hist[..CONTEXTS * HIST]
+        .chunks_exact(HIST)
         .map(|h| std::array::from_fn(|m| h[m].iter().sum()))
         .collect();
     // Per-context low-bit shift and symbol counts.
