@@ -100,8 +100,11 @@ def plot(rows, path):
     for ax, frame in zip(axes[0], frames):
         for r in (r for r in rows if r["frame"] == frame):
             ours = r["who"].startswith("ours")
-            ax.scatter(r["enc_x"], r["size_x"], marker="o" if ours else "s", color="C3" if ours else "C0", zorder=3)
-            ax.annotate(r["codec"], (r["enc_x"], r["size_x"]), textcoords="offset points", xytext=(4, 3), fontsize=7)
+            lower = r["codec"].endswith(" code)")  # ours at a lower x86-64 level: same bytes, unlabelled
+            ax.scatter(r["enc_x"], r["size_x"], marker="o" if ours else "s", color="C3" if ours else "C0", zorder=3,
+                       s=12 if lower else 36, alpha=0.5 if lower else 1.0)
+            if not lower:
+                ax.annotate(r["codec"], (r["enc_x"], r["size_x"]), textcoords="offset points", xytext=(4, 3), fontsize=7)
         ax.set_xscale("log")
         ax.axhline(0.36, color="grey", lw=0.8, ls="--")
         ax.axvline(1.0, color="grey", lw=0.8, ls=":")
@@ -110,7 +113,7 @@ def plot(rows, path):
         ax.set_ylabel("bytes × zstd-3", fontsize=7)
         ax.tick_params(labelsize=7)
         ax.grid(True, which="both", lw=0.3)
-    fig.suptitle("Depth codecs, one thread: ours (red; sensor-precision within its stated bound, the rest lossless) and lossless peers (blue); dashed: 0.36 × zstd-3", fontsize=9)
+    fig.suptitle("Depth codecs, one thread: ours (red; small: the same codecs' x86-64-v2 and baseline code; sensor-precision within its stated bound, the rest lossless) and lossless peers (blue); dashed: 0.36 × zstd-3", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
