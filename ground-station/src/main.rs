@@ -32,6 +32,10 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let args = Cli::parse();
+    // `detect` writes its files (--write-clusters) before it prints.
+    if matches!(args.command, Command::Detect(_) | Command::Completions { .. } | Command::Man) {
+        link_io::stdout_pipe::end_quietly_when_stdout_closes();
+    }
     let result = match args.command {
         Command::Detect(a) => cli::detect::run(a),
         Command::Eval(a) => cli::eval::run(a),

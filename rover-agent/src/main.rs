@@ -33,6 +33,9 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let args = Cli::parse();
+    if matches!(args.command, Command::Info(_) | Command::Codec(_) | Command::Completions { .. } | Command::Man) {
+        link_io::stdout_pipe::end_quietly_when_stdout_closes();
+    }
     let result = match args.command {
         Command::Run(a) => cli::run::run(a),
         Command::Record(a) => cli::record::run(a),

@@ -1,6 +1,7 @@
 //! What packagers and users get from the binaries besides their work:
 //! `--version` with the git revision, shell completions and man pages for
-//! both programs, and `link-bench --help`.
+//! both programs, `link-bench --help`, and printing subcommands that end
+//! quietly under `| head`.
 
 use std::process::Command;
 
@@ -45,5 +46,31 @@ fn link_bench_has_help_and_refuses_bad_values_by_name() {
     for (args, named) in [(&["--congestion", "vegas"][..], "vegas"), (&["--seconds", "0"][..], "--seconds")] {
         let out = Command::new(workspace_bin("link-bench")).args(args).output().unwrap();
         assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains(named), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+/// `… | head`: a printing subcommand whose stdout closes ends quietly (by
+/// SIGPIPE, as Unix tools end), not with a panic in `println!`.
+#[cfg(unix)]
+#[test]
+fn printing_subcommands_end_quietly_when_stdout_closes() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::Stdio;
+    let cloud = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../ground-station/tests/data/pcl/table_scene_mug_stereo_textured.pcd");
+    let cloud = cloud.to_str().unwrap();
+    for (bin, args) in [
+        ("rover-agent", vec!["codec", "--synthetic", "96x64", "--codec", "all", "--runs", "40"]),
+        ("rover-agent", vec!["man"]),
+        ("ground-station", vec!["detect", cloud, "--leaf", "0.01", "--up", "none"]),
+        ("ground-station", vec!["man"]),
+    ] {
+        let mut child = Command::new(workspace_bin(bin)).args(&args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // Nobody reads: what the program prints goes to a pipe without a reader.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{bin} {args:?}: {err}");
+        // 13: SIGPIPE on Linux and the BSDs.
+        assert!(out.status.signal() == Some(13) || out.status.success(), "{bin} {args:?}: {:?}: {err}", out.status);
     }
 }

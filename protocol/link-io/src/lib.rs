@@ -12,7 +12,8 @@
 //! - [`log_limit`]: rate limits for warnings a peer can trigger at will;
 //! - [`logging`]: where and how both programs log (`--log-format`);
 //! - [`service`]: systemd's readiness, status and watchdog notifications;
-//! - [`cli_docs`]: the `completions` and `man` subcommands of both programs.
+//! - [`cli_docs`]: the `completions` and `man` subcommands of both programs;
+//! - [`stdout_pipe`]: printing subcommands end quietly when stdout closes (`| head`).
 //!
 //! `rover-agent` and `ground-station` both depend on this crate and never on
 //! each other.
@@ -26,6 +27,7 @@ pub mod log_limit;
 pub mod logging;
 pub mod pem;
 pub mod service;
+pub mod stdout_pipe;
 
 pub use clock::MonotonicClock;
 pub use log_limit::LogLimiter;
