@@ -147,7 +147,15 @@ pub fn checked_pixels(width: u32, height: u32) -> Result<usize, CodecError> {
 #[derive(Default)]
 pub struct DepthEncoder {
     scratch: lossless::EncScratch,
-    recon: Vec<u16>,
+    quantized: Quantized,
+}
+
+/// The sensor-precision quantizer's buffers (see [`quantizer`]).
+#[derive(Default)]
+struct Quantized {
+    present: Vec<bool>,
+    index: Vec<u16>,
+    levels: Vec<u16>,
 }
 
 impl DepthEncoder {
@@ -189,14 +197,14 @@ impl DepthEncoder {
                         "depth unit must be a positive number of metres",
                     ));
                 }
-                let q = quantizer(&img.data, img.depth_unit_m);
-                self.recon.clear();
-                self.recon.extend(img.data.iter().map(|&v| q[v as usize]));
+                let q = &mut self.quantized;
+                quantizer(&img.data, img.depth_unit_m, &mut q.present, &mut q.index, &mut q.levels);
                 out.push(SENSOR_VERSION);
                 out.extend_from_slice(&img.depth_unit_m.to_le_bytes());
                 // The reconstructed image uses few distinct values: histogram packing in
-                // the lossless coder sends them as its value table and codes level indices.
-                lossless::encode_packed(&self.recon, img.width as usize, out, &mut self.scratch);
+                // the lossless coder sends them as its value table and codes level indices
+                // (straight from the raw values, in one pass).
+                lossless::encode_levels(&img.data, &q.index, &q.levels, None, img.width as usize, out, &mut self.scratch);
             }
             CodecId::QuantizedPoints => return Err(CodecError::NotADepthCodec(codec)),
         }

@@ -20,7 +20,9 @@ pub fn sensor_precision_bound_m(z_m: f64) -> f64 {
     (0.001 * z_m * z_m).max(0.001)
 }
 
-/// The sensor-precision quantizer for one image: raw depth → reconstructed depth.
+/// The sensor-precision quantizer of one image, as the levels its values go
+/// to: `levels` (ascending, each used) and, per raw value present, `index` =
+/// 1 + the position of its level (0 for a hole). Buffers are reused between frames.
 ///
 /// Greedy interval cover of the values present in `data` (smallest first):
 /// the lowest uncovered value `x0` gets the level `r`, the largest present
@@ -28,13 +30,16 @@ pub fn sensor_precision_bound_m(z_m: f64) -> f64 {
 /// `b` is the bound in depth units (rounded down). The bound grows with depth, so
 /// every value served is within its own bound; levels are values the camera
 /// produced, so depth lattices (stereo disparity steps) survive.
-pub(super) fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
+pub(super) fn quantizer(data: &[u16], unit_m: f32, present: &mut Vec<bool>, index: &mut Vec<u16>, levels: &mut Vec<u16>) {
     let unit = unit_m as f64;
-    let mut present = vec![false; 65536];
+    present.clear();
+    present.resize(1 << 16, false);
     for &v in data {
         present[v as usize] = true;
     }
-    let mut q = vec![0u16; 65536];
+    index.resize(1 << 16, 0);
+    index[0] = 0;
+    levels.clear();
     // The 1 mm floor (the bound at z = 0) in units, with a relative slack: the
     // unit arrives as an f32, up to 6e-8 off (0.001f32 is 1.00000005 mm), and
     // without it the floor became 0 units (lossless) below 1 m at 1 mm units.
@@ -55,12 +60,10 @@ pub(super) fn quantizer(data: &[u16], unit_m: f32) -> Vec<u16> {
         let top = (x + b).min(u16::MAX as u32);
         let r = (x..=top).rev().find(|&v| present[v as usize]).unwrap_or(x);
         let end = (r + b).min(u16::MAX as u32);
-        for v in x..=end {
-            q[v as usize] = r as u16;
-        }
+        levels.push(r as u16);
+        index[x as usize..=end as usize].fill(levels.len() as u16);
         x = end + 1;
     }
-    q
 }
 
 #[cfg(test)]
@@ -101,10 +104,14 @@ mod tests {
             let lo = (0.3 / unit as f64).round() as u32;
             let hi = (0.99 / unit as f64).round() as u32;
             let data: Vec<u16> = (lo..=hi).map(|v| v as u16).collect();
-            let q = quantizer(&data, unit);
-            let mut levels: Vec<u16> = data.iter().map(|&v| q[v as usize]).collect();
-            assert!(data.iter().all(|&v| (q[v as usize] as i32 - v as i32).unsigned_abs() <= step), "unit {unit}");
+            let (mut present, mut index, mut table) = (Vec::new(), Vec::new(), Vec::new());
+            quantizer(&data, unit, &mut present, &mut index, &mut table);
+            let q = |v: u16| table[index[v as usize] as usize - 1];
+            assert!(table.windows(2).all(|w| w[0] < w[1]), "levels ascend");
+            let mut levels: Vec<u16> = data.iter().map(|&v| q(v)).collect();
+            assert!(data.iter().all(|&v| (q(v) as i32 - v as i32).unsigned_abs() <= step), "unit {unit}");
             levels.dedup();
+            assert_eq!(levels, table, "every level is used");
             let per_level = data.len() as f64 / levels.len() as f64;
             assert!(per_level > 2.0 * step as f64, "unit {unit}: {} values on {} levels", data.len(), levels.len());
         }

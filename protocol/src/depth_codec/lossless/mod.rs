@@ -67,7 +67,10 @@ pub(super) use simd::{cpu_level, LEVEL_CAP};
 #[derive(Default)]
 pub(super) struct EncScratch {
     seen: Vec<u8>,
+    /// Value → 1 + its position in `levels` (0: a hole).
     map: Vec<u16>,
+    /// The frame's distinct valid values, ascending.
+    levels: Vec<u16>,
     idx: Vec<u16>,
     runs: Vec<(u32, u32)>,
     mrow: Vec<u32>,
@@ -105,37 +108,65 @@ pub(super) fn encode_packed(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut En
         seen[v as usize] = 1;
     }
     seen[0] = 0; // 0 is "no data", never a value
-    let distinct: u32 = seen.iter().map(|&b| b as u32).sum();
-    let lo = seen.iter().position(|&b| b != 0);
-    let hi = seen.iter().rposition(|&b| b != 0);
-    let (lo, hi) = match (lo, hi) {
-        (Some(lo), Some(hi)) => (lo, hi),
-        _ => (1, 0),
-    };
-    let span = (hi + 1).saturating_sub(lo) as u32;
+    let (mut index, mut levels) = (std::mem::take(&mut s.map), std::mem::take(&mut s.levels));
+    index.resize(1 << 16, 0);
+    levels.clear();
+    // Only the occupied range is walked (branches there are well predicted).
+    let lo = seen.iter().position(|&b| b != 0).unwrap_or(seen.len());
+    let hi = seen.iter().rposition(|&b| b != 0).map_or(0, |h| h + 1);
+    for v in lo..hi {
+        if seen[v] != 0 {
+            levels.push(v as u16);
+            index[v] = levels.len() as u16;
+        }
+    }
+    index[0] = 0;
+    encode_levels(img, &index, &levels, Some(img), w, out, s);
+    (s.map, s.levels) = (index, levels);
+}
+
+/// Appends the coded image whose pixel `i` is `levels[index[img[i]] − 1]`
+/// (0 where `index` gives 0: a hole); `levels` ascending, every one used.
+/// With `values: Some(v)`, `v` is that image already (lossless: `img` itself);
+/// else it is made when needed. What [`encode_packed`] writes for that image.
+pub(super) fn encode_levels(
+    img: &[u16],
+    index: &[u16],
+    levels: &[u16],
+    values: Option<&[u16]>,
+    w: usize,
+    out: &mut Vec<u8>,
+    s: &mut EncScratch,
+) {
+    let index: &[u16; 1 << 16] = index.try_into().expect("a 2^16-entry index");
+    let distinct = levels.len() as u32;
+    let span = levels.last().map_or(0, |&hi| hi as u32 + 1 - levels[0] as u32);
+    let mut idx = std::mem::take(&mut s.idx);
+    idx.clear();
     // Pack when at most half the range is used and the table is small next to the image.
     if distinct == 0 || distinct * 2 > span || distinct as usize * 8 > img.len() {
         out.push(0);
-        encode(img, w, out, s);
+        match values {
+            Some(v) => encode(v, w, out, s),
+            None => {
+                idx.extend(img.iter().map(|&v| match index[v as usize] {
+                    0 => 0,
+                    k => levels[k as usize - 1],
+                }));
+                encode(&idx, w, out, s);
+            }
+        }
+        s.idx = idx;
         return;
     }
     out.push(1);
     put_varint(out, distinct);
-    s.map.resize(1 << 16, 0);
-    let map: &mut [u16; 1 << 16] = s.map.as_mut_slice().try_into().unwrap();
-    map[0] = 0;
-    let (mut prev, mut k) = (0u32, 0u16);
-    for v in lo..=hi {
-        if seen[v] != 0 {
-            put_varint(out, v as u32 - prev);
-            prev = v as u32;
-            k += 1;
-            map[v] = k;
-        }
+    let mut prev = 0u32;
+    for &v in levels {
+        put_varint(out, v as u32 - prev);
+        prev = v as u32;
     }
-    let mut idx = std::mem::take(&mut s.idx);
-    idx.clear();
-    idx.extend(img.iter().map(|&v| map[v as usize]));
+    idx.extend(img.iter().map(|&v| index[v as usize]));
     encode(&idx, w, out, s);
     s.idx = idx;
 }
