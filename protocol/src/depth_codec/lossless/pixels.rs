@@ -137,6 +137,21 @@ impl Body<'_> {
                 let whole = outs.len() - outs.len() % LANES;
                 let (outs4, outs1) = outs.split_at_mut(whole);
                 let (terms4, terms1) = terms.split_at(whole);
+                // The rest of the run, through the `med_add!` of the path
+                // below: whole groups of four name their rANS lanes.
+                macro_rules! rest_of_run {
+                    () => {{
+                        for (o, t) in outs4.chunks_exact_mut(LANES).zip(terms4.chunks_exact(LANES)) {
+                            med_add!(&mut o[0], t[0], residual_on!(x0, t[0].off));
+                            med_add!(&mut o[1], t[1], residual_on!(x1, t[1].off));
+                            med_add!(&mut o[2], t[2], residual_on!(x2, t[2].off));
+                            med_add!(&mut o[3], t[3], residual_on!(x3, t[3].off));
+                        }
+                        for (o, t) in outs1.iter_mut().zip(terms1) {
+                            med_add!(o, t, residual!(t.off));
+                        }
+                    }};
+                }
                 #[cfg(target_arch = "x86_64")]
                 if SIMD {
                     use std::arch::x86_64::*;
@@ -154,15 +169,7 @@ impl Body<'_> {
                                 *$o = _mm_cvtsi128_si32(av) as u16;
                             }};
                         }
-                        for (o, t) in outs4.chunks_exact_mut(LANES).zip(terms4.chunks_exact(LANES)) {
-                            med_add!(&mut o[0], t[0], residual_on!(x0, t[0].off));
-                            med_add!(&mut o[1], t[1], residual_on!(x1, t[1].off));
-                            med_add!(&mut o[2], t[2], residual_on!(x2, t[2].off));
-                            med_add!(&mut o[3], t[3], residual_on!(x3, t[3].off));
-                        }
-                        for (o, t) in outs1.iter_mut().zip(terms1) {
-                            med_add!(o, t, residual!(t.off));
-                        }
+                        rest_of_run!();
                         a = _mm_cvtsi128_si32(av);
                     }
                     last = a;
@@ -176,15 +183,7 @@ impl Body<'_> {
                         *$o = a as u16;
                     }};
                 }
-                for (o, t) in outs4.chunks_exact_mut(LANES).zip(terms4.chunks_exact(LANES)) {
-                    med_add!(&mut o[0], t[0], residual_on!(x0, t[0].off));
-                    med_add!(&mut o[1], t[1], residual_on!(x1, t[1].off));
-                    med_add!(&mut o[2], t[2], residual_on!(x2, t[2].off));
-                    med_add!(&mut o[3], t[3], residual_on!(x3, t[3].off));
-                }
-                for (o, t) in outs1.iter_mut().zip(terms1) {
-                    med_add!(o, t, residual!(t.off));
-                }
+                rest_of_run!();
                 last = a;
                 valid += xe - xs;
             }
