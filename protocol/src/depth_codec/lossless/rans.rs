@@ -57,22 +57,51 @@ pub(super) fn normalize(counts: &[u32; SYMBOLS]) -> [u32; SYMBOLS] {
 /// The low-bit shift with the fewest estimated bits for one context's
 /// residual histogram (entropy of the symbols + escape codes + low bits).
 pub(super) fn choose_shift(h: &[u32; HIST]) -> u32 {
-    let mut pre = [0u64; EXACT + 1];
-    for m in 0..EXACT {
-        pre[m + 1] = pre[m] + h[m] as u64;
-    }
-    let octaves = &h[EXACT..];
-    let total = pre[EXACT] + octaves.iter().map(|&k| k as u64).sum::<u64>();
-    if total == 0 {
+    let model = ShiftCost::new(h);
+    if model.n == 0.0 {
         return 0;
     }
-    // How many residuals are < t (spread evenly within an octave bin).
-    let cum = |t: u64| -> f64 {
-        if t <= EXACT as u64 {
-            return pre[t as usize] as f64;
+    let mut best = (f64::INFINITY, 0u32);
+    for s in 0..=MAX_SHIFT {
+        // The low bits alone cost n·s, so once that reaches the best total
+        // no larger shift can win: the same choice as trying them all.
+        if model.n * s as f64 >= best.0 {
+            break;
         }
-        let mut acc = pre[EXACT] as f64;
-        for (i, &k) in octaves.iter().enumerate() {
+        let bits = model.bits(s);
+        if bits < best.0 {
+            best = (bits, s);
+        }
+    }
+    best.1
+}
+
+/// The estimated bits of one context's residuals at each low-bit shift.
+struct ShiftCost<'a> {
+    /// pre[t]: residuals below t, for t ≤ EXACT.
+    pre: [u64; EXACT + 1],
+    octaves: &'a [u32],
+    n: f64,
+}
+
+impl ShiftCost<'_> {
+    fn new(h: &[u32; HIST]) -> ShiftCost<'_> {
+        let mut pre = [0u64; EXACT + 1];
+        for m in 0..EXACT {
+            pre[m + 1] = pre[m] + h[m] as u64;
+        }
+        let octaves = &h[EXACT..];
+        let n = (pre[EXACT] + octaves.iter().map(|&k| k as u64).sum::<u64>()) as f64;
+        ShiftCost { pre, octaves, n }
+    }
+
+    /// How many residuals are < t (spread evenly within an octave bin).
+    fn cum(&self, t: u64) -> f64 {
+        if t <= EXACT as u64 {
+            return self.pre[t as usize] as f64;
+        }
+        let mut acc = self.pre[EXACT] as f64;
+        for (i, &k) in self.octaves.iter().enumerate() {
             let lo = (EXACT as u64) << i;
             if t >= 2 * lo {
                 acc += k as f64;
@@ -82,14 +111,15 @@ pub(super) fn choose_shift(h: &[u32; HIST]) -> u32 {
             }
         }
         acc
-    };
-    let n = total as f64;
-    let mut best = (f64::INFINITY, 0u32);
-    for s in 0..=MAX_SHIFT {
+    }
+
+    /// Symbols' entropy + escape codes + low bits at shift `s` (≥ n·s).
+    fn bits(&self, s: u32) -> f64 {
+        let n = self.n;
         let mut bits = n * s as f64;
         let mut prev = 0.0;
         for q in 1..=SYMBOLS as u64 {
-            let c = if q == SYMBOLS as u64 { n } else { cum(q << s) };
+            let c = if q == SYMBOLS as u64 { n } else { self.cum(q << s) };
             let k = c - prev;
             if k > 0.0 {
                 bits += k * (n / k).log2();
@@ -104,14 +134,11 @@ pub(super) fn choose_shift(h: &[u32; HIST]) -> u32 {
                 break;
             }
             let hi = (ESC as u64 - 1 + (2 << j)) << s;
-            bits += (cum(hi) - cum(lo)) * (2 * j + 1) as f64;
+            bits += (self.cum(hi) - self.cum(lo)) * (2 * j + 1) as f64;
             j += 1;
         }
-        if bits < best.0 {
-            best = (bits, s);
-        }
+        bits
     }
-    best.1
 }
 
 /// A symbol's rANS encoding constants: `x / freq` is `mulhi(x, rcp)` for every
@@ -167,6 +194,28 @@ impl EncSym {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The pruned search picks what trying every shift picks, on histograms
+    /// from flat to steep, small and large, with and without escapes.
+    #[test]
+    fn choose_shift_is_the_best_of_every_shift() {
+        let mut x = 12345u64;
+        for case in 0..300 {
+            let mut h = [0u32; HIST];
+            let scale = 1.0 + (case % 40) as f64 * 3.0;
+            for _ in 0..(1 + case * 17 % 5000) {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+                let m = (-(1.0 - u).ln() * scale) as u32;
+                let bin = if (m as usize) < EXACT { m as usize } else { (EXACT - 10 + m.ilog2() as usize).min(HIST - 1) };
+                h[bin] += 1;
+            }
+            let model = ShiftCost::new(&h);
+            let all = (0..=MAX_SHIFT).map(|s| (model.bits(s), s)).fold((f64::INFINITY, 0), |b, c| if c.0 < b.0 { c } else { b });
+            assert_eq!(choose_shift(&h), all.1, "case {case}");
+        }
+        assert_eq!(choose_shift(&[0; HIST]), 0);
+    }
 
     #[test]
     fn reciprocal_division_is_exact() {
