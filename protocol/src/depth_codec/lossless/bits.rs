@@ -7,6 +7,7 @@ use crate::depth_codec::CodecError;
 /// Quotients at or beyond this escape to a raw value (run lengths).
 const LIMIT: u32 = 24;
 
+#[derive(Default)]
 pub(super) struct BitWriter {
     pub(super) out: Vec<u8>,
     pub(super) acc: u64,

@@ -426,7 +426,7 @@ fn read_run_lengths(
 pub(super) fn write_mask(runs: &[(u32, u32)], w: usize, n: usize, bw: &mut BitWriter) {
     // `bw` starts empty (the mask is a stream of its own), so either code can fill it.
     debug_assert!(bw.out.is_empty() && bw.n == 0);
-    let mut lengths = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+    let mut lengths = BitWriter::default();
     lengths.put(0, 1);
     write_run_lengths(runs, n, &mut lengths);
     bw.put(1, 1);
@@ -519,7 +519,7 @@ mod tests {
     fn write(img: &[u16], w: usize) -> (Vec<(u32, u32)>, Vec<u8>) {
         let mut runs = Vec::new();
         find_valid_runs(img, &mut runs);
-        let mut bw = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+        let mut bw = BitWriter::default();
         write_mask(&runs, w, img.len(), &mut bw);
         (runs, bw.finish())
     }
@@ -533,10 +533,10 @@ mod tests {
         for (w, img) in masks() {
             let (runs, bytes) = write(&img, w);
             chosen[(bytes.first().copied().unwrap_or(0) >> 7) as usize] += 1;
-            let mut rows = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+            let mut rows = BitWriter::default();
             rows.put(1, 1);
             write_row_modes(&runs, w, img.len(), &mut rows);
-            let mut lengths = BitWriter { out: Vec::new(), acc: 0, n: 0 };
+            let mut lengths = BitWriter::default();
             lengths.put(0, 1);
             write_run_lengths(&runs, img.len(), &mut lengths);
             // (Run lengths of an empty image write a pair the reader never needs; it is never chosen.)

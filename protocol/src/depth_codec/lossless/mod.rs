@@ -53,7 +53,7 @@ mod simd;
 use super::CodecError;
 use bits::{get_varint, put_varint, BitReader, BitWriter};
 use mask::{find_valid_runs, next_run, read_mask, write_mask};
-use pixels::{bit_reads, Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
+use pixels::{bit_reads, bits_from, Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
 use prediction::{first_prediction, pack, residual_row, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS};
 use rans::{
     choose_shift, normalize, EncSym, ESC, EXACT, E_BIAS_SHIFT, E_NEEDS_BITS, E_SYM_SHIFT, HIST, LANES, MAX_HIST_SHIFT, MAX_SHIFT,
@@ -387,8 +387,7 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
             nb -= 32 * full as u32;
         }};
     }
-    // BITS_SPARSE: a context's residuals from this one have low bits or escape.
-    let sparse_from: [u32; 32] = std::array::from_fn(|c| if shift[c] > 0 { 0 } else { ESC });
+    let sparse_from = bits_from(&shift);
     macro_rules! code {
         ($mc:expr, $x:expr, $bits:expr) => {{
             let (m, c) = unpack($mc);
@@ -532,6 +531,7 @@ fn decode(
     }
     let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || freq[c][ESC as usize] > 0);
     let mode = bit_reads(any_bits, &shift);
+    let sparse_from = bits_from(&shift);
     // Decoding tables; an unused context's stays zero (a corrupt stream that
     // reaches it decodes garbage, which the final checks reject).
     s.tab.resize(CONTEXTS << PROB_BITS, 0);
@@ -545,7 +545,7 @@ fn decode(
         for (sym, &f) in freq[c].iter().enumerate() {
             let field = if mode == BITS_EVERY {
                 sym as i32
-            } else if shift[c] > 0 || sym as u32 == ESC {
+            } else if sym as u32 >= sparse_from[c] {
                 E_NEEDS_BITS + sym as i32
             } else {
                 unzigzag(sym as u32)

@@ -17,6 +17,14 @@ pub(super) const BITS_SPARSE: u8 = 1;
 /// … or for every symbol (entries: symbols).
 pub(super) const BITS_EVERY: u8 = 2;
 
+/// Per context, the first symbol that goes to the bit stream (its low bits, or
+/// the escape's code): 0 where the context has low bits, else the escape.
+/// Where the shift is 0 a symbol is its mapped residual, so the encoder
+/// compares residuals with it and the decoder symbols: one rule.
+pub(super) fn bits_from(shift: &[u32; 32]) -> [u32; 32] {
+    std::array::from_fn(|c| if shift[c] > 0 { 0 } else { ESC })
+}
+
 /// How the per-pixel loops (the decoder's, and the encoder's second pass)
 /// touch the bit stream, from whether the frame has one (`any_bits`) and the
 /// contexts' low-bit shifts. Either side's choice alone (the stream is the
