@@ -66,7 +66,7 @@ pub fn cpu_level() -> CpuLevel {
 
 use crate::camera::{DepthImage, MAX_PIXELS};
 use crate::messages::{CloudFrame, CodecId};
-use sensor_precision::quantizer;
+use sensor_precision::Quantizer;
 use std::cell::RefCell;
 
 /// Errors of the depth and point decoders/encoders.
@@ -147,15 +147,7 @@ pub fn checked_pixels(width: u32, height: u32) -> Result<usize, CodecError> {
 #[derive(Default)]
 pub struct DepthEncoder {
     scratch: lossless::EncScratch,
-    quantized: Quantized,
-}
-
-/// The sensor-precision quantizer's buffers (see [`quantizer`]).
-#[derive(Default)]
-struct Quantized {
-    present: Vec<bool>,
-    index: Vec<u16>,
-    levels: Vec<u16>,
+    quantizer: Quantizer,
 }
 
 impl DepthEncoder {
@@ -197,8 +189,8 @@ impl DepthEncoder {
                         "depth unit must be a positive number of metres",
                     ));
                 }
-                let q = &mut self.quantized;
-                quantizer(&img.data, img.depth_unit_m, &mut q.present, &mut q.index, &mut q.levels);
+                let q = &mut self.quantizer;
+                q.quantize(&img.data, img.depth_unit_m);
                 out.push(SENSOR_VERSION);
                 out.extend_from_slice(&img.depth_unit_m.to_le_bytes());
                 // The reconstructed image uses few distinct values: histogram packing in

@@ -22,7 +22,7 @@ pub fn sensor_precision_bound_m(z_m: f64) -> f64 {
 
 /// The sensor-precision quantizer of one image, as the levels its values go
 /// to: `levels` (ascending, each used) and, per raw value present, `index` =
-/// 1 + the position of its level (0 for a hole). Buffers are reused between frames.
+/// 1 + the position of its level (0 for a hole), in buffers reused between frames.
 ///
 /// Greedy interval cover of the values present in `data` (smallest first):
 /// the lowest uncovered value `x0` gets the level `r`, the largest present
@@ -30,39 +30,52 @@ pub fn sensor_precision_bound_m(z_m: f64) -> f64 {
 /// `b` is the bound in depth units (rounded down). The bound grows with depth, so
 /// every value served is within its own bound; levels are values the camera
 /// produced, so depth lattices (stereo disparity steps) survive.
-pub(super) fn quantizer(data: &[u16], unit_m: f32, present: &mut Vec<bool>, index: &mut Vec<u16>, levels: &mut Vec<u16>) {
-    let unit = unit_m as f64;
-    present.clear();
-    present.resize(1 << 16, false);
-    for &v in data {
-        present[v as usize] = true;
-    }
-    index.resize(1 << 16, 0);
-    index[0] = 0;
-    levels.clear();
-    // The 1 mm floor (the bound at z = 0) in units, with a relative slack: the
-    // unit arrives as an f32, up to 6e-8 off (0.001f32 is 1.00000005 mm), and
-    // without it the floor became 0 units (lossless) below 1 m at 1 mm units.
-    let floor = (sensor_precision_bound_m(0.0) / unit * (1.0 + 1e-7)).floor();
-    let bound = |x: u32| -> u32 {
-        // The z² part: the tiny slack keeps a bound of exactly n units from
-        // flooring to n − 1 through floating-point error.
-        let z2 = (sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor();
-        floor.max(z2).min(65535.0) as u32
-    };
-    let mut x = 1u32;
-    while x <= u16::MAX as u32 {
-        if !present[x as usize] {
-            x += 1;
-            continue;
+#[derive(Default)]
+pub(super) struct Quantizer {
+    present: Vec<bool>,
+    /// Raw value → 1 + the position of its level in `levels` (0: a hole).
+    pub(super) index: Vec<u16>,
+    /// The image's levels, ascending.
+    pub(super) levels: Vec<u16>,
+}
+
+impl Quantizer {
+    /// Fills `index` and `levels` for `data` at `unit_m` metres a unit.
+    pub(super) fn quantize(&mut self, data: &[u16], unit_m: f32) {
+        let Quantizer { present, index, levels } = self;
+        let unit = unit_m as f64;
+        present.clear();
+        present.resize(1 << 16, false);
+        for &v in data {
+            present[v as usize] = true;
         }
-        let b = bound(x);
-        let top = (x + b).min(u16::MAX as u32);
-        let r = (x..=top).rev().find(|&v| present[v as usize]).unwrap_or(x);
-        let end = (r + b).min(u16::MAX as u32);
-        levels.push(r as u16);
-        index[x as usize..=end as usize].fill(levels.len() as u16);
-        x = end + 1;
+        index.resize(1 << 16, 0);
+        index[0] = 0;
+        levels.clear();
+        // The 1 mm floor (the bound at z = 0) in units, with a relative slack: the
+        // unit arrives as an f32, up to 6e-8 off (0.001f32 is 1.00000005 mm), and
+        // without it the floor became 0 units (lossless) below 1 m at 1 mm units.
+        let floor = (sensor_precision_bound_m(0.0) / unit * (1.0 + 1e-7)).floor();
+        let bound = |x: u32| -> u32 {
+            // The z² part: the tiny slack keeps a bound of exactly n units from
+            // flooring to n − 1 through floating-point error.
+            let z2 = (sensor_precision_bound_m(x as f64 * unit) / unit + 1e-9).floor();
+            floor.max(z2).min(65535.0) as u32
+        };
+        let mut x = 1u32;
+        while x <= u16::MAX as u32 {
+            if !present[x as usize] {
+                x += 1;
+                continue;
+            }
+            let b = bound(x);
+            let top = (x + b).min(u16::MAX as u32);
+            let r = (x..=top).rev().find(|&v| present[v as usize]).unwrap_or(x);
+            let end = (r + b).min(u16::MAX as u32);
+            levels.push(r as u16);
+            index[x as usize..=end as usize].fill(levels.len() as u16);
+            x = end + 1;
+        }
     }
 }
 
@@ -104,14 +117,15 @@ mod tests {
             let lo = (0.3 / unit as f64).round() as u32;
             let hi = (0.99 / unit as f64).round() as u32;
             let data: Vec<u16> = (lo..=hi).map(|v| v as u16).collect();
-            let (mut present, mut index, mut table) = (Vec::new(), Vec::new(), Vec::new());
-            quantizer(&data, unit, &mut present, &mut index, &mut table);
+            let mut quantizer = Quantizer::default();
+            quantizer.quantize(&data, unit);
+            let (index, table) = (&quantizer.index, &quantizer.levels);
             let q = |v: u16| table[index[v as usize] as usize - 1];
             assert!(table.windows(2).all(|w| w[0] < w[1]), "levels ascend");
             let mut levels: Vec<u16> = data.iter().map(|&v| q(v)).collect();
             assert!(data.iter().all(|&v| (q(v) as i32 - v as i32).unsigned_abs() <= step), "unit {unit}");
             levels.dedup();
-            assert_eq!(levels, table, "every level is used");
+            assert_eq!(&levels, table, "every level is used");
             let per_level = data.len() as f64 / levels.len() as f64;
             assert!(per_level > 2.0 * step as f64, "unit {unit}: {} values on {} levels", data.len(), levels.len());
         }
