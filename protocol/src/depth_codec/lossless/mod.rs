@@ -54,7 +54,7 @@ use super::CodecError;
 use bits::{get_varint, put_varint, BitReader, BitWriter};
 use mask::{find_valid_runs, next_run, read_mask, write_mask};
 use pixels::{bit_reads, bits_from, Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
-use prediction::{first_prediction, pack, residual_row, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS};
+use prediction::{first_prediction, pack, residual_row, residual_row_u16x8, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS};
 use rans::{
     choose_shift, normalize, EncSym, ESC, EXACT, E_BIAS_SHIFT, E_NEEDS_BITS, E_SYM_SHIFT, HIST, LANES, MAX_HIST_SHIFT, MAX_SHIFT,
     PROB_BITS, PROB_SCALE, RANS_L, RANS_TOP, SYMBOLS,
@@ -241,7 +241,7 @@ pub(super) fn decode_packed(
     }
 }
 #[inline(always)]
-fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
+fn encode_impl<const U16X8: bool>(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
     let n = img.len();
     let h = n / w;
     find_valid_runs(img, &mut s.runs);
@@ -273,7 +273,12 @@ fn encode_impl(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
         for y in 0..h {
             let cur = &img[y * w..(y + 1) * w];
             let up = if y == 0 { &s.zero[..] } else { &img[(y - 1) * w..y * w] };
-            residual_row(up, cur, mrow);
+            match U16X8 {
+                // SAFETY: U16X8 is only set by `encode_v2`, which runs on CPUs with SSE4.1.
+                #[cfg(target_arch = "x86_64")]
+                true => unsafe { residual_row_u16x8(up, cur, mrow) },
+                _ => residual_row(up, cur, mrow),
+            }
             let mut from = y * w;
             while let Some((x0, x1)) = next_run(&s.runs, &mut j, &mut from, y * w + w, y * w) {
                 let (pred, ctx) = first_prediction(up, x0, last);

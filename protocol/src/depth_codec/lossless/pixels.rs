@@ -68,7 +68,7 @@ pub(super) struct Body<'a> {
 
 impl Body<'_> {
     #[inline(always)]
-    pub(super) fn run_impl<const BITS: u8, const SIMD: bool>(
+    pub(super) fn run_impl<const BITS: u8, const SIMD: bool, const U16X8: bool>(
         &mut self,
         bits: &mut BitReader,
         row: &mut RowCtx,
@@ -131,7 +131,12 @@ impl Body<'_> {
             let (done, rest) = self.out.split_at_mut(y * w);
             let cur = &mut rest[..w];
             let up: &[u16] = if y == 0 { self.zero } else { &done[(y - 1) * w..] };
-            row.fill(up);
+            match U16X8 {
+                // SAFETY: U16X8 is only set by `run_v2`, which runs on CPUs with SSE4.1.
+                #[cfg(target_arch = "x86_64")]
+                true => unsafe { row.fill_u16x8(up) },
+                _ => row.fill(up),
+            }
             let mut valid = 0usize;
             let mut from = y * w;
             while let Some((xs, xe)) = next_run(runs, &mut j, &mut from, y * w + w, y * w) {

@@ -1,9 +1,11 @@
 //! Run-time CPU feature dispatch: the hot loops (the encoder, the decoder's
 //! per-pixel loop) are compiled for three x86-64 levels and the best the CPU
 //! has (and the thread's cap allows) is picked per call: the baseline;
-//! x86-64-v2 (SSE4.2, POPCNT: the rover's Apollo Lake board has it, and the
-//! decoder's MED chain then runs in SSE4.1 registers); x86-64-v3 (AVX2,
-//! BMI1/2, LZCNT).
+//! x86-64-v2 (SSE4.2, POPCNT: the rover's Apollo Lake board has it; the
+//! decoder's MED chain then runs in SSE4.1 registers, and the row passes of
+//! contexts and residuals in eight 16-bit lanes, twice the lanes of the 32-bit
+//! ones the compiler picks); x86-64-v3 (AVX2, BMI1/2, LZCNT: there the
+//! compiler's eight 32-bit lanes do as well).
 
 use super::bits::BitReader;
 use super::pixels::Body;
@@ -79,19 +81,19 @@ pub(super) fn encode(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratc
         CpuLevel::V2 => return unsafe { encode_v2(img, w, out, s) },
         CpuLevel::Baseline => {}
     }
-    encode_impl(img, w, out, s)
+    encode_impl::<false>(img, w, out, s)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,bmi1,bmi2,lzcnt,popcnt")]
 fn encode_v3(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
-    encode_impl(img, w, out, s)
+    encode_impl::<false>(img, w, out, s)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
 fn encode_v2(img: &[u16], w: usize, out: &mut Vec<u8>, s: &mut EncScratch) {
-    encode_impl(img, w, out, s)
+    encode_impl::<true>(img, w, out, s)
 }
 
 impl Body<'_> {
@@ -108,7 +110,7 @@ impl Body<'_> {
             CpuLevel::V2 => return unsafe { self.run_v2::<BITS>(bits, row) },
             CpuLevel::Baseline => {}
         }
-        self.run_impl::<BITS, false>(bits, row)
+        self.run_impl::<BITS, false, false>(bits, row)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -118,7 +120,7 @@ impl Body<'_> {
         bits: &mut BitReader,
         row: &mut RowCtx,
     ) -> Result<(), CodecError> {
-        self.run_impl::<BITS, true>(bits, row)
+        self.run_impl::<BITS, true, false>(bits, row)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -128,7 +130,7 @@ impl Body<'_> {
         bits: &mut BitReader,
         row: &mut RowCtx,
     ) -> Result<(), CodecError> {
-        self.run_impl::<BITS, true>(bits, row)
+        self.run_impl::<BITS, true, true>(bits, row)
     }
 }
 
