@@ -100,7 +100,13 @@ impl<'a> BitReader<'a> {
     /// The next `len` (≤ 32, ≤ cnt) bits; 0 for `len` 0.
     #[inline(always)]
     pub(super) fn get(&mut self, len: u32) -> u32 {
-        let v = ((self.acc >> 1) >> (63 - len)) as u32;
+        self.get_below(len, 63 - len)
+    }
+    /// [`BitReader::get`] with `63 − len` given: where `len` is one of a few
+    /// constants, the caller keeps both.
+    #[inline(always)]
+    pub(super) fn get_below(&mut self, len: u32, below: u32) -> u32 {
+        let v = ((self.acc >> 1) >> below) as u32;
         self.skip(len);
         v
     }

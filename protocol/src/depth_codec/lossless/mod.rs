@@ -396,11 +396,12 @@ fn encode_impl<const U16X8: bool>(img: &[u16], w: usize, out: &mut Vec<u8>, s: &
     macro_rules! code {
         ($mc:expr, $x:expr, $bits:expr) => {{
             let (m, c) = unpack($mc);
-            let sh = shift[c];
-            let q = m >> sh;
             // BITS_SPARSE: only the symbols with low bits or an escape (a
             // rare, well-predicted branch where most contexts have none).
-            if $bits == BITS_EVERY || ($bits == BITS_SPARSE && m >= sparse_from[c]) {
+            // The others have shift 0: their symbol is m.
+            let q = if $bits == BITS_EVERY || ($bits == BITS_SPARSE && m >= sparse_from[c]) {
+                let sh = shift[c];
+                let q = m >> sh;
                 // Decoding order: escape code, then low bits; prepended in reverse.
                 prepend!(m & ((1 << sh) - 1), sh);
                 if q >= ESC {
@@ -409,7 +410,10 @@ fn encode_impl<const U16X8: bool>(img: &[u16], w: usize, out: &mut Vec<u8>, s: &
                     prepend!(v, len);
                     prepend!(0, len - 1);
                 }
-            }
+                q
+            } else {
+                m
+            };
             syms[c * SYMBOLS + q.min(ESC) as usize].put(&mut $x, words, &mut nw);
         }};
     }

@@ -80,7 +80,8 @@ impl Body<'_> {
         let (rans, max, runs) = (self.rans, self.max, self.runs);
         // Fixed sizes: constant bounds checks, and the shifts on the stack.
         let tab: &[u32; CONTEXTS << PROB_BITS] = self.tab.try_into().unwrap();
-        let shift: [u32; 32] = *self.shift;
+        // Per context its shift, and 63 − it for the bit reader.
+        let shift: [(u32, u32); 32] = std::array::from_fn(|c| (self.shift[c], 63 - self.shift[c]));
         let mut rp = self.rp;
         let [mut x0, mut x1, mut x2, mut x3] = self.x;
         let (mut last, mut j) = (0i32, 0usize);
@@ -110,8 +111,8 @@ impl Body<'_> {
                     if q == ESC {
                         q += br.exp_golomb()?;
                     }
-                    let sh = shift[(off >> PROB_BITS) & 31];
-                    unzigzag((q << sh) | br.get(sh))
+                    let (sh, below) = shift[(off >> PROB_BITS) & 31];
+                    unzigzag((q << sh) | br.get_below(sh, below))
                 } else {
                     r
                 }
