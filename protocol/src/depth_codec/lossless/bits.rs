@@ -110,6 +110,10 @@ impl<'a> BitReader<'a> {
         self.skip(len);
         v
     }
+    /// A Golomb-Rice value of parameter `k` (past [`LIMIT`] ones, `raw` bits).
+    /// Inlined: the hole mask's readers call it once or twice per run, where
+    /// a call's spills cost about as much as the read.
+    #[inline(always)]
     pub(super) fn rice(&mut self, k: u32, raw: u32) -> u32 {
         self.refill();
         let lz = self.acc.leading_zeros();

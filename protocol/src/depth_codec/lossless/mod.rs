@@ -577,10 +577,16 @@ fn decode(
             return Err(CodecError::Corrupt("rANS state out of range"));
         }
     }
-    // Holes are zero; the decoder writes every valid pixel.
+    // Holes are zero; the decoder then writes every valid pixel, so a short
+    // gap takes one 16-pixel store (what spills into the next run is written
+    // again), not a call to memset: scattered dropouts make many of them.
     let mut end = 0usize;
     for &(a, b) in &s.runs {
-        out[end..a as usize].fill(0);
+        let a = a as usize;
+        match out.get_mut(end..end + 16) {
+            Some(z) if a - end <= 16 => z.copy_from_slice(&[0; 16]),
+            _ => out[end..a].fill(0),
+        }
         end = b as usize;
     }
     out[end..].fill(0);
