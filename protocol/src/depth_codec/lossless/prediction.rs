@@ -17,10 +17,9 @@ pub(super) struct RowCtx {
     pub(super) t: Vec<Term>,
 }
 
-/// One pixel's [`RowCtx`] terms (16 bytes: [`RowCtx::fill_u16x8`] stores
-/// each with one vector store).
+/// One pixel's [`RowCtx`] terms.
 #[derive(Clone, Copy, Default, Debug, PartialEq)]
-#[repr(C, align(16))]
+#[repr(C)]
 pub(super) struct Term {
     pub(super) off: u32,
     pub(super) b: i32,
@@ -89,22 +88,25 @@ impl RowCtx {
         let zero = _mm_setzero_si128();
         let (p, t) = (up.as_ptr(), self.t.as_mut_ptr());
         for i in 0..blocks {
-            // SAFETY: x + 9 ≤ 8·blocks + 2 ≤ w: every load and store is in bounds.
+            // SAFETY: x + 9 ≤ 8·blocks + 2 ≤ w: every load, and every store with the 4 bytes it spills, is in bounds.
             let x = 1 + 8 * i;
             let load = |p: *const u16| _mm_loadu_si128(p as *const __m128i);
             let (c, b) = (load(p.add(x - 1)), load(p.add(x)));
             let (ctx, hole) = contexts_u16x8(c, b, load(p.add(x + 1)));
             let (b, c) = (_mm_andnot_si128(hole, b), _mm_andnot_si128(hole, c));
-            // Four pixels' Terms from the 32-bit off, b and b − c of each.
+            // Four pixels' Terms from the 32-bit off, b and b − c of each: a
+            // 16-byte store each, whose last 4 bytes the next one overwrites
+            // (the block's last spills into the next pixel's, written later).
             let store4 = |t: *mut Term, ctx: __m128i, b: __m128i, c: __m128i| {
                 let (off, b) = (_mm_slli_epi32::<{ PROB_BITS as i32 }>(_mm_cvtepu16_epi32(ctx)), _mm_cvtepu16_epi32(b));
                 let bc = _mm_sub_epi32(b, _mm_cvtepu16_epi32(c));
                 let (ob01, ob23) = (_mm_unpacklo_epi32(off, b), _mm_unpackhi_epi32(off, b));
                 let (bc01, bc23) = (_mm_unpacklo_epi32(bc, zero), _mm_unpackhi_epi32(bc, zero));
-                _mm_store_si128(t as *mut __m128i, _mm_unpacklo_epi64(ob01, bc01));
-                _mm_store_si128(t.add(1) as *mut __m128i, _mm_unpackhi_epi64(ob01, bc01));
-                _mm_store_si128(t.add(2) as *mut __m128i, _mm_unpacklo_epi64(ob23, bc23));
-                _mm_store_si128(t.add(3) as *mut __m128i, _mm_unpackhi_epi64(ob23, bc23));
+                let store = |i: usize, v: __m128i| _mm_storeu_si128(t.add(i) as *mut __m128i, v);
+                store(0, _mm_unpacklo_epi64(ob01, bc01));
+                store(1, _mm_unpackhi_epi64(ob01, bc01));
+                store(2, _mm_unpacklo_epi64(ob23, bc23));
+                store(3, _mm_unpackhi_epi64(ob23, bc23));
             };
             store4(t.add(x), ctx, b, c);
             let high = |v: __m128i| _mm_srli_si128::<8>(v);
