@@ -361,7 +361,10 @@ fn encode_impl<const U16X8: bool>(img: &[u16], w: usize, out: &mut Vec<u8>, s: &
     // in the CPU, and the escapes and low bits, prepended to the body bit
     // stream (nothing to write when no context shifts and none escapes, the
     // common case for real depth).
-    let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || counts[c][ESC as usize] > 0);
+    // The symbols that go to the bit stream: every one of a context with low bits, and the escapes.
+    let reads: u64 = (0..CONTEXTS)
+        .map(|c| if shift[c] > 0 { counts[c].iter().sum::<u32>() } else { counts[c][ESC as usize] } as u64)
+        .sum();
     // Output words are stored unconditionally at a cursor that advances only
     // when a word is complete: renormalisation then costs no branch (it is
     // taken every few symbols, unpredictably). The buffers keep their
@@ -435,7 +438,7 @@ fn encode_impl<const U16X8: bool>(img: &[u16], w: usize, out: &mut Vec<u8>, s: &
             [x0, x1, x2, x3]
         }};
     }
-    let states = match bit_reads(any_bits, &shift) {
+    let states = match bit_reads(reads, ms.len() as u64, &shift) {
         BITS_NONE => pass2!(BITS_NONE),
         BITS_SPARSE => pass2!(BITS_SPARSE),
         _ => pass2!(BITS_EVERY),
@@ -539,7 +542,10 @@ fn decode(
         }
     }
     let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || freq[c][ESC as usize] > 0);
-    let mode = bit_reads(any_bits, &shift);
+    // Each symbol that goes to the bit stream takes at least one of its bits.
+    let symbols: usize = s.runs.iter().map(|&(a, b)| (b - a) as usize).sum();
+    let reads = if any_bits { (bits.len() as u64 * 8 - pad as u64).max(1) } else { 0 };
+    let mode = bit_reads(reads, symbols as u64, &shift);
     let sparse_from = bits_from(&shift);
     // Decoding tables; an unused context's stays zero (a corrupt stream that
     // reaches it decodes garbage, which the final checks reject).
@@ -631,6 +637,7 @@ fn decode(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use prediction::HOLE_CTX;
     use crate::camera::DepthImage;
     use crate::depth_codec::{synthetic_frame, DepthDecoder, DepthEncoder};
     use crate::messages::CodecId;
@@ -680,6 +687,21 @@ mod tests {
             let want = if k == frames.len() - 1 { BITS_SPARSE } else { BITS_EVERY };
             assert_eq!(chosen, want, "{}x{}", img.width, img.height);
         }
+    }
+
+    /// A low-activity context with low bits makes every symbol read the bit
+    /// stream only where more than one symbol in eight goes to it: a few such
+    /// symbols (a sparse context of a quantized frame) keep the branch.
+    #[test]
+    fn every_symbol_reads_the_bit_stream_only_where_many_go_to_it() {
+        let mut shift = [0u32; 32];
+        shift[HOLE_CTX / 2 - 1] = 1;
+        assert_eq!(bit_reads(0, 1000, &shift), BITS_NONE);
+        assert_eq!(bit_reads(125, 1000, &shift), BITS_SPARSE);
+        assert_eq!(bit_reads(126, 1000, &shift), BITS_EVERY);
+        shift[HOLE_CTX / 2 - 1] = 0;
+        shift[HOLE_CTX / 2] = 3;
+        assert_eq!(bit_reads(900, 1000, &shift), BITS_SPARSE);
     }
 
     #[test]

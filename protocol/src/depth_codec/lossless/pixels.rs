@@ -26,16 +26,20 @@ pub(super) fn bits_from(shift: &[u32; 32]) -> [u32; 32] {
 }
 
 /// How the per-pixel loops (the decoder's, and the encoder's second pass)
-/// touch the bit stream, from whether the frame has one (`any_bits`) and the
-/// contexts' low-bit shifts. Either side's choice alone (the stream is the
-/// same): when the low-activity half of the contexts, where most pixels of a
-/// frame are, has no low bits, only the symbols that need it (a rare
-/// branch); else every symbol, unconditionally (a noisy frame's mix of
-/// contexts with and without low bits would miss that branch often).
-pub(super) fn bit_reads(any_bits: bool, shift: &[u32; 32]) -> u8 {
+/// touch the bit stream, from at most how many of the frame's `symbols` go to
+/// it (`reads`: the encoder counts them; the decoder bounds them by the
+/// stream's length in bits, as each takes at least one) and the contexts'
+/// low-bit shifts. Either side's choice alone (the stream is the same): only
+/// the symbols that need it (a rare, well-predicted branch) where at most one
+/// symbol in eight does, or where the low-activity half of the contexts,
+/// where most pixels of a frame are, has no low bits; else every symbol,
+/// unconditionally (a noisy frame's mix of contexts with and without low
+/// bits would miss that branch often).
+pub(super) fn bit_reads(reads: u64, symbols: u64, shift: &[u32; 32]) -> u8 {
+    let any_bits = reads > 0;
     let mode = match any_bits {
         false => BITS_NONE,
-        true if shift[..HOLE_CTX / 2].iter().all(|&s| s == 0) => BITS_SPARSE,
+        true if reads * 8 <= symbols || shift[..HOLE_CTX / 2].iter().all(|&s| s == 0) => BITS_SPARSE,
         true => BITS_EVERY,
     };
     #[cfg(test)]
