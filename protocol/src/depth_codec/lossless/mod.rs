@@ -33,7 +33,9 @@
 //! residual in one load (only symbols of contexts with low bits, and escapes,
 //! read the bit stream). The hot loops are also
 //! compiled for x86-64-v2 (SSE4.2) and v3 (AVX2, BMI2) and picked at run time;
-//! there the decoder keeps MED's serial chain in SSE4.1 registers.
+//! there the decoder keeps MED's serial chain in SSE4.1 registers, and on v2
+//! the row passes (the encoder's residuals, the decoder's contexts) run in
+//! eight 16-bit lanes.
 //!
 //! Layers, one per submodule: `mask` (the hole mask's valid runs and their
 //! row-against-row code), `prediction` (MED, contexts, residual mapping), `rans`
