@@ -109,6 +109,11 @@ pub(super) fn find_valid_runs(img: &[u16], runs: &mut Vec<(u32, u32)>) {
     }
 }
 
+/// How many pixels the valid `runs` cover (the coders' symbols).
+pub(super) fn valid_pixels(runs: &[(u32, u32)]) -> usize {
+    runs.iter().map(|&(a, b)| (b - a) as usize).sum()
+}
+
 /// Coding modes of a row's transitions against the row above's (CCITT T.6's
 /// two-dimensional modes): where the row above changes in the same way
 /// within ±3 pixels (vertical), past a pair of its changes (pass), or two

@@ -54,7 +54,7 @@ mod simd;
 
 use super::CodecError;
 use bits::{get_varint, put_varint, BitReader, BitWriter};
-use mask::{find_valid_runs, next_run, read_mask, write_mask};
+use mask::{find_valid_runs, next_run, read_mask, valid_pixels, write_mask};
 use pixels::{bit_reads, bits_from, Body, BITS_EVERY, BITS_NONE, BITS_SPARSE};
 use prediction::{first_prediction, pack, residual_row, residual_row_u16x8, unpack, unzigzag, zigzag, RowCtx, CONTEXTS, CTX_BITS};
 use rans::{
@@ -255,7 +255,7 @@ fn encode_impl<const U16X8: bool>(img: &[u16], w: usize, out: &mut Vec<u8>, s: &
         n: 0,
     };
     write_mask(&s.runs, w, n, &mut bw);
-    let nvalid: usize = s.runs.iter().map(|&(a, b)| (b - a) as usize).sum();
+    let nvalid = valid_pixels(&s.runs);
     // Pass 1 writes every element: no need to zero what is kept from the last frame.
     s.ms.resize(nvalid, 0);
     // One histogram per packable context, so a context index needs no bounds
@@ -545,9 +545,8 @@ fn decode(
     }
     let any_bits = (0..CONTEXTS).any(|c| shift[c] > 0 || freq[c][ESC as usize] > 0);
     // Each symbol that goes to the bit stream takes at least one of its bits.
-    let symbols: usize = s.runs.iter().map(|&(a, b)| (b - a) as usize).sum();
     let reads = if any_bits { (bits.len() as u64 * 8 - pad as u64).max(1) } else { 0 };
-    let mode = bit_reads(reads, symbols as u64, &shift);
+    let mode = bit_reads(reads, valid_pixels(&s.runs) as u64, &shift);
     let sparse_from = bits_from(&shift);
     // Decoding tables; an unused context's stays zero (a corrupt stream that
     // reaches it decodes garbage, which the final checks reject).
